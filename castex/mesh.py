@@ -1,0 +1,123 @@
+"""The mesh data every stage passes around, and its on-disk form.
+
+Conventions (DESIGN §5), stated once here:
+
+- right-handed, +Y up; after the preprocess stage positions are in the
+  normalized frame (centred, largest extent ``target_extent`` = 2) and
+  ``to_original`` maps them back to the artist's coordinates;
+- ``uvs`` follow the OBJ / trimesh convention: origin at the bottom-left of the
+  image, v up, so texel row ``(1 - v) * H`` (glTF's top-left origin is converted on
+  load and on export);
+- attributes are per vertex: a UV seam is two vertices at the same position;
+- ``tangents`` are ``[V, 4]``: xyz tangent and w = ±1 handedness, bitangent =
+  w · cross(normal, tangent), as glTF specifies (MikkTSpace-compatible).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+from .io import save_npz_atomic
+
+# texture slots a loaded mesh may carry (the artist's own material)
+TEXTURE_SLOTS = ("base_color", "metallic_roughness", "normal")
+
+
+@dataclass
+class MeshData:
+    """A triangle mesh with optional per-vertex UVs, normals and tangents.
+
+    positions: ``[V, 3]`` float64; faces: ``[F, 3]`` int64 (counter-clockwise front);
+    uvs: ``[V, 2]`` float64 or None; normals: ``[V, 3]`` unit or None;
+    tangents: ``[V, 4]`` or None; to_original: ``[4, 4]`` affine mapping these
+    positions to the input file's coordinates (identity until normalized);
+    textures: the source material's images by slot (``[H, W, C]`` uint8, as stored
+    in the file, base colour sRGB); meta: free-form provenance.
+    """
+
+    positions: np.ndarray
+    faces: np.ndarray
+    uvs: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    tangents: np.ndarray | None = None
+    to_original: np.ndarray = field(default_factory=lambda: np.eye(4))
+    textures: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.positions = np.ascontiguousarray(self.positions, dtype=np.float64)
+        self.faces = np.ascontiguousarray(self.faces, dtype=np.int64)
+        if self.positions.ndim != 2 or self.positions.shape[1] != 3:
+            raise ValueError(f"positions must be [V, 3], got {self.positions.shape}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ValueError(f"faces must be [F, 3], got {self.faces.shape}")
+        for name, width in (("uvs", 2), ("normals", 3), ("tangents", 4)):
+            value = getattr(self, name)
+            if value is not None:
+                value = np.ascontiguousarray(value, dtype=np.float64)
+                if value.shape != (len(self.positions), width):
+                    raise ValueError(f"{name} must be [V={len(self.positions)}, {width}], got {value.shape}")
+                setattr(self, name, value)
+        self.to_original = np.asarray(self.to_original, dtype=np.float64).reshape(4, 4)
+
+    @property
+    def num_vertices(self) -> int:
+        return int(len(self.positions))
+
+    @property
+    def num_faces(self) -> int:
+        return int(len(self.faces))
+
+    def original_positions(self) -> np.ndarray:
+        """``[V, 3]`` positions in the input file's coordinates."""
+        homo = np.concatenate([self.positions, np.ones((self.num_vertices, 1))], axis=1)
+        return (homo @ self.to_original.T)[:, :3]
+
+    # --- on-disk form: one .npz, exact round trip ---------------------------
+    def save(self, path: str | Path) -> Path:
+        arrays: dict[str, np.ndarray] = {
+            "positions": self.positions,
+            "faces": self.faces,
+            "to_original": self.to_original,
+            "meta_json": np.frombuffer(_dump_meta(self.meta), dtype=np.uint8),
+        }
+        for name in ("uvs", "normals", "tangents"):
+            if getattr(self, name) is not None:
+                arrays[name] = getattr(self, name)
+        for slot, image in self.textures.items():
+            arrays[f"texture_{slot}"] = image
+        return save_npz_atomic(path, **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "MeshData":
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                kw: dict[str, Any] = {k: data[k] for k in ("positions", "faces", "to_original")}
+                for name in ("uvs", "normals", "tangents"):
+                    kw[name] = data[name] if name in data else None
+                kw["textures"] = {k[len("texture_"):]: data[k] for k in data.files if k.startswith("texture_")}
+                kw["meta"] = _load_meta(data["meta_json"].tobytes()) if "meta_json" in data else {}
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"not a castex mesh file ({exc})", path=path,
+                             hint="rerun the stage that writes it (e.g. `castex texture ... --no-resume`)") from exc
+        return cls(**kw)
+
+
+def _dump_meta(meta: dict[str, Any]) -> bytes:
+    import json
+
+    from .io import _json_default
+
+    return json.dumps(meta, default=_json_default).encode()
+
+
+def _load_meta(raw: bytes) -> dict[str, Any]:
+    import json
+
+    return json.loads(raw.decode()) if raw else {}
