@@ -16,7 +16,7 @@ from typing import Callable, List, Optional
 import typer
 
 from . import __version__
-from .errors import CastexError, NotAvailableYet
+from .errors import CastexError, ConfigError, NotAvailableYet
 
 app = typer.Typer(
     name="castex",
@@ -46,6 +46,38 @@ def _not_yet(command: str, issue: int) -> None:
         f"`castex {command}` is not available yet in castex {__version__}",
         hint=f"it is planned (project issue #{issue}); nothing was run and nothing was written",
     )
+
+
+def _build_config(preset: str, overrides: List[str], *, texture_size: Optional[int] = None,
+                  seed: Optional[int] = None, uv: Optional[str] = None):
+    """Preset, then --set overrides, then the dedicated flags (which win)."""
+    from .config import load_config
+
+    extra = list(overrides)
+    if texture_size is not None:
+        extra.append(f"texture.size={texture_size}")
+    if seed is not None:
+        extra.append(f"seed={seed}")
+    if uv is not None:
+        extra.append(f"unwrap.mode={uv}")
+    return load_config(preset, extra)
+
+
+def _flows(root: Path):
+    """Configure Prefect for ``root`` (before importing it), then import the flows."""
+    import importlib
+
+    env = importlib.import_module("flows.env")
+    env.configure(root)
+    importlib.import_module("flows.texture_asset")
+    importlib.import_module("flows.library")
+    return importlib.import_module("flows")
+
+
+def _print_stages(result: dict) -> None:
+    for name, info in result["stages"].items():
+        typer.echo(f"  {name:<15} {info['status']:<10} {info['seconds']:8.1f} s")
+    typer.secho(f"done: {result['out']}", fg=typer.colors.GREEN)
 
 
 @app.callback(invoke_without_command=True)
@@ -114,7 +146,10 @@ def texture(
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. stage_1.steps=100"),
 ) -> None:
     """Texture one mesh from a prompt: the whole DAG (load → … → export)."""
-    _not_yet("texture", 5)
+    cfg = _build_config(preset, overrides, texture_size=texture_size, seed=seed, uv=uv)
+    flows = _flows(out)
+    result = flows.texture_asset.texture_asset(str(mesh), prompt, str(out), cfg.model_dump(mode="json"), resume=resume)
+    _print_stages(result)
 
 
 @app.command()
@@ -125,10 +160,26 @@ def batch(
     preset: str = typer.Option("paper", "--preset"),
     concurrency: int = typer.Option(1, "--concurrency", help="assets processed at once"),
     runner: str = typer.Option("threads", "--runner", help="threads or dask"),
+    address: Optional[str] = typer.Option(None, "--dask-address", help="scheduler address of an existing Dask cluster"),
+    resume: bool = typer.Option(True, "--resume/--no-resume"),
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE"),
 ) -> None:
-    """Texture every asset of a manifest; failures are reported, not fatal."""
-    _not_yet("batch", 5)
+    """Texture every asset of a manifest; failures are reported, not fatal.
+
+    Exit status: 0 all assets finished, 1 some failed (see the table), 2 bad input.
+    """
+    _build_config(preset, overrides)  # validate the preset and overrides before starting anything
+    flows = _flows(out)
+    summary = flows.library.texture_library(str(manifest), str(out), preset=preset, overrides=list(overrides),
+                                            concurrency=concurrency, runner=runner, address=address, resume=resume)
+    for row in summary["assets"]:
+        colour = typer.colors.GREEN if row["status"] == "ok" else typer.colors.RED
+        typer.secho(f"{row['status']:>6}  {row['id']:<24} {row['seconds']:8.1f} s  {row['output']}", fg=colour)
+        if row["error"]:
+            typer.echo("        " + row["error"].strip().splitlines()[0])
+    typer.echo(f"{summary['ok']} ok, {summary['failed']} failed; index: {Path(summary['out']) / 'index.html'}")
+    if summary["failed"]:
+        raise typer.Exit(code=1)
 
 
 @app.command()
@@ -141,10 +192,21 @@ def refine(
     preset: str = typer.Option("paper", "--preset"),
     freeze_diffuse: bool = typer.Option(False, "--freeze-diffuse", help="keep kd fixed, optimize roughness/metallic/normal"),
     diffuse_only: bool = typer.Option(False, "--diffuse-only", help="optimize kd alone"),
+    resume: bool = typer.Option(True, "--resume/--no-resume"),
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE"),
 ) -> None:
-    """Stage II from another tool's diffuse map."""
-    _not_yet("refine", 5)
+    """Stage II from another tool's diffuse map (on the mesh's own UVs)."""
+    if freeze_diffuse and diffuse_only:
+        raise ConfigError("--freeze-diffuse and --diffuse-only exclude each other")
+    train = ["roughness", "metallic", "normal"] if freeze_diffuse else ["kd"] if diffuse_only else None
+    extra = ["unwrap.mode=keep", "stage_2.enabled=true"]
+    if train:
+        extra.append(f"stage_2.train_maps={json.dumps(train)}")
+    cfg = _build_config(preset, list(overrides) + extra)
+    flows = _flows(out)
+    result = flows.texture_asset.refine_texture(str(mesh), prompt, str(diffuse), str(out),
+                                                cfg.model_dump(mode="json"), resume=resume)
+    _print_stages(result)
 
 
 @app.command("export")
@@ -153,21 +215,60 @@ def export_cmd(
     source: Path = typer.Argument(..., help="run folder or a maps checkpoint (.pt)"),
     out: Path = typer.Option(..., "-o", "--out"),
     formats: str = typer.Option("glb,obj,maps", "--format", help="comma-separated: glb, obj, maps"),
+    mesh: Optional[Path] = typer.Option(None, "--mesh", help="UV mesh (RUN/mesh/uv.npz) for a .pt outside its run folder"),
+    bit_depth: Optional[int] = typer.Option(None, "--bit-depth", help="8 or 16 for roughness/metallic/normal/ORM files"),
+    normal_convention: Optional[str] = typer.Option(None, "--normal-convention", help="opengl (glTF) or directx (flips G in the files)"),
+    exr: Optional[bool] = typer.Option(None, "--exr/--no-exr", help="also write half-float EXR maps"),
+    size: Optional[str] = typer.Option(None, "--size", help="resample the maps: 1k, 2k, 4k or a number of texels"),
+    gutter: Optional[int] = typer.Option(None, "--gutter", help="UV gutter padding in texels (default scales with size)"),
+    previews: Optional[bool] = typer.Option(None, "--previews/--no-previews", help="render the contact sheet and turntable"),
+    report: bool = typer.Option(True, "--report/--no-report", help="write manifest.json's report.html"),
 ) -> None:
-    """Re-export an asset from saved maps."""
-    _not_yet("export", 6)
+    """Re-export an asset from saved maps (a run folder, its maps.pt or a checkpoint)."""
+    from .export.reexport import parse_formats, reexport
+
+    overrides = {"bit_depth": bit_depth, "normal_convention": normal_convention, "exr": exr, "size": size,
+                 "gutter_texels": gutter}
+    if previews is not None:
+        overrides.update(contact_sheet=previews, turntable=previews)
+    outputs = reexport(source, out, formats=parse_formats(formats), mesh=mesh, overrides=overrides, report=report)
+    for name, path in sorted(outputs.items()):
+        typer.echo(f"  {name:<14} {path}")
+    typer.secho(f"done: {out}", fg=typer.colors.GREEN)
 
 
 @app.command("eval")
 @friendly_errors
 def eval_cmd(
-    runs: List[Path] = typer.Argument(..., help="run folder(s) or a library run folder"),
-    reference: Optional[Path] = typer.Option(None, "--reference", help="folder of ground-truth GLBs"),
-    out: Optional[Path] = typer.Option(None, "-o", "--out"),
-    inception_weights: Optional[Path] = typer.Option(None, "--inception-weights"),
+    runs: List[Path] = typer.Argument(..., help="run folder(s) or a library run folder; each argument is one table row"),
+    reference: Optional[Path] = typer.Option(None, "--reference", help="folder of ground-truth GLBs (or of reference renders)"),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="where the table and reference renders go (default: castex-eval)"),
+    inception_weights: Optional[Path] = typer.Option(None, "--inception-weights", help="torch-fidelity InceptionV3 weights (weights-inception-2015-12-05-6726825d.pth)"),
+    hdri: Optional[Path] = typer.Option(None, "--hdri", help="studio HDRI (default: castex's built-in studio)"),
+    samples: Optional[int] = typer.Option(None, "--samples", help="Cycles samples (protocol: 32)"),
+    resolution: Optional[int] = typer.Option(None, "--resolution", help="render size (protocol: 512)"),
+    feature_extractor: str = typer.Option("inception", "--feature-extractor", help="inception (the protocol) or random (TEST ONLY)"),
+    overrides: List[str] = typer.Option([], "--set", help="eval config override KEY=VALUE, e.g. eval.device=cpu"),
 ) -> None:
     """Render with Blender Cycles (paper protocol) and compute FID/KID."""
-    _not_yet("eval", 7)
+    from .config import load_config
+    from .eval.library import evaluate_runs
+
+    extra = list(overrides) + [f"eval.feature_extractor={feature_extractor}"]
+    if hdri is not None:
+        extra.append(f"eval.hdri={hdri.resolve()}")
+    if samples is not None:
+        extra.append(f"eval.samples={samples}")
+    if resolution is not None:
+        extra.append(f"eval.resolution={resolution}")
+    cfg = load_config("paper", extra).eval
+    out = out or Path("castex-eval")
+    doc = evaluate_runs(runs, reference=reference, out=out, cfg=cfg, inception_weights=inception_weights,
+                        log=lambda m: typer.echo(m, err=True))
+    typer.echo(Path(doc["tables"]["markdown"]).read_text(encoding="utf-8"))
+    if reference is None:
+        typer.secho("no --reference given: FID/KID left empty (renders and runtimes only)", fg=typer.colors.YELLOW, err=True)
+    typer.secho(f"wrote {doc['tables']['markdown']}, {doc['tables']['csv']}", fg=typer.colors.GREEN)
 
 
 def main() -> None:  # pragma: no cover - console entry

@@ -85,6 +85,12 @@ class GuidanceConfig(_Section):
     t_min: tuple[float, float] = Field((0.30, 0.20), description="lower end of the t window at progress 0 and 1 (fraction of T)")
     view_prompts: bool = True
     negative_prompt: str = ""
+    # `reference` guidance only: the closed-form model of known target renders x*
+    # (DESIGN §7). Targets are renders of this mesh with its own material, with
+    # roughness/metallic set to these constants, from the same camera and light.
+    reference_mesh: str | None = None
+    reference_roughness: float = Field(0.5, ge=0, le=1)
+    reference_metallic: float = Field(0.0, ge=0, le=1)
 
 
 class OptimConfig(_Section):
@@ -100,6 +106,11 @@ class OptimConfig(_Section):
     checkpoint_every: int = Field(50, ge=1)
     preview_every: int = Field(100, ge=1)
     max_bad_steps: int = Field(10, ge=1, description="stop after this many consecutive NaN/inf steps")
+    train_maps: list[Literal["kd", "roughness", "metallic", "normal"]] = Field(
+        default_factory=lambda: ["kd", "roughness", "metallic", "normal"],
+        description="maps the optimizer updates; the others stay at their initial values",
+    )
+    preview_views: int = Field(4, ge=1, description="fixed views rendered into previews/")
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
 
 
@@ -114,8 +125,6 @@ class Stage2Config(OptimConfig):
     resolution: int = Field(256, ge=8)
     condition_resolution: int = Field(64, ge=8)
     noise_level: float = Field(0.5, ge=0, le=1, description="condition noise level as a fraction of T")
-    freeze_kd: bool = False
-    train_only_kd: bool = False
     guidance: GuidanceConfig = Field(
         default_factory=lambda: GuidanceConfig(
             model_id="DeepFloyd/IF-II-L-v1.0", cfg_scale=10.0,
@@ -135,6 +144,12 @@ class ExportConfig(_Section):
     turntable: bool = True
     turntable_frames: int = Field(36, ge=1)
     preview_resolution: int = Field(256, ge=32)
+    size: int | Literal["1k", "2k", "4k"] | None = Field(
+        None, description="resample the maps to this size before export (1k, 2k, 4k or texels); None keeps theirs")
+    turntable_elevation_deg: float = Field(20.0, ge=-89, le=89, description="camera elevation of the turntable")
+    turntable_fps: int = Field(12, ge=1, le=60)
+    preview_device: str = Field("auto", description="device for preview renders: auto, cpu, cuda")
+    preview_supersample: int = Field(2, ge=1, le=4, description="supersampling of the preview renders")
 
 
 class EvalConfig(_Section):
@@ -146,6 +161,21 @@ class EvalConfig(_Section):
     samples: int = 32
     resolution: int = 512
     inception_weights: str | None = None
+    # --- added for the evaluate stage / `castex eval` (castex/eval) ---
+    hdri_rotation_deg: float = Field(0.0, description="rotate the HDRI about Blender's Z axis (0 = Blender's own mapping, as the paper)")
+    denoise: bool = Field(True, description="OpenImageDenoise after the Cycles samples (the protocol denoises)")
+    distance: float | None = Field(None, gt=0, description="camera distance for a unit-extent object; None = the viewpoint file's (1.4)")
+    views_file: str | None = Field(None, description="viewpoint JSON; None = castex/data/castex_eval_20_viewpoints.json")
+    device: Literal["auto", "cpu", "gpu"] = Field("auto", description="Cycles device: auto uses a GPU when Blender finds one")
+    view_transform: str = Field("Standard", description="Blender colour view transform (Standard = plain sRGB)")
+    blender_python: str | None = Field(None, description="a Python that imports bpy; None = $CASTEX_BLENDER_PYTHON, the venv scripts/setup.sh makes, or this Python")
+    render_timeout_s: float = Field(3600.0, gt=0, description="give up on one asset's Blender renders after this long")
+    feature_extractor: Literal["inception", "random"] = Field(
+        "inception", description="inception = InceptionV3 pool features (the protocol); random = a fixed random CNN, for tests only")
+    image_size: int = Field(256, ge=16, description="images are composited on white and resized to this before feature extraction")
+    kid_subsets: int = Field(100, ge=1)
+    kid_subset_size: int = Field(1000, ge=2, description="capped at the number of images in the smaller set")
+    metric_device: str = Field("auto", description="device for feature extraction: auto, cpu, cuda")
 
 
 class CastexConfig(_Section):
@@ -164,8 +194,9 @@ class CastexConfig(_Section):
 
     @model_validator(mode="after")
     def _check(self) -> "CastexConfig":
-        if self.stage_2.freeze_kd and self.stage_2.train_only_kd:
-            raise ValueError("stage_2.freeze_kd and stage_2.train_only_kd exclude each other")
+        for name in ("stage_1", "stage_2"):
+            if not getattr(self, name).train_maps:
+                raise ValueError(f"{name}.train_maps is empty: nothing to optimize")
         return self
 
     def section_dict(self, *names: str) -> dict[str, Any]:

@@ -11,3 +11,33 @@ from . import lazy, register
 # --- unwrappers ------------------------------------------------------------
 register("unwrapper", "xatlas", lazy("castex.unwrap", "xatlas_unwrap"),
          description="xatlas chart packing (pip xatlas)")
+
+# --- guidance ----------------------------------------------------------------
+register("guidance", "deepfloyd-if", lazy("castex.guidance.deepfloyd", "make_deepfloyd_guidance"),
+         description="DeepFloyd IF stage I/II via diffusers (gated weights: accept the licence on Hugging Face)")
+register("guidance", "tiny", lazy("castex.guidance.deepfloyd", "make_tiny_guidance"),
+         description="tiny random IF-shaped models through the IF code path (tests, smoke preset)")
+register("guidance", "reference", lazy("castex.guidance.reference", "make_reference_guidance"),
+         description="closed-form model of known target renders x* (known-answer fits, texture transfer)")
+
+# --- rasterizers (visibility backends; see castex.render.rasterizer) -----------
+register("rasterizer", "embree", lazy("castex.render.backend_embree", "EmbreeRasterizer"),
+         description="Intel Embree ray casting on the CPU (pip embreex)")
+register("rasterizer", "nvdiffrast", lazy("castex.render.backend_nvdiffrast", "NvdiffrastRasterizer"),
+         description="nvdiffrast on CUDA (optional: pip install nvdiffrast)")
+register("rasterizer", "torch", lazy("castex.render.backend_torch", "TorchRasterizer"),
+         description="brute-force torch reference (any device, slow: tests and tiny meshes)")
+
+# --- metrics (castex.eval.metrics; fn(real_dir, fake_dir, **kw) -> dict) -------
+register("metric", "fid", lazy("castex.eval.metrics", "fid_metric"),
+         description="FID on InceptionV3 pool features, images on white at 256² (torchmetrics + torch-fidelity)")
+register("metric", "kid", lazy("castex.eval.metrics", "kid_metric"),
+         description="KID (polynomial-kernel MMD) on the same features (torchmetrics)")
+
+# --- exporters (castex.export; fn(ctx: ExportContext) -> {name: path}) --------
+register("exporter", "glb", lazy("castex.export.glb", "export_glb"),
+         description="glTF 2.0 binary: metallic-roughness material, tangents, embedded 8-bit PNGs")
+register("exporter", "obj", lazy("castex.export.obj", "export_obj"),
+         description="Wavefront OBJ + MTL with PBR keys (map_Kd, map_Pr, map_Pm, norm)")
+register("exporter", "maps", lazy("castex.export.maps", "export_maps"),
+         description="texture files: albedo (sRGB), roughness, metallic, normal, ORM as PNG (+ EXR)")

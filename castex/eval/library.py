@@ -1,0 +1,174 @@
+"""``castex eval``: protocol renders of run folders and references, FID/KID, the results table.
+
+Each positional argument is one *method* (one table row): a run folder (it holds
+``asset.glb``) or a library folder (sub-folders that are run folders, as
+``castex batch`` writes them). What is not rendered yet (or was rendered from a
+different GLB or with other settings) is rendered with the evaluate stage; the
+rest is reused.
+
+``--reference`` is a folder of ground-truth GLB/glTF files (searched
+recursively, e.g. an Objaverse ``glbs/`` folder or the ``reference/`` folder of
+symlinks that :mod:`castex.eval.objaverse` writes), rendered the same way under
+``OUT/reference/<name>/``; or a folder of already-rendered images (PNG/JPEG,
+directly or one level of sub-folders). FID/KID of a method compare all its view
+renders with all reference view renders — distribution against distribution, as
+in the paper.
+
+Runtime per object is read from each run's ``manifest.json`` (sum of the
+recorded stage seconds, ``evaluate`` excluded) and averaged over the method's
+objects.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import yaml
+
+from ..config import EvalConfig
+from ..errors import InputError
+from ..io import read_json, write_json_atomic
+from ..stages import evaluate
+from .metrics import IMAGE_SUFFIXES, fid_kid_images
+from .table import Row, guidance_size, write_tables
+
+MESH_SUFFIXES = (".glb", ".gltf")
+
+
+@dataclass
+class Asset:
+    name: str
+    run_dir: Path
+    glb: Path
+
+
+def find_run_assets(path: Path) -> list[Asset]:
+    """The assets of one argument: a run folder (``asset.glb``) or a library of run folders."""
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError("run folder not found", path=path, hint="pass a run folder (castex texture -o) or a library folder (castex batch -o)")
+    if (path / "asset.glb").is_file():
+        return [Asset(path.name, path, path / "asset.glb")]
+    found = sorted(p.parent for p in path.glob("*/asset.glb")) or sorted(p.parent for p in path.glob("*/*/asset.glb"))
+    if not found:
+        raise InputError("no asset.glb here nor in its sub-folders", path=path,
+                         hint="run the pipeline to the export stage first (it writes RUN/asset.glb)")
+    return [Asset(str(d.relative_to(path)), d, d / "asset.glb") for d in found]
+
+
+def runtime_seconds(run_dir: Path) -> float | None:
+    """Seconds the run spent in its stages (``manifest.json``), ``evaluate`` excluded; None if unknown."""
+    path = Path(run_dir) / "manifest.json"
+    if not path.is_file():
+        return None
+    try:
+        stages = read_json(path).get("stages") or {}
+        secs = [float(s["seconds"]) for name, s in stages.items()
+                if name != "evaluate" and isinstance(s, dict) and s.get("seconds") is not None]
+    except (ValueError, TypeError, KeyError, AttributeError):
+        return None
+    return sum(secs) if secs else None
+
+
+def run_size(run_dir: Path) -> str:
+    """Guidance model size(s) from the run's ``config.yaml`` (stage II only when enabled)."""
+    path = Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        return "—"
+    try:
+        cfg = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        ids = []
+        for stage in ("stage_1", "stage_2"):
+            sec = cfg.get(stage) or {}
+            if sec.get("enabled", True):
+                ids.append((sec.get("guidance") or {}).get("model_id"))
+        return guidance_size(ids)
+    except (yaml.YAMLError, AttributeError):
+        return "—"
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def ensure_rendered(glb: Path, run_dir: Path, cfg: EvalConfig, log: Callable[[str], None] = _log) -> list[Path]:
+    """Render ``glb`` into ``run_dir/eval`` unless current renders are there; → the view files."""
+    if evaluate.is_current(glb, cfg, run_dir):
+        return evaluate.view_files(run_dir)
+    log(f"rendering {glb} ({cfg.samples} spp, {cfg.resolution}²) ...")
+    rep = evaluate.run(glb, cfg, run_dir)
+    log(f"  {len(rep['views'])} views in {rep['render_seconds']:.1f} s on {rep['device']}")
+    return evaluate.view_files(run_dir)
+
+
+def reference_images(reference: Path, render_root: Path, cfg: EvalConfig,
+                     log: Callable[[str], None] = _log) -> tuple[list[Path], str]:
+    """Reference view files (rendering GLBs where needed) and a description of where they came from."""
+    reference = Path(reference)
+    if not reference.is_dir():
+        raise InputError("reference folder not found", path=reference,
+                         hint="a folder of ground-truth .glb files, or of reference renders (PNG)")
+    meshes = sorted(p for p in reference.rglob("*") if p.suffix.lower() in MESH_SUFFIXES and p.is_file())
+    if meshes:
+        files: list[Path] = []
+        for glb in meshes:
+            name = glb.relative_to(reference).with_suffix("").as_posix().replace("/", "__")
+            files += ensure_rendered(glb, Path(render_root) / name, cfg, log)
+        return files, f"{len(meshes)} reference GLBs in {reference} (rendered under {render_root})"
+    images = sorted(p for p in reference.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    images += sorted(p for p in reference.glob("*/*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not images:
+        raise InputError("the reference folder holds neither GLB/glTF files nor images", path=reference)
+    return images, f"{len(images)} reference images in {reference}"
+
+
+def evaluate_runs(
+    runs: Sequence[Path],
+    *,
+    reference: Path | None,
+    out: Path,
+    cfg: EvalConfig,
+    inception_weights: Path | None = None,
+    log: Callable[[str], None] = _log,
+) -> dict:
+    """Render, score and tabulate. Writes ``out/results.md``, ``results.csv``, ``results.json``; → the JSON."""
+    out = Path(out)
+    weights = inception_weights or (Path(cfg.inception_weights) if cfg.inception_weights else None)
+    methods = []
+    for arg in runs:
+        assets = find_run_assets(Path(arg))
+        views = [f for a in assets for f in ensure_rendered(a.glb, a.run_dir, cfg, log)]
+        times = [t for t in (runtime_seconds(a.run_dir) for a in assets) if t is not None]
+        sizes = sorted({run_size(a.run_dir) for a in assets})
+        methods.append({"method": Path(arg).resolve().name, "path": str(arg), "assets": [a.name for a in assets],
+                        "views": views, "runtime_s": sum(times) / len(times) if times else None,
+                        "runtime_objects": len(times), "size": "/".join(sizes)})
+    ref_files, ref_desc = (reference_images(reference, out / "reference", cfg, log) if reference else ([], None))
+    light = evaluate.protocol_settings(cfg)["hdri"] or "built-in studio"
+    rows, results = [], []
+    for m in methods:
+        scores = None
+        if ref_files:
+            log(f"FID/KID: {m['method']} ({len(m['views'])} images) vs reference ({len(ref_files)} images)")
+            scores = fid_kid_images(ref_files, m["views"], weights=weights, feature_extractor=cfg.feature_extractor,
+                                    image_size=cfg.image_size, kid_subsets=cfg.kid_subsets,
+                                    kid_subset_size=cfg.kid_subset_size, device=cfg.metric_device)
+        notes = [f"{len(m['assets'])} objects", f"light: {light}"]
+        if scores:
+            notes.append(f"features: {scores['extractor'].split(' (')[0]}")
+            if cfg.feature_extractor != "inception":
+                notes.append("TEST-ONLY random features, not comparable")
+        if m["runtime_s"] is not None:
+            notes.append(f"runtime from {m['runtime_objects']} manifests")
+        rows.append(Row(m["method"], m["size"], scores["fid"] if scores else None, scores["kid"] if scores else None,
+                        m["runtime_s"], "ours", "; ".join(notes),
+                        {"kid_std": scores["kid_std"] if scores else None, "n_objects": len(m["assets"])}))
+        results.append({k: v for k, v in m.items() if k != "views"} | {"n_views": len(m["views"]), "scores": scores})
+    paths = write_tables(rows, out, title="castex evaluation (Blender Cycles protocol, DESIGN §4)")
+    doc = {"methods": results, "reference": ref_desc, "protocol": evaluate.protocol_settings(cfg),
+           "feature_extractor": cfg.feature_extractor, "tables": {k: str(p) for k, p in paths.items()}}
+    write_json_atomic(out / "results.json", doc)
+    return doc

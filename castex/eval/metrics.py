@@ -1,0 +1,294 @@
+"""FID and KID between two folders of images (the protocol of DESIGN §4).
+
+Images are composited on white (straight alpha), resized to 256² (PIL bicubic,
+antialiased), and embedded with InceptionV3's 2048-d pool features — the
+TensorFlow-compatible port of torch-fidelity, through torchmetrics'
+``NoTrainInceptionV3`` — then torchmetrics' ``FrechetInceptionDistance`` and
+``KernelInceptionDistance`` compute the numbers.
+
+InceptionV3 weights (``weights-inception-2015-12-05-6726825d.pth``, torch-fidelity's
+conversion of the official TF weights) are looked up in this order: the
+``weights`` argument (``--inception-weights``), ``$CASTEX_INCEPTION_WEIGHTS``,
+torch's hub cache (``$TORCH_HOME/hub/checkpoints``, where torch-fidelity's own
+download puts them), then torch-fidelity's normal download; if all fail a
+:class:`ModelError` says where to put the file.
+
+``feature_extractor="random"`` replaces InceptionV3 by a small CNN with fixed
+random weights. It exists **only for tests** on machines without the weights;
+every result carries an ``extractor`` field saying which network produced it,
+and numbers from the random network are not comparable with anything published.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+import types
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..errors import InputError, ModelError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
+INCEPTION_FILE = "weights-inception-2015-12-05-6726825d.pth"
+INCEPTION_URL = f"https://github.com/toshas/torch-fidelity/releases/download/v0.2.0/{INCEPTION_FILE}"
+RANDOM_EXTRACTOR = "random-cnn (fixed random weights, seed 0; TEST ONLY - not InceptionV3, not comparable with published FID/KID)"
+EXTRACTORS = ("inception", "random")
+
+
+# --- images -------------------------------------------------------------------------------
+def composite_on_white(img: np.ndarray) -> np.ndarray:
+    """``[H, W, 3|4]`` uint8 → ``[H, W, 3]`` uint8: straight-alpha RGBA over a white background."""
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.shape[2] == 3:
+        return img
+    rgb = img[..., :3].astype(np.float32)
+    a = img[..., 3:4].astype(np.float32) / 255.0
+    return np.clip(rgb * a + 255.0 * (1.0 - a) + 0.5, 0, 255).astype(np.uint8)
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError("image folder not found", path=folder, hint="pass a folder of PNG/JPEG renders")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+    if not files:
+        raise InputError("the folder holds no images", path=folder, hint=f"expected files ending in {', '.join(IMAGE_SUFFIXES)}")
+    return files
+
+
+def load_image(path: Path, size: int) -> np.ndarray:
+    """One file → ``[size, size, 3]`` uint8, composited on white and resized (bicubic)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im = im.convert("RGBA") if im.mode in ("RGBA", "LA", "P", "PA") else im.convert("RGB")
+            arr = composite_on_white(np.asarray(im))
+    except OSError as exc:
+        raise InputError(f"not a readable image ({exc})", path=path) from exc
+    if arr.shape[:2] != (size, size):
+        arr = np.asarray(Image.fromarray(arr).resize((size, size), Image.BICUBIC))
+    return arr
+
+
+def load_folder(folder: str | Path, size: int = 256) -> torch.Tensor:
+    """All images of ``folder`` → ``[N, 3, size, size]`` uint8 (sorted by name)."""
+    return torch.from_numpy(np.stack([load_image(p, size) for p in list_images(folder)])).permute(0, 3, 1, 2).contiguous()
+
+
+# --- feature extractors ---------------------------------------------------------------------
+class RandomCNN(torch.nn.Module):
+    """A fixed random CNN: ``[N, 3, H, W]`` uint8 → ``[N, 128]`` features. TEST ONLY.
+
+    Four stride-2 3×3 conv layers (seeded init) with ReLU and a global average
+    pool of the last two layers' responses; enough to see mean shifts and blur,
+    nothing like InceptionV3's semantics.
+    """
+
+    num_features = 128
+
+    def __init__(self, seed: int = 0):
+        super().__init__()
+        gen = torch.Generator().manual_seed(seed)
+        chans = [3, 16, 32, 64, 64]
+        self.convs = torch.nn.ModuleList()
+        for cin, cout in zip(chans[:-1], chans[1:]):
+            conv = torch.nn.Conv2d(cin, cout, 3, stride=2, padding=1)
+            with torch.no_grad():
+                conv.weight.copy_(torch.randn(conv.weight.shape, generator=gen) * (2.0 / (cin * 9)) ** 0.5)
+                conv.bias.zero_()
+            self.convs.append(conv)
+        self.requires_grad_(False)
+        self.eval()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.to(torch.float32) / 127.5 - 1.0
+        pooled = []
+        for i, conv in enumerate(self.convs):
+            x = torch.relu(conv(x))
+            if i >= 2:
+                pooled.append(x.mean(dim=(2, 3)))
+        return torch.cat(pooled, dim=1)
+
+
+def _import_torchmetrics_image():
+    """Import torchmetrics' FID/KID, working around torch-fidelity's package import of torchvision.
+
+    torch-fidelity's ``__init__`` imports torchvision (for its datasets and its
+    VGG/CLIP extractors), which InceptionV3 does not use; where torchvision is not
+    installed (the PyPI wheel is a CUDA build that cannot load against a CPU-only
+    torch), we register the package without running its ``__init__`` so that
+    ``torch_fidelity.feature_extractor_inceptionv3`` — pure torch — imports.
+    """
+    if "torch_fidelity" not in sys.modules and importlib.util.find_spec("torch_fidelity") is not None:
+        try:
+            import torch_fidelity  # noqa: F401
+        except ModuleNotFoundError as exc:
+            if exc.name != "torchvision":
+                raise
+            spec = importlib.util.find_spec("torch_fidelity")
+            pkg = types.ModuleType("torch_fidelity")
+            pkg.__path__ = list(spec.submodule_search_locations or [])
+            pkg.__spec__ = spec
+            pkg.__file__ = spec.origin
+            sys.modules["torch_fidelity"] = pkg
+    from torchmetrics.image.fid import FrechetInceptionDistance, NoTrainInceptionV3
+    from torchmetrics.image.kid import KernelInceptionDistance
+
+    return FrechetInceptionDistance, KernelInceptionDistance, NoTrainInceptionV3
+
+
+def find_inception_weights(weights: str | Path | None = None) -> Path | None:
+    """The InceptionV3 weight file to use, or None when none is on this machine (see module doc)."""
+    if weights is not None:
+        path = Path(weights).expanduser()
+        if not path.is_file():
+            raise ModelError("InceptionV3 weight file not found", path=path,
+                             hint=f"pass the torch-fidelity file {INCEPTION_FILE} (from {INCEPTION_URL})")
+        return path
+    if os.environ.get("CASTEX_INCEPTION_WEIGHTS"):
+        return find_inception_weights(os.environ["CASTEX_INCEPTION_WEIGHTS"])
+    cached = Path(torch.hub.get_dir()) / "checkpoints" / INCEPTION_FILE
+    return cached if cached.is_file() else None
+
+
+def build_extractor(name: str = "inception", weights: str | Path | None = None) -> tuple[torch.nn.Module, str]:
+    """``(module, description)``: a ``[N, 3, H, W]`` uint8 → ``[N, D]`` feature network.
+
+    ``inception``: InceptionV3 2048-d pool features (weights as in the module doc);
+    ``random``: :class:`RandomCNN` (tests only).
+    """
+    if name == "random":
+        return RandomCNN(0), RANDOM_EXTRACTOR
+    if name != "inception":
+        raise InputError(f"unknown feature extractor {name!r}", hint=f"use one of {', '.join(EXTRACTORS)}")
+    if importlib.util.find_spec("torch_fidelity") is None:
+        raise ModelError("InceptionV3 features need the torch-fidelity package, which is not installed",
+                         hint="pip install torch-fidelity (scripts/setup.sh installs it)")
+    _, _, NoTrainInceptionV3 = _import_torchmetrics_image()
+    path = find_inception_weights(weights)
+    try:
+        net = NoTrainInceptionV3(name="inception-v3-compat", features_list=["2048"],
+                                 feature_extractor_weights_path=str(path) if path else None)
+    except (OSError, RuntimeError, ValueError) as exc:  # URLError is an OSError
+        where = f"the file {path}" if path else f"torch-fidelity's download ({INCEPTION_URL})"
+        raise ModelError(
+            f"InceptionV3 weights could not be loaded from {where}: {type(exc).__name__}: {exc}",
+            path=path,
+            hint=(f"on a machine with internet, download {INCEPTION_URL} and pass it with --inception-weights PATH "
+                  f"(or eval.inception_weights / $CASTEX_INCEPTION_WEIGHTS), or copy it to "
+                  f"{Path(torch.hub.get_dir()) / 'checkpoints'}/"),
+        ) from exc
+    source = path if path else Path(torch.hub.get_dir()) / "checkpoints" / INCEPTION_FILE
+    return net, f"inception-v3-compat 2048-d pool (torch-fidelity weights {source})"
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+@torch.no_grad()
+def extract_features(images: torch.Tensor, net: torch.nn.Module, *, batch: int = 32, device: str = "auto") -> torch.Tensor:
+    """``[N, 3, H, W]`` uint8 → ``[N, D]`` float64 features."""
+    dev = _device(device)
+    net = net.to(dev)
+    out = []
+    for i in range(0, images.shape[0], batch):
+        f = net(images[i:i + batch].to(dev))
+        if isinstance(f, (tuple, list)):
+            f = f[0]
+        out.append(f.reshape(f.shape[0], -1).to(torch.float64).cpu())
+    return torch.cat(out)
+
+
+class _Precomputed(torch.nn.Module):
+    """Identity 'feature network': lets torchmetrics' FID/KID take features we extracted once.
+
+    (torchmetrics runs its feature network on every ``update``; feeding features
+    through an identity avoids running InceptionV3 twice, once per metric.)
+    """
+
+    def __init__(self, num_features: int):
+        super().__init__()
+        self.num_features = num_features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+
+def fid_kid_from_features(real: torch.Tensor, fake: torch.Tensor, *, kid_subsets: int = 100,
+                          kid_subset_size: int = 1000, seed: int = 0) -> dict:
+    """FID, KID (mean) and KID std between ``real [N, D]`` and ``fake [M, D]`` features."""
+    if real.shape[0] < 2 or fake.shape[0] < 2:
+        raise InputError(f"FID/KID need at least 2 images per set (got {real.shape[0]} and {fake.shape[0]})")
+    FID, KID, _ = _import_torchmetrics_image()
+    d = int(real.shape[1])
+    fid = FID(feature=_Precomputed(d), reset_real_features=True)
+    fid.set_dtype(torch.float64)
+    fid.update(real.double(), real=True)
+    fid.update(fake.double(), real=False)
+    subset = int(min(kid_subset_size, real.shape[0], fake.shape[0]))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*will save all extracted features.*")
+        kid = KID(feature=_Precomputed(d), subsets=kid_subsets, subset_size=subset)
+    kid.update(real.double(), real=True)
+    kid.update(fake.double(), real=False)
+    with torch.random.fork_rng(devices=[]):  # KID draws random subsets: make them reproducible
+        torch.manual_seed(seed)
+        kid_mean, kid_std = kid.compute()
+    return {"fid": float(fid.compute()), "kid": float(kid_mean), "kid_std": float(kid_std),
+            "kid_subset_size": subset, "kid_subsets": kid_subsets}
+
+
+def fid_kid(real_dir: Path, fake_dir: Path, *, weights: Path | None = None, feature_extractor: str = "inception",
+            image_size: int = 256, kid_subsets: int = 100, kid_subset_size: int = 1000,
+            device: str = "auto") -> dict:
+    """FID/KID between the images of two folders.
+
+    Returns ``{"fid", "kid", "kid_std", "extractor", "n_real", "n_fake", "image_size", ...}``;
+    ``extractor`` names the feature network (InceptionV3 with its weight file, or
+    the test-only random CNN).
+    """
+    out = fid_kid_images(list_images(real_dir), list_images(fake_dir), weights=weights,
+                         feature_extractor=feature_extractor, image_size=image_size, kid_subsets=kid_subsets,
+                         kid_subset_size=kid_subset_size, device=device)
+    out.update({"real_dir": str(real_dir), "fake_dir": str(fake_dir)})
+    return out
+
+
+def fid_kid_images(real: Sequence[Path], fake: Sequence[Path], *, weights: Path | None = None,
+                   feature_extractor: str = "inception", image_size: int = 256, kid_subsets: int = 100,
+                   kid_subset_size: int = 1000, device: str = "auto") -> dict:
+    """:func:`fid_kid` over explicit lists of files (used by ``castex eval`` across many run folders)."""
+    net, desc = build_extractor(feature_extractor, weights)
+    load = lambda files: torch.from_numpy(np.stack([load_image(Path(p), image_size) for p in files])).permute(0, 3, 1, 2)  # noqa: E731
+    if not real or not fake:
+        raise InputError(f"FID/KID need images in both sets (got {len(real)} reference and {len(fake)} generated)")
+    fr = extract_features(load(real), net, device=device)
+    ff = extract_features(load(fake), net, device=device)
+    out = fid_kid_from_features(fr, ff, kid_subsets=kid_subsets, kid_subset_size=kid_subset_size)
+    out.update({"extractor": desc, "n_real": int(fr.shape[0]), "n_fake": int(ff.shape[0]), "image_size": image_size})
+    return out
+
+
+# --- metric plugins (registered in castex.plugins.builtin under kind "metric") ------------
+def fid_metric(real_dir: Path, fake_dir: Path, **kwargs) -> dict:
+    """Metric plugin ``fid``: ``{"fid", "extractor", "n_real", "n_fake"}`` between two image folders."""
+    r = fid_kid(Path(real_dir), Path(fake_dir), **kwargs)
+    return {k: r[k] for k in ("fid", "extractor", "n_real", "n_fake")}
+
+
+def kid_metric(real_dir: Path, fake_dir: Path, **kwargs) -> dict:
+    """Metric plugin ``kid``: ``{"kid", "kid_std", "extractor", "n_real", "n_fake"}`` (KID not scaled)."""
+    r = fid_kid(Path(real_dir), Path(fake_dir), **kwargs)
+    return {k: r[k] for k in ("kid", "kid_std", "extractor", "n_real", "n_fake")}

@@ -1,0 +1,297 @@
+"""Binary glTF 2.0 (GLB) with a metallic-roughness material and tangents.
+
+Written by hand (``json`` + ``struct``): a GLB is a 12-byte header, a JSON chunk
+and a binary chunk, and the writers we could lean on do not fit — trimesh's glTF
+exporter writes no TANGENT attribute and pygltflib would only wrap the same JSON
+in dataclasses. Writing it ourselves keeps every field the Khronos validator
+checks under our control (the tests require 0 errors and 0 warnings).
+
+What the file holds (DESIGN §5):
+
+- one node, one mesh, one triangle primitive with POSITION, NORMAL, TANGENT
+  (xyz unit, w = ±1 handedness) and TEXCOORD_0 (glTF's top-left UV origin:
+  ``(u, 1 - v)`` of castex's OBJ-convention UVs), uint32 indices;
+- positions, normals and tangents in the *artist's* coordinates: the
+  normalization of the preprocess stage (``MeshData.to_original``) is undone
+  here, vertex order and faces untouched (:func:`to_original_frame`);
+- one material: baseColorTexture (sRGB PNG), metallicRoughnessTexture
+  (R = occlusion 1.0, G = roughness, B = metallic; linear), normalTexture
+  (tangent space, OpenGL/+Y convention as glTF requires, linear), all through one
+  sampler (LINEAR / LINEAR_MIPMAP_LINEAR, REPEAT);
+- ``asset.generator`` = ``castex <version>`` and ``asset.extras`` = the run's
+  metadata (prompt, seed, castex version, ...).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..io import _json_default, write_bytes_atomic
+from ..mesh import MeshData
+
+# glTF enums
+_FLOAT, _UINT = 5126, 5125
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+_LINEAR, _LINEAR_MIPMAP_LINEAR, _REPEAT = 9729, 9987, 10497
+_TRIANGLES = 4
+_GLB_MAGIC, _JSON_CHUNK, _BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
+
+TEXTURE_SLOTS = ("base_color", "metallic_roughness", "normal")
+
+
+# ----------------------------------------------------------------- geometry
+def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` ``[N, 3]`` normalized; rows of (near) zero length take ``fallback``."""
+    n = np.linalg.norm(v, axis=1, keepdims=True)
+    bad = n[:, 0] < 1e-12
+    out = v / np.where(bad[:, None], 1.0, n)
+    out[bad] = fallback[bad]
+    return out
+
+
+def _any_perpendicular(n: np.ndarray) -> np.ndarray:
+    """``[N, 3]`` unit vectors perpendicular to unit ``n`` ``[N, 3]``."""
+    axis = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    t = np.cross(n, axis)
+    return t / np.linalg.norm(t, axis=1, keepdims=True)
+
+
+def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``[V, 3]`` area-weighted vertex normals (trimesh), +Y for isolated vertices."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(positions, faces, process=False)
+    return _unit(np.asarray(mesh.vertex_normals, dtype=np.float64), np.tile([0.0, 1.0, 0.0], (len(positions), 1)))
+
+
+def to_original_frame(
+    positions: np.ndarray, normals: np.ndarray, tangents: np.ndarray | None, to_original: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Map positions ``[V, 3]``, normals ``[V, 3]``, tangents ``[V, 4]`` through the affine ``to_original``.
+
+    Positions: ``A p + t``. Normals: by the cofactor matrix ``det(A) A^-T`` (what
+    an edge cross product maps by, so normals keep agreeing with the face winding
+    even under non-uniform scale or a reflection), renormalized. Tangents: ``A t``
+    renormalized (a surface direction); the bitangent ``B = w · n × t`` is mapped by
+    ``A`` too and the new handedness is the sign of ``(n' × t') · B'``.
+    """
+    m = np.asarray(to_original, dtype=np.float64)
+    a, shift = m[:3, :3], m[:3, 3]
+    if abs(np.linalg.det(a)) < 1e-300:
+        raise ValueError("to_original is singular")
+    pos = positions @ a.T + shift
+    cof = np.linalg.det(a) * np.linalg.inv(a).T
+    nrm = _unit(normals @ cof.T, np.tile([0.0, 1.0, 0.0], (len(normals), 1)))
+    if tangents is None:
+        return pos, nrm, None
+    t_in, w_in = tangents[:, :3], np.where(tangents[:, 3] < 0, -1.0, 1.0)
+    b_in = w_in[:, None] * np.cross(normals, t_in)
+    t = t_in @ a.T
+    t = t - np.sum(t * nrm, axis=1, keepdims=True) * nrm  # Gram-Schmidt: exact ⟂ in float
+    t = _unit(t, _any_perpendicular(nrm))
+    b = b_in @ a.T
+    w = np.where(np.sum(np.cross(nrm, t) * b, axis=1) < 0, -1.0, 1.0)
+    return pos, nrm, np.concatenate([t, w[:, None]], axis=1)
+
+
+def export_geometry(mesh: MeshData) -> dict[str, np.ndarray]:
+    """The arrays a GLB/OBJ stores, in the artist's frame.
+
+    Returns positions ``[V, 3]``, normals ``[V, 3]``, tangents ``[V, 4]``, uvs
+    ``[V, 2]`` (OBJ convention) and faces ``[F, 3]``. Missing normals are computed
+    (area-weighted); missing tangents with :func:`castex.unwrap.compute_tangents`.
+    """
+    if mesh.uvs is None:
+        raise ValueError("the mesh has no UVs: run the unwrap stage before exporting")
+    normals = mesh.normals if mesh.normals is not None else vertex_normals(mesh.positions, mesh.faces)
+    normals = _unit(normals, np.tile([0.0, 1.0, 0.0], (mesh.num_vertices, 1)))
+    tangents = mesh.tangents
+    if tangents is None:
+        from ..unwrap import compute_tangents
+
+        tangents = np.asarray(compute_tangents(mesh.positions, mesh.faces, mesh.uvs, normals), dtype=np.float64)
+    pos, nrm, tan = to_original_frame(mesh.positions, normals, tangents, mesh.to_original)
+    return {"positions": pos, "normals": nrm, "tangents": tan, "uvs": mesh.uvs.copy(), "faces": mesh.faces.copy()}
+
+
+# ----------------------------------------------------------------- GLB
+class _Buffer:
+    """One binary buffer growing by 4-byte-aligned buffer views."""
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+        self.views: list[dict[str, Any]] = []
+
+    def add(self, blob: bytes, target: int | None = None) -> int:
+        self.data += b"\0" * (-len(self.data) % 4)
+        view: dict[str, Any] = {"buffer": 0, "byteOffset": len(self.data), "byteLength": len(blob)}
+        if target is not None:
+            view["target"] = target
+        self.data += blob
+        self.views.append(view)
+        return len(self.views) - 1
+
+
+def build_glb(
+    geometry: dict[str, np.ndarray],
+    textures: dict[str, bytes],
+    *,
+    metadata: dict[str, Any] | None = None,
+    name: str = "asset",
+) -> bytes:
+    """GLB bytes for ``geometry`` (from :func:`export_geometry`) and PNG ``textures``.
+
+    ``textures`` maps ``base_color`` / ``metallic_roughness`` / ``normal`` to PNG
+    file bytes (8-bit; base colour sRGB, the others linear; normal in glTF's +Y
+    convention).
+    """
+    missing = [s for s in TEXTURE_SLOTS if s not in textures]
+    if missing:
+        raise ValueError(f"missing textures for GLB slots: {missing}")
+    pos = geometry["positions"].astype(np.float32)
+    nrm = geometry["normals"].astype(np.float32)
+    tan = geometry["tangents"].astype(np.float32)
+    uv = geometry["uvs"].astype(np.float64).copy()
+    uv[:, 1] = 1.0 - uv[:, 1]  # OBJ (v up) -> glTF (origin top-left)
+    uv = uv.astype(np.float32)
+    idx = geometry["faces"].astype(np.uint32).reshape(-1)
+    if idx.size and int(idx.max()) >= len(pos):
+        raise ValueError("face index out of range")
+
+    buf = _Buffer()
+    accessors: list[dict[str, Any]] = []
+
+    def attribute(arr: np.ndarray, kind: str, with_bounds: bool = False) -> int:
+        view = buf.add(np.ascontiguousarray(arr).tobytes(), _ARRAY_BUFFER)
+        acc: dict[str, Any] = {"bufferView": view, "componentType": _FLOAT, "count": len(arr), "type": kind}
+        if with_bounds:  # required for POSITION; from the float32 values actually stored
+            acc["min"] = [float(x) for x in arr.min(axis=0)]
+            acc["max"] = [float(x) for x in arr.max(axis=0)]
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    attrs = {
+        "POSITION": attribute(pos, "VEC3", with_bounds=True),
+        "NORMAL": attribute(nrm, "VEC3"),
+        "TANGENT": attribute(tan, "VEC4"),
+        "TEXCOORD_0": attribute(uv, "VEC2"),
+    }
+    view = buf.add(idx.tobytes(), _ELEMENT_ARRAY_BUFFER)
+    accessors.append({"bufferView": view, "componentType": _UINT, "count": int(idx.size), "type": "SCALAR"})
+    indices = len(accessors) - 1
+
+    images = []
+    for slot in TEXTURE_SLOTS:
+        images.append({"name": slot, "mimeType": "image/png", "bufferView": buf.add(textures[slot])})
+
+    asset: dict[str, Any] = {"version": "2.0", "generator": f"castex {__version__}"}
+    if metadata:
+        # round-trip through JSON so numpy scalars / Paths become plain values
+        asset["extras"] = json.loads(json.dumps(metadata, default=_json_default))
+    doc = {
+        "asset": asset,
+        "scene": 0,
+        "scenes": [{"name": name, "nodes": [0]}],
+        "nodes": [{"name": name, "mesh": 0}],
+        "meshes": [{"name": name, "primitives": [
+            {"attributes": attrs, "indices": indices, "material": 0, "mode": _TRIANGLES}]}],
+        "materials": [{
+            "name": f"{name}_castex",
+            "pbrMetallicRoughness": {
+                "baseColorTexture": {"index": 0},
+                "metallicRoughnessTexture": {"index": 1},
+                "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
+                "metallicFactor": 1.0,
+                "roughnessFactor": 1.0,
+            },
+            "normalTexture": {"index": 2, "scale": 1.0},
+            "doubleSided": False,
+        }],
+        "samplers": [{"magFilter": _LINEAR, "minFilter": _LINEAR_MIPMAP_LINEAR, "wrapS": _REPEAT, "wrapT": _REPEAT}],
+        "images": images,
+        "textures": [{"sampler": 0, "source": i} for i in range(len(images))],
+        "accessors": accessors,
+        "bufferViews": buf.views,
+        "buffers": [{"byteLength": len(buf.data)}],
+    }
+    return pack_glb(doc, bytes(buf.data))
+
+
+def pack_glb(doc: dict[str, Any], binary: bytes) -> bytes:
+    """GLB container: header + JSON chunk (space-padded) + BIN chunk (zero-padded)."""
+    js = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    js += b" " * (-len(js) % 4)
+    binary = binary + b"\0" * (-len(binary) % 4)
+    total = 12 + 8 + len(js) + 8 + len(binary)
+    return b"".join([
+        struct.pack("<III", _GLB_MAGIC, 2, total),
+        struct.pack("<II", len(js), _JSON_CHUNK), js,
+        struct.pack("<II", len(binary), _BIN_CHUNK), binary,
+    ])
+
+
+def read_glb_json(path: str | Path) -> dict[str, Any]:
+    """The JSON chunk of a GLB file (for tests, the report and ``castex export``)."""
+    raw = Path(path).read_bytes()
+    magic, _, _ = struct.unpack_from("<III", raw, 0)
+    if magic != _GLB_MAGIC:
+        raise ValueError(f"{path} is not a GLB file")
+    length, kind = struct.unpack_from("<II", raw, 12)
+    return json.loads(raw[20:20 + length].decode("utf-8"))
+
+
+def write_glb(
+    path: str | Path,
+    mesh: MeshData,
+    textures: dict[str, bytes],
+    *,
+    metadata: dict[str, Any] | None = None,
+    name: str = "asset",
+    geometry: dict[str, np.ndarray] | None = None,
+) -> Path:
+    """Write ``mesh`` (normalized frame + ``to_original``) with ``textures`` as a GLB, atomically.
+
+    ``geometry``: :func:`export_geometry` of ``mesh`` when the caller has it already.
+    """
+    geometry = geometry if geometry is not None else export_geometry(mesh)
+    return write_bytes_atomic(path, build_glb(geometry, textures, metadata=metadata, name=name))
+
+
+def glb_textures(ctx) -> dict[str, bytes]:
+    """8-bit PNG bytes for the GLB slots; normals in glTF's OpenGL convention whatever the map files use."""
+    from .maps import encode_maps, quantize
+
+    cfg = ctx.cfg
+    folder = Path(ctx.out_dir) / "textures"
+    if cfg.bit_depth == 8 and cfg.normal_convention == "opengl" and (folder / "albedo.png").is_file():
+        files = ctx.map_files()  # identical bytes: embed the files themselves
+        return {"base_color": files["albedo"].read_bytes(), "metallic_roughness": files["orm"].read_bytes(),
+                "normal": files["normal"].read_bytes()}
+    enc = encode_maps(ctx.maps, "opengl")
+    return {"base_color": png_bytes(quantize(enc["albedo"], 8), color=True),
+            "metallic_roughness": png_bytes(quantize(enc["orm"], 8)),
+            "normal": png_bytes(quantize(enc["normal"], 8))}
+
+
+def png_bytes(pixels: np.ndarray, *, color: bool = False) -> bytes:
+    """Encode ``[H, W, C]`` uint8/uint16 as PNG bytes (same writer as the map files)."""
+    import tempfile
+
+    from .maps import write_image
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_image(Path(tmp) / "t.png", pixels, color=color)
+        return path.read_bytes()
+
+
+def export_glb(ctx) -> dict[str, Path]:
+    """Exporter ``glb``: ``asset.glb`` with embedded 8-bit textures and ``asset.extras`` metadata."""
+    path = Path(ctx.out_dir) / "asset.glb"
+    build = build_glb(ctx.geometry, glb_textures(ctx), metadata=ctx.metadata, name=ctx.name)
+    return {"glb": write_bytes_atomic(path, build)}

@@ -1,0 +1,134 @@
+"""``castex export SOURCE -o DIR``: re-export an asset from saved maps.
+
+SOURCE is either
+
+- a **run folder**: its ``mesh/uv.npz`` and the newest finished maps,
+  ``stage_2/maps.pt`` else ``stage_1/maps.pt``; the export settings start from
+  the run's ``config.yaml`` and the GLB metadata (prompt, seed, ...) from the
+  run's previous export (``export.json``, else ``asset.glb``'s ``asset.extras``);
+- a **maps file** (``maps.pt`` or an optimizer checkpoint ``step_*.pt``): the
+  UV mesh is ``--mesh`` if given, else the ``mesh/uv.npz`` of the run folder the
+  file sits in (found by walking up from it: ``RUN/stage_1/maps.pt``,
+  ``RUN/stage_2/checkpoints/step_000500.pt``).
+
+DIR receives what the export stage writes plus ``manifest.json`` and
+``report.html`` (the same page a run has).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from ..config import ExportConfig
+from ..errors import ConfigError, InputError
+
+MAPS_IN_RUN = ("stage_2/maps.pt", "stage_1/maps.pt")
+UV_MESH_IN_RUN = "mesh/uv.npz"
+
+
+def resolve_source(source: Path, mesh: Path | None = None) -> tuple[Path, Path, Path | None]:
+    """→ (uv_mesh, maps, run_dir or None) for a run folder or a maps/checkpoint file."""
+    source = Path(source)
+    if source.is_dir():
+        maps = next((source / m for m in MAPS_IN_RUN if (source / m).is_file()), None)
+        if maps is None:
+            raise InputError("the run folder holds no finished maps (stage_2/maps.pt or stage_1/maps.pt)",
+                             path=source, hint="finish stage 1 first, or pass a checkpoint file (…/checkpoints/step_*.pt)")
+        uv = Path(mesh) if mesh is not None else source / UV_MESH_IN_RUN
+        if not uv.is_file():
+            raise InputError("UV mesh not found", path=uv, hint="the unwrap stage writes mesh/uv.npz; or pass --mesh")
+        return uv, maps, source
+    if not source.is_file():
+        raise InputError("no such run folder or maps file", path=source)
+    if source.suffix != ".pt":
+        raise InputError("not a maps file: expected a run folder, a maps.pt or a checkpoint step_*.pt", path=source)
+    if mesh is not None:
+        if not Path(mesh).is_file():
+            raise InputError("UV mesh not found", path=mesh)
+        return Path(mesh), source, None
+    for parent in list(source.resolve().parents)[:4]:
+        if (parent / UV_MESH_IN_RUN).is_file():
+            return parent / UV_MESH_IN_RUN, source, parent
+    raise InputError("cannot find the UV mesh for this maps file", path=source,
+                     hint="pass --mesh RUN/mesh/uv.npz (the unwrap stage's output the maps were trained on)")
+
+
+def run_export_config(run_dir: Path | None) -> ExportConfig:
+    """The run's export section (from its ``config.yaml``), else the defaults."""
+    if run_dir is not None and (run_dir / "config.yaml").is_file():
+        from ..config import config_from_yaml
+
+        return config_from_yaml(run_dir / "config.yaml").export
+    return ExportConfig()
+
+
+def run_metadata(run_dir: Path | None) -> dict[str, Any]:
+    """GLB metadata of the run's last export (prompt, seed, ...), or {}."""
+    if run_dir is None:
+        return {}
+    from ..io import read_json
+
+    report = run_dir / "export.json"
+    if report.is_file():
+        try:
+            meta = read_json(report).get("metadata") or {}
+            if meta:
+                return dict(meta)
+        except (OSError, ValueError):
+            pass
+    glb = run_dir / "asset.glb"
+    if glb.is_file():
+        from .glb import read_glb_json
+
+        try:
+            return dict(read_glb_json(glb).get("asset", {}).get("extras") or {})
+        except (OSError, ValueError):
+            pass
+    return {}
+
+
+def parse_formats(text: str) -> list[str]:
+    """``"glb,obj"`` → ``["glb", "obj"]`` (validated against the installed exporters)."""
+    from .. import plugins
+
+    names = [f.strip().lower() for f in text.split(",") if f.strip()]
+    known = plugins.names("exporter")
+    bad = [n for n in names if n not in known]
+    if not names or bad:
+        raise ConfigError(f"unknown export format(s): {', '.join(bad) or '(none given)'}",
+                          hint=f"choose from {', '.join(known)}, comma-separated")
+    return names
+
+
+def reexport(source: Path, out: Path, *, formats: list[str] | None = None, mesh: Path | None = None,
+             overrides: dict[str, Any] | None = None, report: bool = True) -> dict[str, Path]:
+    """Export ``source`` (run folder or maps file) into ``out``; → ``{name: path}`` incl. manifest/report."""
+    from ..stages import export as export_stage
+    from .manifest import write_manifest
+    from .report import write_report
+
+    uv_mesh, maps, run_dir = resolve_source(Path(source), mesh)
+    base = run_export_config(run_dir).model_dump()
+    if formats is not None:
+        base["formats"] = formats
+    base.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    try:
+        cfg = ExportConfig.model_validate(base)
+    except Exception as exc:  # pydantic ValidationError: say which option
+        raise ConfigError(f"invalid export option: {exc}") from exc
+    metadata = run_metadata(run_dir)
+    metadata["reexported_from"] = str(Path(source).resolve())
+    out = Path(out)
+    started = time.perf_counter()
+    outputs = export_stage.run(uv_mesh, maps, cfg, out, metadata=metadata)
+    seconds = round(time.perf_counter() - started, 3)
+    outputs = dict(outputs)
+    outputs["manifest"] = write_manifest(
+        out, inputs={"uv_mesh": uv_mesh, "maps": maps}, config={"export": cfg.model_dump(mode="json")},
+        stages={"export": {"status": "ok", "seconds": seconds}},
+        outputs={k: v for k, v in outputs.items() if Path(v).is_file()})
+    if report:
+        outputs["report_html"] = write_report(out)
+    return outputs

@@ -1,0 +1,70 @@
+"""Prompt handling: view-dependent prompt variants and T5 text encoding.
+
+View variants (DESIGN §4): ``"<prompt>, front view"``, ``side view``,
+``back view``, and ``overhead view`` / ``bottom view`` when the camera is
+high above or below the object. Camera convention (castex.camera): azimuth 0°
+looks at the object's front (camera on +Z, the glTF forward axis), azimuth
+grows counter-clockwise seen from above; elevation > 0 means the camera is
+above the object looking down.
+"""
+
+from __future__ import annotations
+
+import torch
+
+VIEW_VARIANTS = ("front", "side", "back", "top", "bottom")
+_SUFFIX = {"front": "front view", "side": "side view", "back": "back view",
+           "top": "overhead view", "bottom": "bottom view"}
+IF_MAX_LENGTH = 77  # IF's T5 was trained on 77-token prompts (diffusers IFPipeline.encode_prompt)
+
+
+def view_prompts(prompt: str, enabled: bool = True) -> dict[str, str]:
+    """Variant name → text to encode; ``{"": prompt}`` when view prompts are off."""
+    prompt = prompt.strip()
+    if not enabled:
+        return {"": prompt}
+    return {v: f"{prompt}, {_SUFFIX[v]}" for v in VIEW_VARIANTS}
+
+
+def view_variant_names(azimuth_deg: torch.Tensor, elevation_deg: torch.Tensor, front_deg: float = 45.0,
+                       overhead_deg: float = 45.0) -> list[str]:
+    """Variant per view for ``[B]`` azimuths/elevations (degrees).
+
+    |elevation| ≥ ``overhead_deg`` → ``top``/``bottom``; else azimuth within
+    ±``front_deg`` of 0° → ``front``, within ±``front_deg`` of 180° → ``back``,
+    otherwise ``side``.
+    """
+    az = torch.as_tensor(azimuth_deg, dtype=torch.float64).reshape(-1)
+    el = torch.as_tensor(elevation_deg, dtype=torch.float64).reshape(-1)
+    if az.shape != el.shape:
+        raise ValueError(f"azimuth {tuple(az.shape)} and elevation {tuple(el.shape)} differ in size")
+    a = torch.remainder(az + 180.0, 360.0) - 180.0  # (-180, 180]
+    names = []
+    for ai, ei in zip(a.tolist(), el.tolist()):
+        if ei >= overhead_deg:
+            names.append("top")
+        elif ei <= -overhead_deg:
+            names.append("bottom")
+        elif abs(ai) <= front_deg:
+            names.append("front")
+        elif abs(ai) >= 180.0 - front_deg:
+            names.append("back")
+        else:
+            names.append("side")
+    return names
+
+
+def preprocess_text(text: str) -> str:
+    """IF's default text preprocessing (``clean_caption=False``): lower-case and strip."""
+    return text.lower().strip()
+
+
+@torch.no_grad()
+def encode_texts(tokenizer, text_encoder, texts: list[str], max_length: int = IF_MAX_LENGTH) -> torch.Tensor:
+    """T5 last hidden states ``[N, L, D]`` (fp32, CPU) for ``texts``, tokenized like IFPipeline.encode_prompt:
+    padded to ``max_length`` tokens with the attention mask passed to the encoder."""
+    batch = tokenizer([preprocess_text(t) for t in texts], padding="max_length", max_length=max_length,
+                      truncation=True, add_special_tokens=True, return_tensors="pt")
+    device = next(text_encoder.parameters()).device
+    out = text_encoder(batch.input_ids.to(device), attention_mask=batch.attention_mask.to(device))
+    return out[0].float().cpu()

@@ -1,0 +1,560 @@
+"""Reading meshes (OBJ + MTL, GLB/glTF, PLY) into :class:`MeshData`, and ``inspect``.
+
+What "vertex" means here: castex attributes are *per vertex* (DESIGN §5), so a
+vertex is one distinct corner tuple of the file. An OBJ face corner ``v/vt/vn``
+indexes positions, texture coordinates and normals separately; a position used
+with two different ``vt`` (a UV seam) becomes two castex vertices at the same
+place. For Spot that is 3225 vertices (its 3225 distinct ``v/vt`` pairs) from
+2930 ``v`` lines. The order is trimesh's: sorted by the file's ``v`` index, so
+the file's positions appear in their order, each repeated once per seam copy.
+``meta["file_counts"]`` keeps the file's own line counts. Writing ``positions``,
+``uvs`` and ``faces`` back (``f i/i/i``) reproduces the same triangles and seams.
+glTF and PLY already store flat per-vertex attributes, so their vertex order and
+count are the file's (per primitive, primitives concatenated in scene order).
+
+UVs use the OBJ convention (origin bottom-left); trimesh flips glTF's top-left
+texture coordinates on load (``v' = 1 - v``), which the glTF test checks against
+a hand-written file.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+from .mesh import MeshData
+
+log = logging.getLogger(__name__)
+
+SUPPORTED_EXTENSIONS = (".obj", ".glb", ".gltf", ".ply")
+
+
+# --------------------------------------------------------------------------- load
+def load_mesh(path: str | Path) -> MeshData:
+    """Load a triangle mesh with its UVs, normals and material textures.
+
+    Returns a :class:`MeshData` whose ``positions`` are in the file's coordinates
+    (node transforms of a glTF scene applied), quads/n-gons triangulated, every
+    primitive/material merged into one mesh. ``meta`` records: ``source``,
+    ``format``, ``file_counts``, ``materials`` (name + texture files per
+    material), ``material_ranges`` (consecutive face ranges per material),
+    ``uv_faces`` (faces whose every corner has a UV), ``warnings``.
+    Raises :class:`InputError` naming the file for missing/unsupported/unreadable
+    files, point clouds, empty meshes, non-finite coordinates and meshes whose
+    every triangle is degenerate.
+    """
+    path = Path(path)
+    ext = _check_path(path)
+    warn_list: list[str] = []
+    scene = _trimesh_load(path, ext)
+    file_counts = _file_counts(path, ext)
+    try:
+        parts = _scene_parts(scene, path)
+    except InputError:
+        if file_counts.get("f"):
+            raise InputError(
+                f"has {file_counts['f']} face lines but none could be read (truncated or malformed file)",
+                path=path, hint="re-export the mesh",
+            ) from None
+        raise
+    mesh = _merge_parts(parts, path, warn_list)
+
+    meta: dict[str, Any] = {
+        "source": str(path),
+        "format": ext.lstrip("."),
+        "file_counts": file_counts,
+        "materials": [p["material_info"] for p in parts],
+        "material_ranges": mesh.meta.pop("material_ranges"),
+        "uv_faces": mesh.meta.pop("uv_faces"),
+        "warnings": warn_list,
+    }
+    # distinct materials (several primitives may share one)
+    names = []
+    for m in meta["materials"]:
+        if m["name"] not in names:
+            names.append(m["name"])
+    meta["material_names"] = names
+
+    textures: dict[str, np.ndarray] = {}
+    texture_files: dict[str, str] = {}
+    if ext == ".obj":
+        obj_maps = _obj_material_maps(path, warn_list)
+        for info in meta["materials"]:
+            info.update({f"{k}_file": v for k, v in obj_maps.get(info["name"], {}).get("files", {}).items()})
+        if len(names) == 1 and names[0] in obj_maps:
+            textures = obj_maps[names[0]]["images"]
+            texture_files = obj_maps[names[0]]["files"]
+    else:
+        if len(names) == 1 and parts:
+            textures = parts[0]["textures"]
+            texture_files = {k: "embedded" for k in textures}
+        if ext in (".gltf", ".glb"):
+            loaded_slots = set().union(*(p["textures"].keys() for p in parts))
+            for slot, image in _gltf_declared_textures(path).items():
+                if slot not in loaded_slots:
+                    warn_list.append(f"{slot} texture {image!r} is declared but could not be loaded; continuing without it")
+    if len(names) > 1:
+        warn_list.append(
+            f"{len(names)} materials ({', '.join(names)}): their textures are not carried over; "
+            "the unwrap stage merges all faces into one UV atlas"
+        )
+    meta["texture_files"] = texture_files
+    meta["texture_sizes"] = {k: [int(v.shape[0]), int(v.shape[1])] for k, v in textures.items()}
+    for w in warn_list:
+        log.warning("%s: %s", path, w)
+    return MeshData(
+        positions=mesh.positions, faces=mesh.faces, uvs=mesh.uvs, normals=mesh.normals,
+        textures=textures, meta=meta,
+    )
+
+
+def _check_path(path: Path) -> str:
+    if not path.exists():
+        raise InputError("mesh file does not exist", path=path, hint="check the path (relative paths are taken from the current folder)")
+    if not path.is_file():
+        raise InputError("is not a file", path=path, hint="pass a mesh file (OBJ, GLB/glTF or PLY), not a folder")
+    ext = path.suffix.lower()
+    if ext not in SUPPORTED_EXTENSIONS:
+        raise InputError(
+            f"unsupported mesh format {path.suffix or '(no extension)'!r}",
+            path=path,
+            hint=f"castex reads {', '.join(SUPPORTED_EXTENSIONS)}; convert the file (e.g. with Blender) first",
+        )
+    if path.stat().st_size == 0:
+        raise InputError("file is empty", path=path, hint="the file was probably truncated; re-export it")
+    return ext
+
+
+def _trimesh_load(path: Path, ext: str):
+    import trimesh
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            # process=False: keep the file's vertex order/count (no merging, no
+            # dropping of "unreferenced" vertices). OBJ v/vt pairs are unmerged
+            # (maintain_order=False), because maintain_order=True picks one UV per
+            # position and silently corrupts seams.
+            return trimesh.load(str(path), force="scene", process=False, file_type=ext.lstrip("."))
+    except Exception as exc:  # trimesh raises many types for malformed files
+        raise InputError(
+            f"could not read the file as {ext.lstrip('.').upper()} ({type(exc).__name__}: {exc})",
+            path=path, hint="the file is not a mesh, is truncated, or uses features trimesh cannot read; re-export it",
+        ) from exc
+
+
+def _scene_parts(scene, path: Path) -> list[dict[str, Any]]:
+    """One dict per mesh instance of the scene, positions in world coordinates."""
+    import trimesh
+
+    parts: list[dict[str, Any]] = []
+    saw_points = False
+    for node in scene.graph.nodes_geometry:
+        transform, geom_name = scene.graph[node]
+        geom = scene.geometry[geom_name]
+        if not isinstance(geom, trimesh.Trimesh):
+            saw_points = saw_points or isinstance(geom, trimesh.PointCloud)
+            continue
+        if len(geom.faces) == 0:
+            saw_points = True
+            continue
+        transform = np.asarray(transform, dtype=np.float64)
+        v = np.asarray(geom.vertices, dtype=np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf are reported below
+            pos = v @ transform[:3, :3].T + transform[:3, 3]
+        faces = np.asarray(geom.faces, dtype=np.int64)
+        if np.linalg.det(transform[:3, :3]) < 0:  # a mirroring node flips winding
+            faces = faces[:, ::-1].copy()
+        normals = None
+        if _has_file_normals(geom):
+            n = np.asarray(geom.vertex_normals, dtype=np.float64)
+            if n.shape == v.shape:
+                normals = n @ np.linalg.inv(transform[:3, :3])  # inverse-transpose, row vectors
+                normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
+        uv = None
+        visual = geom.visual
+        if getattr(visual, "kind", None) == "texture" and getattr(visual, "uv", None) is not None:
+            uv_arr = np.asarray(visual.uv, dtype=np.float64)
+            if uv_arr.shape[0] == len(v) and uv_arr.ndim == 2 and uv_arr.shape[1] >= 2:
+                uv = uv_arr[:, :2]
+        material = getattr(visual, "material", None)
+        mat_name = getattr(material, "name", None) or "default"
+        parts.append({
+            "name": str(node), "positions": pos, "faces": faces, "uvs": uv, "normals": normals,
+            "material": mat_name, "material_info": {"name": mat_name, "faces": int(len(faces))},
+            "textures": _pbr_textures(material),
+        })
+    if not parts:
+        if saw_points or _looks_like_point_cloud(scene):
+            raise InputError("has vertices but no faces (a point cloud)", path=path,
+                             hint="castex textures surfaces: reconstruct a triangle mesh first (e.g. Poisson in MeshLab)")
+        raise InputError("contains no triangle mesh", path=path,
+                         hint="the file is empty, truncated or not a mesh; re-export it")
+    return parts
+
+
+def _has_file_normals(geom) -> bool:
+    # trimesh keeps normals read from the file in its cache; computed ones appear only on access
+    cache = getattr(geom, "_cache", None)
+    return cache is not None and "vertex_normals" in cache
+
+
+def _looks_like_point_cloud(scene) -> bool:
+    import trimesh
+
+    return any(isinstance(g, trimesh.PointCloud) for g in scene.geometry.values())
+
+
+def _pbr_textures(material) -> dict[str, np.ndarray]:
+    """glTF PBR material images → texture slots (``[H, W, C]`` uint8)."""
+    out: dict[str, np.ndarray] = {}
+    if material is None:
+        return out
+    for slot, attr in (("base_color", "baseColorTexture"), ("metallic_roughness", "metallicRoughnessTexture"),
+                       ("normal", "normalTexture")):
+        img = getattr(material, attr, None)
+        if img is not None:
+            out[slot] = _pil_to_array(img)
+    if "base_color" not in out and getattr(material, "image", None) is not None:  # SimpleMaterial
+        out["base_color"] = _pil_to_array(material.image)
+    return out
+
+
+def _pil_to_array(img) -> np.ndarray:
+    """PIL image → ``[H, W, 3|4]`` uint8 (grey expanded to RGB; 16-bit scaled)."""
+    if img.mode in ("I;16", "I;16B", "I"):
+        arr = np.asarray(img, dtype=np.float64)
+        arr = np.clip(arr / 257.0, 0, 255).astype(np.uint8)[..., None].repeat(3, axis=2)
+        return arr
+    if img.mode not in ("RGB", "RGBA"):
+        img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
+    return np.ascontiguousarray(np.asarray(img, dtype=np.uint8))
+
+
+def _merge_parts(parts: list[dict[str, Any]], path: Path, warn_list: list[str]) -> MeshData:
+    positions, faces, uvs, normals, ranges = [], [], [], [], []
+    offset = 0
+    face_start = 0
+    all_uv = all(p["uvs"] is not None for p in parts)
+    any_uv = any(p["uvs"] is not None for p in parts)
+    all_n = all(p["normals"] is not None for p in parts)
+    uv_faces = 0
+    for p in parts:
+        positions.append(p["positions"])
+        faces.append(p["faces"] + offset)
+        if p["uvs"] is not None:
+            uv_faces += len(p["faces"])
+        if all_uv:
+            uvs.append(p["uvs"])
+        if all_n:
+            normals.append(p["normals"])
+        ranges.append({"material": p["material"], "start": face_start, "count": int(len(p["faces"]))})
+        offset += len(p["positions"])
+        face_start += len(p["faces"])
+    if any_uv and not all_uv:
+        warn_list.append(f"only {uv_faces} of {face_start} faces have UVs; the input UVs cannot be kept")
+    pos = np.concatenate(positions)
+    fac = np.concatenate(faces)
+    bad = ~np.isfinite(pos).all(axis=1)
+    if bad.any():
+        raise InputError(f"{int(bad.sum())} of {len(pos)} vertices have NaN/inf coordinates", path=path,
+                         hint="fix or remove those vertices in your modelling tool and re-export")
+    if fac.min() < 0 or fac.max() >= len(pos):
+        raise InputError("faces reference vertices that do not exist", path=path, hint="the file is corrupt; re-export it")
+    area2 = np.linalg.norm(np.cross(pos[fac[:, 1]] - pos[fac[:, 0]], pos[fac[:, 2]] - pos[fac[:, 0]]), axis=1)
+    scale = max(float(np.ptp(pos, axis=0).max()), 1e-300)
+    if not (area2 > 1e-14 * scale * scale).any():
+        raise InputError(f"all {len(fac)} triangles are degenerate (zero area)", path=path,
+                         hint="the mesh has no surface to texture; check the export (collapsed or flattened geometry)")
+    mesh = MeshData(
+        positions=pos, faces=fac,
+        uvs=np.concatenate(uvs) if all_uv else None,
+        normals=np.concatenate(normals) if all_n else None,
+    )
+    mesh.meta["material_ranges"] = ranges
+    mesh.meta["uv_faces"] = int(uv_faces)
+    return mesh
+
+
+def _gltf_declared_textures(path: Path) -> dict[str, str]:
+    """Texture slots the glTF's materials declare → image name (uri or "image N").
+
+    trimesh silently drops images it cannot load; this lets the loader say so.
+    """
+    import json
+
+    try:
+        raw = path.read_bytes()
+        if path.suffix.lower() == ".glb":
+            length, kind = struct.unpack_from("<II", raw, 12)
+            if kind != 0x4E4F534A:  # "JSON"
+                return {}
+            doc = json.loads(raw[20:20 + length])
+        else:
+            doc = json.loads(raw)
+    except (OSError, ValueError, struct.error):
+        return {}
+    images, textures = doc.get("images", []), doc.get("textures", [])
+    out: dict[str, str] = {}
+
+    def name(ref) -> str:
+        try:
+            src = textures[ref["index"]]["source"]
+            img = images[src]
+            return img.get("uri", f"image {src}") if not str(img.get("uri", "")).startswith("data:") else f"image {src}"
+        except (KeyError, IndexError, TypeError):
+            return "?"
+
+    for mat in doc.get("materials", []):
+        pbr = mat.get("pbrMetallicRoughness", {})
+        for slot, ref in (("base_color", pbr.get("baseColorTexture")),
+                          ("metallic_roughness", pbr.get("metallicRoughnessTexture")),
+                          ("normal", mat.get("normalTexture"))):
+            if ref is not None:
+                out.setdefault(slot, name(ref))
+    return out
+
+
+def _file_counts(path: Path, ext: str) -> dict[str, int]:
+    """The file's own element counts (OBJ line counts; otherwise the stored vertex count)."""
+    if ext != ".obj":
+        return {}
+    counts = {"v": 0, "vt": 0, "vn": 0, "f": 0, "f_non_triangle": 0}
+    with open(path, "rb") as f:
+        for line in f:
+            head = line[:3]
+            if head.startswith(b"v "):
+                counts["v"] += 1
+            elif head.startswith(b"vt "):
+                counts["vt"] += 1
+            elif head.startswith(b"vn "):
+                counts["vn"] += 1
+            elif head.startswith(b"f "):
+                counts["f"] += 1
+                if len(line.split()) != 4:
+                    counts["f_non_triangle"] += 1
+    return counts
+
+
+# --------------------------------------------------------------------------- OBJ materials
+# MTL keys (lower-case) -> castex slot. map_Pr/map_Pm are the PBR extension of MTL;
+# `norm` is its normal map; `map_bump`/`bump` is a normal map only if it looks like one.
+_MTL_MAPS = {"map_kd": "base_color", "map_pr": "roughness", "map_pm": "metallic",
+             "norm": "normal", "map_bump": "bump", "bump": "bump"}
+
+
+def _mtl_filename(tokens: list[str]) -> str:
+    """The file name of an MTL map statement, skipping ``-option value(s)``."""
+    # options with their number of arguments (MTL spec); the rest of the line is the file
+    nargs = {"-blendu": 1, "-blendv": 1, "-bm": 1, "-boost": 1, "-cc": 1, "-clamp": 1, "-imfchan": 1,
+             "-mm": 2, "-o": 3, "-s": 3, "-t": 3, "-texres": 1, "-type": 1}
+    i = 0
+    while i < len(tokens) and tokens[i].startswith("-") and tokens[i].lower() in nargs:
+        opt = tokens[i].lower()
+        i += 1
+        n = nargs[opt]
+        if opt in ("-o", "-s", "-t"):  # 1 to 3 numbers
+            while n and i < len(tokens) and _is_number(tokens[i]):
+                i += 1
+                n -= 1
+        else:
+            i += n
+    return " ".join(tokens[i:])
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def _obj_material_maps(path: Path, warn_list: list[str]) -> dict[str, dict[str, Any]]:
+    """Parse the OBJ's ``mtllib`` files for texture maps; missing files are warnings.
+
+    Written by hand because trimesh's MTL reader keeps only ``map_Kd``.
+    Returns ``{material: {"files": {slot: relative path}, "images": {slot: [H, W, C] uint8}}}``.
+    """
+    mtl_names: list[str] = []
+    with open(path, "rb") as f:
+        for line in f:
+            if line.startswith(b"mtllib"):
+                mtl_names.append(line[6:].decode("utf-8", "replace").strip())
+    out: dict[str, dict[str, Any]] = {}
+    for mtl_name in mtl_names:
+        mtl_path = path.parent / mtl_name
+        if not mtl_path.is_file():
+            warn_list.append(f"material library {mtl_name!r} not found next to the mesh; continuing without its materials")
+            continue
+        current = None
+        raw: dict[str, dict[str, str]] = {}
+        for line in mtl_path.read_text(encoding="utf-8", errors="replace").splitlines():
+            tokens = line.strip().split()
+            if not tokens or tokens[0].startswith("#"):
+                continue
+            key = tokens[0].lower()
+            if key == "newmtl":
+                current = " ".join(tokens[1:])
+                raw[current] = {}
+            elif current is not None and key in _MTL_MAPS and len(tokens) > 1:
+                raw[current][_MTL_MAPS[key]] = _mtl_filename(tokens[1:])
+        for mat, maps in raw.items():
+            images: dict[str, np.ndarray] = {}
+            files: dict[str, str] = {}
+            loaded: dict[str, np.ndarray] = {}
+            for slot, rel in maps.items():
+                img_path = mtl_path.parent / rel
+                try:
+                    loaded[slot] = _read_image(img_path)
+                    files[slot] = rel
+                except InputError as exc:
+                    warn_list.append(f"material {mat!r}: {slot} map {rel!r} {exc.what}; continuing without it")
+            if "base_color" in loaded:
+                images["base_color"] = loaded["base_color"]
+            if "normal" in loaded:
+                images["normal"] = loaded["normal"]
+            elif "bump" in loaded:
+                img = loaded["bump"]
+                if _looks_like_normal_map(img):
+                    images["normal"] = img
+                    files["normal"] = files.pop("bump")
+                else:
+                    warn_list.append(f"material {mat!r}: bump map {maps['bump']!r} is a height map, not a normal map; ignored")
+            if "roughness" in loaded or "metallic" in loaded:
+                images["metallic_roughness"] = _pack_metallic_roughness(loaded.get("roughness"), loaded.get("metallic"))
+            out[mat] = {"files": files, "images": images}
+    return out
+
+
+def _read_image(path: Path) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise InputError("not found", path=path)
+    try:
+        with Image.open(path) as img:
+            img.load()
+            return _pil_to_array(img)
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise InputError(f"is not a readable image ({exc})", path=path) from exc
+
+
+def _looks_like_normal_map(img: np.ndarray) -> bool:
+    """Tangent-space normal maps are bluish (z ≥ 0 → B ≥ 128) and colourful; height maps are grey."""
+    if img.shape[2] < 3:
+        return False
+    rgb = img[..., :3].astype(np.float64) / 255.0
+    return bool(rgb[..., 2].mean() > 0.6 and np.abs(rgb[..., 0] - rgb[..., 2]).mean() > 0.1)
+
+
+def _pack_metallic_roughness(rough: np.ndarray | None, metal: np.ndarray | None) -> np.ndarray:
+    """glTF packing: roughness in G, metallic in B, R = 255 (no occlusion) → ``[H, W, 3]`` uint8."""
+    from PIL import Image
+
+    ref = rough if rough is not None else metal
+    h, w = ref.shape[:2]
+
+    def channel(img: np.ndarray | None, default: int) -> np.ndarray:
+        if img is None:
+            return np.full((h, w), default, np.uint8)
+        c = img[..., 0]
+        if c.shape != (h, w):
+            c = np.asarray(Image.fromarray(c).resize((w, h), Image.BILINEAR))
+        return c
+
+    return np.stack([np.full((h, w), 255, np.uint8), channel(rough, 255), channel(metal, 0)], axis=2)
+
+
+# --------------------------------------------------------------------------- inspect
+def inspect_mesh(path: str | Path) -> dict[str, Any]:
+    """A truthful, JSON-able report of what a mesh file holds.
+
+    Keys: file, format, file_counts, vertices, faces, bbox_min/max/extent, uv
+    (present, faces_with_uv, coverage [fraction of the unit square covered],
+    overlap, out_of_unit_square), materials, textures, normals, watertight,
+    components, boundary_edges, non_manifold_edges, euler_characteristic, genus
+    (only for a closed, manifold, single-component mesh), degenerate_faces,
+    duplicate_faces, warnings.
+    """
+    return mesh_report(load_mesh(path))
+
+
+def mesh_report(mesh: MeshData) -> dict[str, Any]:
+    """:func:`inspect_mesh`'s report for a mesh already loaded by :func:`load_mesh`."""
+    from .meshproc import topology_stats
+    from .unwrap import uv_stats
+
+    m = mesh.meta
+    pos = mesh.positions
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    report: dict[str, Any] = {
+        "file": m["source"],
+        "format": m["format"],
+        "file_counts": m["file_counts"],
+        "vertices": mesh.num_vertices,
+        "faces": mesh.num_faces,
+        "bbox_min": lo.tolist(),
+        "bbox_max": hi.tolist(),
+        "bbox_extent": (hi - lo).tolist(),
+        "normals": mesh.normals is not None,
+    }
+    uv: dict[str, Any] = {"present": mesh.uvs is not None, "faces_with_uv": m["uv_faces"]}
+    if mesh.uvs is not None:
+        uv.update(uv_stats(mesh.uvs, mesh.faces, size=512))
+    report["uv"] = uv
+    report["materials"] = m["materials"]
+    report["textures"] = {slot: {"file": m["texture_files"].get(slot), "size": m["texture_sizes"][slot]}
+                          for slot in mesh.textures}
+    report.update(topology_stats(mesh.positions, mesh.faces))
+    report["warnings"] = list(m["warnings"])
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """Human-readable form of :func:`inspect_mesh`'s report."""
+    def vec(v):
+        return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
+
+    lines = [f"{report['file']}  [{report['format']}]"]
+    fc = report.get("file_counts") or {}
+    counts = f"  vertices {report['vertices']}, triangles {report['faces']}"
+    if fc:
+        counts += f"   (file: {fc['v']} v, {fc['vt']} vt, {fc['vn']} vn, {fc['f']} f"
+        counts += f", {fc['f_non_triangle']} non-triangle faces triangulated)" if fc.get("f_non_triangle") else ")"
+    lines.append(counts)
+    lines.append(f"  bbox {vec(report['bbox_min'])} .. {vec(report['bbox_max'])}  extent {vec(report['bbox_extent'])}")
+    uv = report["uv"]
+    if uv["present"]:
+        lines.append(
+            f"  UVs on {uv['faces_with_uv']}/{report['faces']} faces; coverage {uv['coverage']:.1%} of the unit square, "
+            f"overlap {uv['overlap']:.2%}, {uv['out_of_unit_square']:.1%} of UV area outside [0,1]²"
+        )
+    else:
+        lines.append(f"  UVs: none ({uv['faces_with_uv']} faces with UVs) — the unwrap stage will run xatlas")
+    lines.append(f"  normals in file: {'yes' if report['normals'] else 'no'}")
+    if report["materials"]:
+        for mat in report["materials"]:
+            extra = ", ".join(f"{k[:-5]}={v}" for k, v in mat.items() if k.endswith("_file"))
+            lines.append(f"  material {mat['name']!r}: {mat['faces']} faces" + (f"; {extra}" if extra else ""))
+    if report["textures"]:
+        for slot, t in report["textures"].items():
+            lines.append(f"  texture {slot}: {t['size'][1]}x{t['size'][0]} ({t['file']})")
+    else:
+        lines.append("  textures: none")
+    g = report["genus"]
+    lines.append(
+        f"  watertight: {'yes' if report['watertight'] else 'no'}; components {report['components']}; "
+        f"boundary edges {report['boundary_edges']}; non-manifold edges {report['non_manifold_edges']}; "
+        f"Euler characteristic {report['euler_characteristic']}; genus {g if g is not None else 'n/a (not a closed manifold surface)'}"
+    )
+    lines.append(f"  degenerate triangles {report['degenerate_faces']}; duplicate triangles {report['duplicate_faces']}")
+    for w in report["warnings"]:
+        lines.append(f"  warning: {w}")
+    return "\n".join(lines)

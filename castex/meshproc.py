@@ -1,0 +1,334 @@
+"""Mesh clean-up, normals, normalization and topology statistics (preprocess stage).
+
+Clean-up runs in pymeshlab. Every vertex and face carries its original index
+through pymeshlab (as vertex/face "quality"), so after the filters the
+surviving vertices are put back in their original order and their UVs are
+looked up by index: removing duplicate/null faces and unreferenced vertices
+never reorders or re-values what is kept.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+
+from .config import MeshConfig
+from .errors import InputError
+from .mesh import MeshData
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------- normals
+def vertex_normals(positions: np.ndarray, faces: np.ndarray, weld: bool = True) -> np.ndarray:
+    """Angle-weighted vertex normals (Thürmer & Wüthrich 1998).
+
+    positions ``[V, 3]``, faces ``[F, 3]`` (counter-clockwise front) → ``[V, 3]`` unit.
+    Each face adds its unit normal times its corner angle at the vertex, so the
+    result does not depend on how a surface is triangulated. With ``weld`` the
+    copies of a vertex at a UV seam (same position) share one normal, so seams do
+    not show as creases. Vertices touched only by degenerate faces (or none) get +Z.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if weld:
+        uniq, inverse = np.unique(p, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        return vertex_normals(uniq, inverse[f], weld=False)[inverse]
+    tri = p[f]  # [F, 3, 3]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn_len = np.linalg.norm(fn, axis=1, keepdims=True)
+    fn = np.where(fn_len > 0, fn / np.maximum(fn_len, 1e-300), 0.0)
+    normals = np.zeros_like(p)
+    for k in range(3):
+        e1 = tri[:, (k + 1) % 3] - tri[:, k]
+        e2 = tri[:, (k + 2) % 3] - tri[:, k]
+        l1 = np.linalg.norm(e1, axis=1)
+        l2 = np.linalg.norm(e2, axis=1)
+        cos = np.einsum("ij,ij->i", e1, e2) / np.maximum(l1 * l2, 1e-300)
+        angle = np.arccos(np.clip(cos, -1.0, 1.0))
+        np.add.at(normals, f[:, k], fn * angle[:, None])
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    out = np.where(length > 1e-300, normals / np.maximum(length, 1e-300), np.array([0.0, 0.0, 1.0]))
+    return out
+
+
+# --------------------------------------------------------------------------- normalize
+def normalize_mesh(mesh: MeshData, target_extent: float = 2.0) -> MeshData:
+    """Centre the bounding box at the origin and scale its largest extent to ``target_extent``.
+
+    Returns a new :class:`MeshData` (same vertex order, UVs, textures, faces) whose
+    ``to_original`` composes the old one with the inverse of this map, so
+    ``result.original_positions()`` equals ``mesh.original_positions()``.
+    Normals are unchanged (a uniform scale + translation does not rotate them).
+    """
+    p = mesh.positions
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    extent = float((hi - lo).max())
+    if not np.isfinite(extent) or extent <= 0:
+        src = mesh.meta.get("source")
+        raise InputError("the mesh has zero size (all vertices at one point)", path=src,
+                         hint="check the export; there is nothing to texture")
+    centre = (lo + hi) / 2.0
+    scale = target_extent / extent
+    forward = np.diag([scale, scale, scale, 1.0])
+    forward[:3, 3] = -centre * scale  # x' = s (x - c)
+    inverse = np.diag([1.0 / scale] * 3 + [1.0])
+    inverse[:3, 3] = centre  # x = x'/s + c
+    meta = dict(mesh.meta)
+    meta["normalize"] = {"centre": centre.tolist(), "scale": scale, "target_extent": target_extent}
+    return MeshData(
+        positions=(p - centre) * scale,
+        faces=mesh.faces.copy(),
+        uvs=None if mesh.uvs is None else mesh.uvs.copy(),
+        normals=None if mesh.normals is None else mesh.normals.copy(),
+        tangents=None if mesh.tangents is None else mesh.tangents.copy(),
+        to_original=mesh.to_original @ inverse,
+        textures=dict(mesh.textures),
+        meta=meta,
+    )
+
+
+# --------------------------------------------------------------------------- topology
+def weld_by_position(positions: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Faces re-indexed onto unique positions (UV-seam copies joined).
+
+    → (unique positions ``[U, 3]``, faces ``[F, 3]`` into them). Exact equality: the
+    seam copies of an OBJ/glTF vertex have bit-identical coordinates.
+    """
+    uniq, inverse = np.unique(positions, axis=0, return_inverse=True)
+    return uniq, inverse.reshape(-1)[faces]
+
+
+def topology_stats(positions: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
+    """Topology of the surface, with UV-seam copies welded by position.
+
+    → watertight (every edge shared by exactly two faces, consistently oriented),
+    components (face-connected), boundary_edges, non_manifold_edges (> 2 faces),
+    euler_characteristic V − E + F, genus (2 − χ)/2 for a closed manifold single
+    component (else None), degenerate_faces, duplicate_faces.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    upos, f = weld_by_position(positions, faces)
+    tri = upos[f]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    degenerate = int(((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2]) | (area2 == 0)).sum())
+    duplicate = int(len(f) - len(np.unique(np.sort(f, axis=1), axis=0)))
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    undirected = np.sort(directed, axis=1)
+    edges, counts = np.unique(undirected, axis=0, return_counts=True)
+    boundary = int((counts == 1).sum())
+    non_manifold = int((counts > 2).sum())
+    # consistent orientation: each directed edge appears once
+    _, dcounts = np.unique(directed, axis=0, return_counts=True)
+    oriented = bool((dcounts == 1).all())
+    used = np.unique(f)
+    v_count = len(used)
+    chi = int(v_count - len(edges) + len(f))
+    # face adjacency through shared edges → components
+    fid = np.tile(np.arange(len(f)), 3)
+    _, edge_of = np.unique(undirected, axis=0, return_inverse=True)
+    edge_of = edge_of.reshape(-1)
+    inc = sp.coo_matrix((np.ones(len(fid)), (fid, edge_of)), shape=(len(f), len(edges))).tocsr()
+    adj = inc @ inc.T
+    n_comp, _ = connected_components(adj, directed=False)
+    watertight = boundary == 0 and non_manifold == 0 and oriented
+    genus = (2 - chi) // 2 if (watertight and n_comp == 1 and (2 - chi) % 2 == 0) else None
+    return {
+        "watertight": bool(watertight),
+        "components": int(n_comp),
+        "boundary_edges": boundary,
+        "non_manifold_edges": non_manifold,
+        "consistently_oriented": oriented,
+        "euler_characteristic": chi,
+        "genus": genus,
+        "degenerate_faces": degenerate,
+        "duplicate_faces": duplicate,
+        "welded_vertices": int(v_count),
+        "edges": int(len(edges)),
+    }
+
+
+# --------------------------------------------------------------------------- clean-up
+def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str, Any]]:
+    """Clean, optionally repair/decimate, compute normals and normalize.
+
+    → (normalized mesh with ``to_original`` set and angle-weighted ``normals``,
+    JSON-able report of what each step changed). Raises :class:`InputError` when
+    the mesh exceeds ``cfg.max_faces`` (suggesting ``mesh.decimate_to``) or has no
+    faces left after cleaning.
+    """
+    import pymeshlab
+
+    src = mesh.meta.get("source")
+    report: dict[str, Any] = {"input": {"vertices": mesh.num_vertices, "faces": mesh.num_faces}, "warnings": []}
+    limit = cfg.max_faces
+    if mesh.num_faces > limit and (cfg.decimate_to is None or cfg.decimate_to > limit):
+        raise InputError(
+            f"has {mesh.num_faces} faces, more than mesh.max_faces={limit}",
+            path=src,
+            hint=f"decimate it: --set mesh.decimate_to={limit} (or raise --set mesh.max_faces=N)",
+        )
+    if not np.isfinite(mesh.positions).all():
+        raise InputError("has NaN/inf vertex coordinates", path=src, hint="fix the mesh and re-export it")
+
+    uvs = mesh.uvs
+    meta = dict(mesh.meta)
+    if uvs is not None and not np.isfinite(uvs).all():
+        bad = int((~np.isfinite(uvs).all(axis=1)).sum())
+        msg = f"{bad} of {len(uvs)} input UVs are NaN/inf; the input UVs are dropped (the unwrap stage will run xatlas)"
+        report["warnings"].append(msg)
+        meta["uvs_dropped"] = msg
+        meta["uv_faces"] = 0
+        uvs = None
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(
+        vertex_matrix=mesh.positions,
+        face_matrix=mesh.faces.astype(np.int32),
+        v_scalar_array=np.arange(mesh.num_vertices, dtype=np.float64),
+        f_scalar_array=np.arange(mesh.num_faces, dtype=np.float64),
+    ))
+    steps: dict[str, Any] = {}
+
+    def count() -> tuple[int, int]:
+        m = ms.current_mesh()
+        return m.vertex_number(), m.face_number()
+
+    def step(name: str, fn, **kw) -> None:
+        before = count()
+        fn(**kw)
+        after = count()
+        steps[name] = {"vertices_removed": before[0] - after[0], "faces_removed": before[1] - after[1]}
+
+    step("remove_duplicate_faces", ms.meshing_remove_duplicate_faces)
+    step("remove_null_faces", ms.meshing_remove_null_faces)
+    step("remove_unreferenced_vertices", ms.meshing_remove_unreferenced_vertices)
+    merged_by_pymeshlab = False
+    if cfg.merge_close_vertices and uvs is None:
+        # no UVs to keep: weld vertices closer than a fraction of the bbox diagonal
+        step("merge_close_vertices", ms.meshing_merge_close_vertices,
+             threshold=pymeshlab.PercentageValue(cfg.merge_threshold * 100.0))
+        merged_by_pymeshlab = True
+        ms.meshing_remove_null_faces()
+        ms.meshing_remove_duplicate_faces()
+    if cfg.repair_non_manifold:
+        step("repair_non_manifold_edges", ms.meshing_repair_non_manifold_edges)
+        step("repair_non_manifold_vertices", ms.meshing_repair_non_manifold_vertices)
+        ms.meshing_remove_unreferenced_vertices()
+
+    m = ms.current_mesh()
+    if m.face_number() == 0:
+        raise InputError(
+            f"no faces left after cleaning (all {mesh.num_faces} faces were duplicate or zero-area)",
+            path=src, hint="the mesh has no usable surface; check the export",
+        )
+    pos = m.vertex_matrix().astype(np.float64)
+    fac = m.face_matrix().astype(np.int64)
+    vsrc = np.rint(m.vertex_scalar_array()).astype(np.int64)
+    fsrc = np.rint(m.face_scalar_array()).astype(np.int64)
+    # back to the input's order (filters only delete / append; make that explicit)
+    vorder = np.argsort(vsrc, kind="stable")
+    vrank = np.empty_like(vorder)
+    vrank[vorder] = np.arange(len(vorder))
+    pos, vsrc = pos[vorder], vsrc[vorder]
+    fac = vrank[fac]
+    forder = np.argsort(fsrc, kind="stable")
+    fac, fsrc = fac[forder], fsrc[forder]
+    new_uvs = None if uvs is None else uvs[vsrc]
+
+    if uvs is not None and cfg.merge_close_vertices:
+        # with UVs kept, only vertices equal in position AND uv are the same vertex
+        # (merging anything else would tear or stitch UV seams)
+        before = len(pos)
+        pos, fac, new_uvs, vsrc = _merge_exact(pos, fac, new_uvs, vsrc)
+        steps["merge_equal_position_and_uv"] = {"vertices_removed": before - len(pos), "faces_removed": 0}
+    report["merged_close_vertices"] = merged_by_pymeshlab
+
+    if cfg.decimate_to is not None and len(fac) > cfg.decimate_to:
+        pos, fac, new_uvs = _decimate(pos, fac, new_uvs, cfg.decimate_to)
+        steps["decimate"] = {"target_faces": cfg.decimate_to, "faces_after": int(len(fac)),
+                             "uvs_kept": new_uvs is not None}
+        vsrc = None  # decimation creates new vertices: no index map to the input
+        report["warnings"].append("decimation changed the topology: vertex order and count are not the input's")
+
+    # faces that became degenerate only through welding/decimation
+    tri = pos[fac]
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    keep = area2 > 0
+    if not keep.all():
+        fac = fac[keep]
+        steps["remove_degenerate_after_merge"] = {"faces_removed": int((~keep).sum())}
+    if len(fac) == 0:
+        raise InputError("no faces left after cleaning", path=src, hint="the mesh has no usable surface; check the export")
+
+    normals = vertex_normals(pos, fac)
+    cleaned = MeshData(positions=pos, faces=fac, uvs=new_uvs, normals=normals,
+                       to_original=mesh.to_original, textures=dict(mesh.textures), meta=meta)
+    if len(fac) > limit:
+        raise InputError(f"still has {len(fac)} faces after decimation, more than mesh.max_faces={limit}",
+                         path=src, hint=f"use --set mesh.decimate_to={limit}")
+    out = normalize_mesh(cleaned, cfg.target_extent)
+    same_vertices = vsrc is not None and len(vsrc) == mesh.num_vertices and bool((vsrc == np.arange(len(vsrc))).all())
+    out.meta["preprocess"] = {"vertex_order_kept": same_vertices}
+    if vsrc is not None and not same_vertices:
+        out.meta["preprocess"]["source_vertex"] = vsrc.tolist()  # input vertex index of each vertex
+    report["steps"] = steps
+    report["output"] = {"vertices": out.num_vertices, "faces": out.num_faces}
+    report["vertex_order_kept"] = same_vertices
+    report["uvs_kept"] = out.uvs is not None
+    report["to_original"] = out.to_original.tolist()
+    report["normalize"] = out.meta["normalize"]
+    return out, report
+
+
+def _merge_exact(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray, vsrc: np.ndarray):
+    """Merge vertices equal in position and UV, keeping the first occurrence's order."""
+    key = np.concatenate([pos, uvs], axis=1)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    if len(first) == len(pos):
+        return pos, fac, uvs, vsrc
+    keep = np.sort(first)
+    rank = np.empty(len(pos), dtype=np.int64)
+    # group id -> new index in first-occurrence order
+    group_new = np.empty(len(first), dtype=np.int64)
+    group_of_keep = inverse[keep]
+    group_new[group_of_keep] = np.arange(len(keep))
+    rank[:] = group_new[inverse]
+    return pos[keep], rank[fac], uvs[keep], vsrc[keep]
+
+
+def _decimate(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, target: int):
+    """Quadric edge collapse to at most ``target`` faces (texture-aware when UVs exist)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    if uvs is not None:
+        # per-vertex UVs → per-wedge (this also sets the wedge texture index MeshLab's
+        # texture-aware collapse needs), then weld the seam copies so the surface is
+        # one piece and seams live in the wedges
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=pos, face_matrix=fac.astype(np.int32), v_tex_coords_matrix=uvs))
+        ms.compute_texcoord_transfer_vertex_to_wedge()
+        ms.meshing_merge_close_vertices(threshold=pymeshlab.PercentageValue(1e-6))
+        ms.meshing_decimation_quadric_edge_collapse_with_texture(targetfacenum=int(target), preservenormal=True)
+    else:
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=pos, face_matrix=fac.astype(np.int32)))
+        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target), preservenormal=True,
+                                                    preservetopology=True)
+    ms.meshing_remove_unreferenced_vertices()
+    m = ms.current_mesh()
+    p = m.vertex_matrix().astype(np.float64)
+    f = m.face_matrix().astype(np.int64)
+    if uvs is None:
+        return p, f, None
+    w = m.wedge_tex_coord_matrix().astype(np.float64).reshape(-1, 3, 2)
+    # per-wedge UVs → per-vertex: one vertex per distinct (position index, uv)
+    corners = np.concatenate([f.reshape(-1, 1).astype(np.float64), w.reshape(-1, 2)], axis=1)
+    uniq, inverse = np.unique(corners, axis=0, return_inverse=True)
+    new_pos = p[uniq[:, 0].astype(np.int64)]
+    return new_pos, inverse.reshape(-1, 3).astype(np.int64), uniq[:, 1:]

@@ -1,0 +1,260 @@
+"""The SDS texture-optimization loop shared by stage I, stage II and refine.
+
+One step (DESIGN §4): sample a batch of cameras, a light rotation and a
+background colour per view; render the maps being optimized; (stage II) render
+the *frozen* condition maps with the same cameras and light; ask the guidance
+plugin for an SDS loss; step Adam + StepLR; project the maps back onto their
+valid range. Everything random comes from one seeded ``torch.Generator`` whose
+state is checkpointed, so a run killed and resumed from a checkpoint ends with
+the same maps as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from . import __version__
+from .config import OptimConfig, RenderConfig
+from .errors import StageError
+from .io import atomic_path, write_json_atomic
+from .mesh import MeshData
+from .textures import MAP_NAMES, PBRMaps
+
+log = logging.getLogger(__name__)
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """``auto`` → CUDA when available, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+@dataclass
+class ViewBatch:
+    """One step's views: cameras plus per-view light rotation and background.
+
+    light_rotation_deg: ``[B]`` rotation of the environment about +Y;
+    background: ``[B, 3]`` linear RGB composited behind the object.
+    """
+
+    cameras: Any  # castex.camera.Cameras
+    light_rotation_deg: torch.Tensor
+    background: torch.Tensor
+
+    def to(self, device: torch.device) -> "ViewBatch":
+        return ViewBatch(self.cameras.to(device), self.light_rotation_deg.to(device), self.background.to(device))
+
+
+def sample_views(n: int, render_cfg: RenderConfig, generator: torch.Generator) -> ViewBatch:
+    """The paper's training distribution of views (cameras, light rotation, background)."""
+    from .camera import sample_training_cameras
+
+    cameras = sample_training_cameras(n, render_cfg, generator)
+    if render_cfg.rotate_light:
+        rotation = torch.rand(n, generator=generator) * 360.0
+    else:
+        rotation = torch.zeros(n)
+    if render_cfg.random_background:
+        background = torch.rand(n, 3, generator=generator)
+    else:
+        background = torch.ones(n, 3)
+    return ViewBatch(cameras, rotation, background)
+
+
+def preview_views(n: int, render_cfg: RenderConfig, elevation_deg: float = 15.0) -> ViewBatch:
+    """Fixed, evenly spaced views for previews (white background, unrotated light)."""
+    from .camera import orbit_cameras
+
+    azimuth = torch.arange(n, dtype=torch.float32) * (360.0 / n)
+    cameras = orbit_cameras(azimuth, torch.full((n,), elevation_deg), radius=render_cfg.radius, fov_deg=render_cfg.fov_deg)
+    return ViewBatch(cameras, torch.zeros(n), torch.ones(n, 3))
+
+
+# --- checkpoints ---------------------------------------------------------------
+CHECKPOINT_KEEP = 2
+
+
+@dataclass
+class Checkpoint:
+    step: int  # number of finished steps
+    maps: dict[str, torch.Tensor]
+    optimizer: dict
+    scheduler: dict
+    generator: torch.Tensor
+    bad_steps: int
+    run_key: str
+    history: list[dict] = field(default_factory=list)
+
+    def save(self, directory: Path) -> Path:
+        path = directory / f"step_{self.step:06d}.pt"
+        with atomic_path(path) as tmp:
+            torch.save({**self.__dict__, "castex_version": __version__}, tmp)
+        for old in sorted(directory.glob("step_*.pt"))[:-CHECKPOINT_KEEP]:
+            old.unlink(missing_ok=True)
+        return path
+
+    @classmethod
+    def latest(cls, directory: Path, run_key: str) -> "Checkpoint | None":
+        """The newest readable checkpoint written for ``run_key`` (other runs' are ignored)."""
+        for path in sorted(directory.glob("step_*.pt"), reverse=True):
+            try:
+                data = torch.load(path, map_location="cpu", weights_only=False)
+            except Exception as exc:  # a torn file from a kill mid-write cannot exist (atomic), but be safe
+                log.warning("ignoring unreadable checkpoint %s: %s", path, exc)
+                continue
+            if data.get("run_key") != run_key:
+                log.info("ignoring checkpoint %s from a different configuration", path)
+                continue
+            data.pop("castex_version", None)
+            return cls(**data)
+        return None
+
+
+@dataclass
+class OptimizationResult:
+    maps: PBRMaps
+    steps: int
+    resumed_from: int | None
+    skipped_steps: int
+    seconds: float
+    history: list[dict]
+
+
+def _render_for_guidance(renderer, maps: PBRMaps, views: ViewBatch, resolution: int) -> torch.Tensor:
+    from .render.encoding import to_guidance
+
+    out = renderer.render(maps, views.cameras, resolution,
+                          light_rotation_deg=views.light_rotation_deg, background=views.background)
+    return to_guidance(out.rgb)
+
+
+def write_preview(renderer, maps: PBRMaps, views: ViewBatch, resolution: int, path: Path) -> Path:
+    """Render ``views`` side by side into one sRGB PNG."""
+    from PIL import Image
+
+    from .render.encoding import linear_to_srgb
+
+    with torch.no_grad():
+        out = renderer.render(maps, views.cameras, resolution,
+                              light_rotation_deg=views.light_rotation_deg, background=views.background)
+    rgb = linear_to_srgb(out.rgb.clamp(0, 1))  # [B, H, W, 3]
+    strip = torch.cat(list(rgb), dim=1)  # [H, B*W, 3]
+    image = (strip.cpu().numpy() * 255.0 + 0.5).clip(0, 255).astype(np.uint8)
+    with atomic_path(path) as tmp:
+        Image.fromarray(image).save(tmp)
+    return path
+
+
+def optimize_textures(
+    *,
+    renderer,
+    guidance: Callable[..., Any],
+    embeddings,
+    init_maps: PBRMaps,
+    cfg: OptimConfig,
+    render_cfg: RenderConfig,
+    stage_dir: Path,
+    seed: int,
+    run_key: str,
+    condition_maps: PBRMaps | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    stage_name: str = "stage",
+) -> OptimizationResult:
+    """Optimize ``init_maps`` with SDS; checkpoint and preview into ``stage_dir``.
+
+    ``run_key`` identifies the configuration + inputs: checkpoints written under
+    another key are never resumed from. ``condition_maps`` (stage II) are rendered
+    with the same views as the condition images and never receive gradients.
+    """
+    from tqdm.auto import tqdm
+
+    device = renderer.device
+    ckpt_dir = stage_dir / "checkpoints"
+    preview_dir = stage_dir / "previews"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+
+    generator = torch.Generator(device="cpu").manual_seed(int(seed))
+    params = {n: t.detach().to(device=device, dtype=torch.float32).clone() for n, t in init_maps.tensors().items()}
+    trainable = [n for n in MAP_NAMES if n in cfg.train_maps]
+    for n in trainable:
+        params[n].requires_grad_(True)
+    maps = PBRMaps(**params)
+    optimizer = torch.optim.Adam([params[n] for n in trainable], lr=cfg.lr)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+    if condition_maps is not None:
+        condition_maps = condition_maps.to(device=device, dtype=torch.float32).detach()
+
+    start, bad_steps, history, resumed_from = 0, 0, [], None
+    if resume:
+        ckpt = Checkpoint.latest(ckpt_dir, run_key)
+        if ckpt is not None:
+            with torch.no_grad():
+                for n in MAP_NAMES:
+                    params[n].copy_(ckpt.maps[n].to(device))
+            optimizer.load_state_dict(ckpt.optimizer)
+            scheduler.load_state_dict(ckpt.scheduler)
+            generator.set_state(ckpt.generator)
+            start, bad_steps, history, resumed_from = ckpt.step, ckpt.bad_steps, ckpt.history, ckpt.step
+            log.info("%s: resuming from checkpoint at step %d/%d", stage_name, start, cfg.steps)
+
+    fixed_views = preview_views(cfg.preview_views, render_cfg).to(device)
+    preview_res = max(cfg.resolution, 128)
+    t0 = time.perf_counter()
+    bar = tqdm(total=cfg.steps, initial=start, desc=stage_name, disable=not progress, dynamic_ncols=True)
+    for step in range(start, cfg.steps):
+        frac = step / max(cfg.steps - 1, 1)
+        views = sample_views(cfg.views_per_step, render_cfg, generator).to(device)
+        images = _render_for_guidance(renderer, maps, views, cfg.resolution)
+        condition = None
+        if condition_maps is not None:
+            with torch.no_grad():
+                condition = _render_for_guidance(renderer, condition_maps, views, cfg.resolution)
+        out = guidance(images, embeddings, views.cameras.azimuth_deg, views.cameras.elevation_deg, frac,
+                       condition=condition, views=views, generator=generator)
+        optimizer.zero_grad(set_to_none=True)
+        loss = out.loss
+        finite = bool(torch.isfinite(loss))
+        if finite:
+            loss.backward()
+            finite = all(params[n].grad is None or bool(torch.isfinite(params[n].grad).all()) for n in trainable)
+        if not finite:
+            bad_steps += 1
+            log.warning("%s step %d: non-finite loss or gradient, step skipped (%d in a row)", stage_name, step, bad_steps)
+            if bad_steps >= cfg.max_bad_steps:
+                bar.close()
+                raise StageError(
+                    f"{stage_name}: {bad_steps} consecutive steps with NaN/inf loss or gradients (last at step {step})",
+                    path=stage_dir,
+                    hint="lower the learning rate or the CFG scale; a checkpoint before the failure is kept",
+                )
+            optimizer.zero_grad(set_to_none=True)
+        else:
+            bad_steps = 0
+            optimizer.step()
+            maps.project_()
+        scheduler.step()
+        record = {"step": step + 1, "loss": float(loss.detach()) if finite else math.nan, **{
+            k: float(v) for k, v in (out.diagnostics or {}).items() if isinstance(v, (int, float))}}
+        history.append(record)
+        bar.update(1)
+        bar.set_postfix(loss=f"{record['loss']:.4g}", t=record.get("t", "-"))
+        done = step + 1
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            Checkpoint(done, {n: params[n].detach().cpu().clone() for n in MAP_NAMES}, optimizer.state_dict(),
+                       scheduler.state_dict(), generator.get_state(), bad_steps, run_key, history).save(ckpt_dir)
+        if done % cfg.preview_every == 0:
+            write_preview(renderer, maps, fixed_views, preview_res, preview_dir / f"step_{done:06d}.png")
+    bar.close()
+    write_preview(renderer, maps, fixed_views, preview_res, preview_dir / "final.png")
+    return OptimizationResult(maps.detach(), cfg.steps, resumed_from,
+                              sum(1 for h in history if math.isnan(h["loss"])), time.perf_counter() - t0, history)

@@ -1,0 +1,86 @@
+"""Known-answer texture recovery: how close optimized maps come to a known texture.
+
+With ``reference`` guidance (the closed-form diffusion model of known target
+renders, DESIGN §7) SDS becomes a multi-view photometric fit, so a run must
+recover the reference texture. This module scores a result on views that were
+never used for fitting (fixed *held-out* cameras, not drawn by the training
+sampler) and in texture space inside the UV islands.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .config import RenderConfig
+from .mesh import MeshData
+from .optimize import ViewBatch
+from .textures import PBRMaps
+
+
+def held_out_views(n: int = 8, radius: float = 4.4, fov_deg: float = 30.0) -> ViewBatch:
+    """``n`` fixed views between the training samples' continuum: azimuth 22.5° + k·360°/n,
+    elevation alternating +25° / −10°, unrotated light, white background."""
+    from .camera import orbit_cameras
+
+    k = torch.arange(n, dtype=torch.float32)
+    azimuth = 22.5 + k * (360.0 / n)
+    elevation = torch.where(k % 2 == 0, torch.tensor(25.0), torch.tensor(-10.0))
+    cameras = orbit_cameras(azimuth, elevation, radius=radius, fov_deg=fov_deg)
+    return ViewBatch(cameras, torch.zeros(n), torch.ones(n, 3))
+
+
+def masked_psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> float:
+    """PSNR in dB of ``a`` vs ``b`` (``[..., C]`` in [0, 1]) over the pixels where ``mask`` (``[...]``) is true."""
+    mse = ((a - b) ** 2).mean(dim=-1)[mask].mean().item()
+    return float("inf") if mse == 0 else 10.0 * float(np.log10(1.0 / mse))
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Mean SSIM of ``[B, H, W, 3]`` images in [0, 1] (torchmetrics' Gaussian-window SSIM)."""
+    from torchmetrics.functional.image import structural_similarity_index_measure
+
+    return float(structural_similarity_index_measure(a.permute(0, 3, 1, 2).double(), b.permute(0, 3, 1, 2).double(),
+                                                      data_range=1.0))
+
+
+@dataclass
+class RecoveryScore:
+    view_psnr: float  # dB, sRGB renders, inside the object mask, held-out views
+    view_ssim: float  # full frame (white background) held-out views
+    texture_psnr: float  # dB, sRGB albedo inside the UV islands
+    resolution: int
+
+    def as_dict(self) -> dict[str, float]:
+        return {"view_psnr_db": round(self.view_psnr, 3), "view_ssim": round(self.view_ssim, 5),
+                "texture_psnr_db": round(self.texture_psnr, 3), "resolution": self.resolution}
+
+
+@torch.no_grad()
+def score_recovery(mesh: MeshData, light, render_cfg: RenderConfig, maps: PBRMaps, reference: PBRMaps,
+                   resolution: int, views: ViewBatch | None = None, device: str | torch.device = "cpu") -> RecoveryScore:
+    """Compare renders of ``maps`` and ``reference`` on held-out views, and the albedo in texture space."""
+    from .render import Renderer
+    from .render.encoding import linear_to_srgb
+    from .unwrap import rasterize_uv
+
+    views = (views or held_out_views(radius=render_cfg.radius, fov_deg=render_cfg.fov_deg)).to(torch.device(device))
+    renderer = Renderer(mesh, light, render_cfg, device)
+    outs = []
+    for m in (maps, reference):
+        out = renderer.render(m.to(device), views.cameras, resolution, light_rotation_deg=views.light_rotation_deg,
+                              background=views.background)
+        outs.append(out)
+    pred, target = (linear_to_srgb(o.rgb.clamp(0, 1)) for o in outs)
+    mask = outs[1].alpha[..., 0] > 0.999
+    view_psnr = masked_psnr(pred, target, mask)
+    view_ssim = ssim(pred, target)
+
+    size = maps.size[0]
+    if reference.size != maps.size:
+        raise ValueError(f"maps {maps.size} and reference {reference.size} differ in size")
+    islands = torch.from_numpy(rasterize_uv(mesh.uvs, mesh.faces, size) >= 0)
+    tex_psnr = masked_psnr(linear_to_srgb(maps.kd.cpu()), linear_to_srgb(reference.kd.cpu()), islands)
+    return RecoveryScore(view_psnr, view_ssim, tex_psnr, resolution)

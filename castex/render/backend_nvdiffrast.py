@@ -1,0 +1,56 @@
+"""nvdiffrast visibility on CUDA (optional: ``pip install nvdiffrast``).
+
+nvdiffrast rasterizes clip-space triangles; its output row 0 is the bottom of the
+image (OpenGL), so rows are flipped to our top-first convention. Its (u, v) weight
+vertices 0 and 1 (w = 1 − u − v weights vertex 2) and ``tri_id + 1`` is stored in
+the last channel (0 = background). Depth is recomputed as camera-space distance
+along −Z from the barycentrics so all backends report the same quantity.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..camera import Cameras
+from .gbuffer import GBuffer
+
+
+class NvdiffrastRasterizer:
+    """CUDA visibility with nvdiffrast's hardware-style rasterizer."""
+
+    def __init__(self, positions, faces, device="cuda"):
+        import nvdiffrast.torch as dr  # optional dependency: imported only here
+
+        self.device = torch.device(device)
+        if self.device.type != "cuda":
+            raise ValueError("nvdiffrast needs a CUDA device")
+        self._dr = dr
+        self.ctx = dr.RasterizeCudaContext(device=self.device)
+        self.pos = torch.as_tensor(positions, dtype=torch.float32, device=self.device)
+        self.faces = torch.as_tensor(faces, dtype=torch.int32, device=self.device).contiguous()
+
+    @classmethod
+    def available(cls) -> bool:
+        from .rasterizer import module_available
+
+        return module_available("nvdiffrast") and torch.cuda.is_available()
+
+    @torch.no_grad()
+    def rasterize(self, cameras: Cameras, height: int, width: int) -> GBuffer:
+        cams = cameras.to(self.device)
+        homo = torch.cat([self.pos, torch.ones_like(self.pos[:, :1])], -1)  # [V, 4]
+        cam_space = homo[None] @ cams.world_to_cam.transpose(1, 2)  # [B, V, 4]
+        clip = (cam_space @ cams.projection().transpose(1, 2)).contiguous()
+        rast, _ = self._dr.rasterize(self.ctx, clip, self.faces, (height, width))
+        rast = rast.flip(1)
+        tri = rast[..., 3].round().long() - 1
+        u, v = rast[..., 0], rast[..., 1]
+        hit = tri >= 0
+        bary = torch.stack([u, v, 1 - u - v], -1) * hit[..., None]
+        # depth = −z_cam interpolated with the (perspective-correct) barycentrics
+        safe = tri.clamp_min(0)
+        zc = -cam_space[..., 2]  # [B, V]
+        fz = torch.gather(zc, 1, self.faces.long()[safe.view(len(cams), -1)].view(len(cams), -1)).view(
+            len(cams), height, width, 3)
+        depth = torch.where(hit, (fz * bary).sum(-1), torch.full_like(u, float("inf")))
+        return GBuffer(tri, bary, depth)

@@ -1,0 +1,522 @@
+"""Environment light for split-sum image-based lighting, all in PyTorch.
+
+- **Lat-long convention** (same as Mitsuba 3's ``envmap``, pinned by a test against
+  it): a world direction ``d`` (+Y up) maps to ``u = atan2(d.x, −d.z) / 2π`` (wrapped
+  to [0, 1)) and ``v = acos(d.y) / π``; image row 0 (v = 0) is straight up, the
+  image centre (u = 0.5) looks toward +Z.
+- **Specular**: a GGX-prefiltered mip chain (Karis' split sum, N = V = R), roughness
+  0.08 … 0.5 spread linearly over all levels but the last and 1.0 at the last
+  (the mapping nvdiffrec and CasTex use); built by filtered importance sampling
+  (Křivánek & Colbert, GPU Gems 3 ch. 20) over a box-filtered pyramid of the source.
+- **Diffuse**: the cosine-weighted irradiance divided by π, so a Lambert surface of
+  albedo ``kd`` reflects ``kd · irradiance(n)``; by dense quadrature.
+- **DFG**: the split-sum table ``(A, B)`` with ``∫ f cos = F0·A + B`` for GGX,
+  separable Smith (exact GGX Λ) and Schlick's Fresnel, by numerical integration
+  (Hammersley-stratified GGX importance sampling) written here; cached on disk.
+
+The public implementations of this prefiltering are CUDA kernels; this is our
+own vectorized torch version so the CPU path is complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import InputError
+from ..io import atomic_path
+
+MIN_ROUGHNESS = 0.08
+MAX_ROUGHNESS = 0.5
+FORMAT_VERSION = 1
+DFG_SIZE = 128
+DFG_SAMPLES = 1024
+
+
+# --- directions <-> lat-long ------------------------------------------------------------
+def dir_to_uv(d: torch.Tensor) -> torch.Tensor:
+    """Unit directions ``[..., 3]`` → lat-long ``uv [..., 2]`` (u wraps, v = 0 up)."""
+    x, y, z = d.unbind(-1)
+    # nudge away from the pole so atan2's gradient stays finite
+    x = torch.where((x.abs() + z.abs()) < 1e-9, x + 1e-9, x)
+    u = torch.atan2(x, -z) * (0.5 / math.pi)
+    u = torch.remainder(u, 1.0)
+    v = torch.acos(y.clamp(-1 + 1e-7, 1 - 1e-7)) / math.pi
+    return torch.stack([u, v], -1)
+
+
+def uv_to_dir(uv: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`dir_to_uv`: ``[..., 2]`` → unit ``[..., 3]``."""
+    phi = uv[..., 0] * 2 * math.pi
+    theta = uv[..., 1] * math.pi
+    s = torch.sin(theta)
+    return torch.stack([s * torch.sin(phi), torch.cos(theta), -s * torch.cos(phi)], -1)
+
+
+def latlong_dirs(h: int, w: int, dtype=torch.float64, device="cpu") -> torch.Tensor:
+    """``[h, w, 3]`` directions of texel centres of an ``h × w`` lat-long image."""
+    v = (torch.arange(h, dtype=dtype, device=device) + 0.5) / h
+    u = (torch.arange(w, dtype=dtype, device=device) + 0.5) / w
+    uv = torch.stack(torch.meshgrid(u, v, indexing="xy"), -1)  # [h, w, 2]
+    return uv_to_dir(uv)
+
+
+def latlong_solid_angles(h: int, w: int, dtype=torch.float64, device="cpu") -> torch.Tensor:
+    """``[h, 1]`` exact solid angle of each texel row (they sum to 4π over the image)."""
+    edges = torch.arange(h + 1, dtype=dtype, device=device) * (math.pi / h)
+    return ((torch.cos(edges[:-1]) - torch.cos(edges[1:])) * (2 * math.pi / w))[:, None]
+
+
+def pad_latlong(img: torch.Tensor) -> torch.Tensor:
+    """``[h, w, C]`` → ``[1, C, h, w + 2]``: one column of circular padding each side, for lookups."""
+    padded = torch.cat([img[:, -1:], img, img[:, :1]], dim=1)
+    return padded.permute(2, 0, 1).unsqueeze(0).contiguous()
+
+
+def sample_padded(padded: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookup in a :func:`pad_latlong` image at directions ``d [P, 3]`` → ``[P, C]``."""
+    w = padded.shape[-1] - 2
+    uv = dir_to_uv(d)
+    gx = ((uv[:, 0] * w + 1.0) / (w + 2)) * 2 - 1  # texel coord u·w − 0.5, +1 for the pad, +0.5 centre
+    gy = uv[:, 1] * 2 - 1
+    grid = torch.stack([gx, gy], -1).view(1, 1, -1, 2)
+    out = F.grid_sample(padded.to(d.dtype), grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out[0, :, 0].transpose(0, 1)
+
+
+def sample_latlong(img: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookup of a lat-long image ``[h, w, C]`` in directions ``d [P, 3]`` → ``[P, C]``.
+
+    Wraps in longitude, clamps at the poles; differentiable w.r.t. ``d`` (and ``img``).
+    """
+    return sample_padded(pad_latlong(img), d)
+
+
+# --- GGX / Smith / Schlick --------------------------------------------------------------
+def ggx_d(n_dot_h: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """GGX (Trowbridge-Reitz) normal distribution, α = roughness²."""
+    a2 = alpha * alpha
+    denom = n_dot_h * n_dot_h * (a2 - 1) + 1
+    return a2 / (math.pi * denom * denom)
+
+
+def smith_g1(n_dot_x: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """Exact Smith masking for GGX: 2 / (1 + sqrt(1 + α² tan²θ))."""
+    c2 = (n_dot_x * n_dot_x).clamp_min(1e-12)
+    tan2 = (1 - c2) / c2
+    return 2.0 / (1.0 + torch.sqrt(1.0 + alpha * alpha * tan2))
+
+
+def hammersley(n: int, dtype=torch.float64) -> torch.Tensor:
+    """``[n, 2]`` Hammersley points (i/n, radical inverse base 2 of i)."""
+    i = np.arange(n, dtype=np.uint64)
+    bits = i.copy()
+    bits = ((bits << np.uint64(16)) | (bits >> np.uint64(16))) & np.uint64(0xFFFFFFFF)
+    bits = ((bits & np.uint64(0x55555555)) << np.uint64(1)) | ((bits & np.uint64(0xAAAAAAAA)) >> np.uint64(1))
+    bits = ((bits & np.uint64(0x33333333)) << np.uint64(2)) | ((bits & np.uint64(0xCCCCCCCC)) >> np.uint64(2))
+    bits = ((bits & np.uint64(0x0F0F0F0F)) << np.uint64(4)) | ((bits & np.uint64(0xF0F0F0F0)) >> np.uint64(4))
+    bits = ((bits & np.uint64(0x00FF00FF)) << np.uint64(8)) | ((bits & np.uint64(0xFF00FF00)) >> np.uint64(8))
+    radical = bits.astype(np.float64) / 4294967296.0
+    return torch.tensor(np.stack([(i.astype(np.float64) + 0.5) / n, radical], -1), dtype=dtype)
+
+
+def ggx_sample_h(xi: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """Half vectors ``[..., 3]`` (local frame, z = normal) with pdf D(h)·cosθh."""
+    a2 = alpha * alpha
+    cos2 = (1 - xi[..., 0]) / (1 + (a2 - 1) * xi[..., 0])
+    cos_t = torch.sqrt(cos2.clamp(0, 1))
+    sin_t = torch.sqrt((1 - cos2).clamp(0, 1))
+    phi = 2 * math.pi * xi[..., 1]
+    return torch.stack([sin_t * torch.cos(phi), sin_t * torch.sin(phi), cos_t], -1)
+
+
+def compute_dfg_table(size: int = DFG_SIZE, samples: int = DFG_SAMPLES) -> torch.Tensor:
+    """``[size, size, 2]`` (A, B) over (row: roughness, column: n·v), at texel centres (i + 0.5)/size.
+
+    Estimator per entry (GGX importance sampling of h, l = reflect(−v, h)):
+    f·cos/pdf = G(v, l)·(v·h) / ((n·h)(n·v)); A weights it by 1 − Fc, B by Fc,
+    Fc = (1 − v·h)^5.
+    """
+    t = (torch.arange(size, dtype=torch.float64) + 0.5) / size
+    rough, nv = torch.meshgrid(t, t, indexing="ij")  # [S, S]
+    alpha = (rough * rough).clamp_min(1e-4)[..., None]
+    xi = hammersley(samples)  # [N, 2]
+    out = torch.zeros((size, size, 2), dtype=torch.float64)
+    for r in range(size):  # one roughness row at a time keeps memory at [S, N]
+        a = alpha[r]  # [S, 1]
+        cv = nv[r][:, None]  # [S, 1]
+        v = torch.stack([torch.sqrt(1 - cv * cv), torch.zeros_like(cv), cv], -1)  # [S, 1, 3]
+        h = ggx_sample_h(xi[None], a)  # [S, N, 3]
+        vh = (v * h).sum(-1)
+        l_z = 2 * vh * h[..., 2] - cv
+        valid = (l_z > 0) & (vh > 0)
+        g = smith_g1(cv, a) * smith_g1(l_z.clamp_min(1e-9), a)
+        w = torch.where(valid, g * vh / (h[..., 2].clamp_min(1e-9) * cv), torch.zeros_like(vh))
+        fc = (1 - vh.clamp(0, 1)) ** 5
+        out[r, :, 0] = ((1 - fc) * w).mean(-1)
+        out[r, :, 1] = (fc * w).mean(-1)
+    return out.to(torch.float32)
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("CASTEX_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "castex")
+    return Path(base)
+
+
+@lru_cache(maxsize=4)
+def dfg_table(size: int = DFG_SIZE, samples: int = DFG_SAMPLES) -> torch.Tensor:
+    """The DFG table (see :func:`compute_dfg_table`), cached in memory and on disk."""
+    path = _cache_dir() / f"dfg_v{FORMAT_VERSION}_{size}_{samples}.pt"
+    if path.is_file():
+        try:
+            table = torch.load(path, weights_only=True)
+            if tuple(table.shape) == (size, size, 2):
+                return table
+        except Exception:  # a corrupt cache is recomputed, never trusted
+            pass
+    table = compute_dfg_table(size, samples)
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(table, tmp)
+    except OSError:  # read-only home: fine, just not cached
+        pass
+    return table
+
+
+def lookup_dfg(table: torch.Tensor, n_dot_v: torch.Tensor, roughness: torch.Tensor) -> torch.Tensor:
+    """Bilinear DFG lookup: ``[P]``, ``[P]`` → ``[P, 2]`` (A, B); differentiable in both arguments."""
+    nchw = table.permute(2, 0, 1).unsqueeze(0).to(n_dot_v.dtype)
+    grid = torch.stack([n_dot_v * 2 - 1, roughness * 2 - 1], -1).view(1, 1, -1, 2)
+    out = F.grid_sample(nchw, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out[0, :, 0].transpose(0, 1)
+
+
+# --- prefiltering --------------------------------------------------------------------------
+def _frame(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Orthonormal tangents ``[P, 3]`` ×2 around unit normals ``[P, 3]`` (Frisvad / Duff et al.)."""
+    sign = torch.where(n[:, 2] >= 0, 1.0, -1.0).to(n.dtype)
+    a = -1.0 / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    t = torch.stack([1 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], -1)
+    bt = torch.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], -1)
+    return t, bt
+
+
+def latlong_pyramid(img: torch.Tensor) -> list[torch.Tensor]:
+    """Box-filtered pyramid of a lat-long image ``[h, w, C]`` down to 2 × 4."""
+    chain = [img]
+    while chain[-1].shape[0] > 2:
+        cur = chain[-1].permute(2, 0, 1).unsqueeze(0)
+        chain.append(F.avg_pool2d(cur, 2, ceil_mode=True)[0].permute(1, 2, 0))
+    return chain
+
+
+def prefilter_specular(src_chain: list[torch.Tensor], roughness: float, out_hw: tuple[int, int],
+                       samples: int = 256, max_elems: int = 1 << 20) -> torch.Tensor:
+    """GGX-prefiltered lat-long ``[h, w, 3]`` at ``roughness`` (N = V = R, weights n·l).
+
+    Filtered importance sampling: each GGX sample fetches the source pyramid at the
+    level whose texel solid angle matches the sample's (1 / (N·pdf)). The same
+    sample pattern serves every output texel, so a sample's level depends on the
+    sample only: samples are batched by level, directions by chunk.
+    """
+    h, w = out_hw
+    dirs = latlong_dirs(h, w).reshape(-1, 3).to(torch.float32)  # fp32: 2x faster, error << 1e-4
+    alpha = torch.tensor(max(roughness, 1e-3) ** 2, dtype=torch.float64)
+    hl = ggx_sample_h(hammersley(samples), alpha)  # [S, 3] local, z = normal
+    n_dot_h = hl[:, 2]
+    n_dot_l = 2 * n_dot_h ** 2 - 1  # l = 2(n·h)h − n, so n·l = 2(n·h)² − 1
+    pdf_l = ggx_d(n_dot_h, alpha) / 4.0  # since v = n: pdf_l = D·(n·h) / (4 v·h) = D / 4
+    h0, w0 = src_chain[0].shape[:2]
+    texel_sa = 4 * math.pi / (h0 * w0)
+    lods = (0.5 * torch.log2((1.0 / (samples * pdf_l)) / texel_sa) + 1.0).clamp(0.0, len(src_chain) - 1.0)
+    keep = n_dot_l > 0
+    hl, n_dot_l, lods = hl[keep].to(torch.float32), n_dot_l[keep].to(torch.float32), lods[keep]
+    padded = [pad_latlong(c.to(torch.float32)) for c in src_chain]
+    l0 = torch.floor(lods).long().clamp_max(len(src_chain) - 1)
+    frac = (lods - l0).to(torch.float32)
+    out = torch.zeros((dirs.shape[0], 3), dtype=torch.float32)
+    for level in torch.unique(l0).tolist():
+        sel = torch.nonzero(l0 == level).squeeze(1)
+        hs, wl, fr = hl[sel], n_dot_l[sel], frac[sel]
+        chunk = max(1, max_elems // len(sel))
+        for start in range(0, dirs.shape[0], chunk):
+            n = dirs[start:start + chunk]
+            t, b = _frame(n)
+            hv = hs[None, :, 0:1] * t[:, None] + hs[None, :, 1:2] * b[:, None] + hs[None, :, 2:3] * n[:, None]
+            l_dir = (2 * hs[None, :, 2:3] * hv - n[:, None]).reshape(-1, 3)  # [n·s, 3]
+            val = sample_padded(padded[level], l_dir).view(n.shape[0], len(sel), 3)
+            if level + 1 < len(padded):
+                val_hi = sample_padded(padded[level + 1], l_dir).view(n.shape[0], len(sel), 3)
+                val = val + fr[None, :, None] * (val_hi - val)
+            out[start:start + chunk] += (val * wl[None, :, None]).sum(1)
+    return (out / n_dot_l.sum()).view(h, w, 3)
+
+
+def compute_irradiance(src: torch.Tensor, out_hw: tuple[int, int] = (32, 64), src_h: int = 64,
+                       chunk: int = 512) -> torch.Tensor:
+    """``[h, w, 3]`` irradiance / π: (1/π) ∫ L(l) max(n·l, 0) dl by dense quadrature.
+
+    The source is box-filtered to ``src_h × 2·src_h`` first (the cosine lobe is
+    broad); the weights are normalised by their own sum so a constant sky is
+    reproduced exactly (the quadrature's only error is then its smoothing).
+    """
+    chain = latlong_pyramid(src.to(torch.float64))
+    level = next((c for c in chain if c.shape[0] <= src_h), chain[-1])
+    hs, ws = level.shape[:2]
+    ldirs = latlong_dirs(hs, ws).reshape(-1, 3)
+    sa = latlong_solid_angles(hs, ws).expand(hs, ws).reshape(-1)
+    radiance = level.reshape(-1, 3)
+    h, w = out_hw
+    ndirs = latlong_dirs(h, w).reshape(-1, 3)
+    out = torch.zeros((ndirs.shape[0], 3), dtype=torch.float64)
+    for start in range(0, ndirs.shape[0], chunk):
+        cos = (ndirs[start:start + chunk] @ ldirs.T).clamp_min(0.0) * sa  # [n, L]
+        out[start:start + chunk] = (cos @ radiance) / cos.sum(-1, keepdim=True)
+    return out.view(h, w, 3).to(torch.float32)
+
+
+def mip_roughness(num_levels: int) -> list[float]:
+    """Roughness of each specular level: 0.08 … 0.5 linearly over all but the last, 1.0 at the last."""
+    n = num_levels - 1
+    return [MIN_ROUGHNESS + (MAX_ROUGHNESS - MIN_ROUGHNESS) * i / max(n - 1, 1) for i in range(n)] + [1.0]
+
+
+def roughness_to_level(roughness: torch.Tensor, num_levels: int) -> torch.Tensor:
+    """Continuous mip level for a roughness (inverse of :func:`mip_roughness`, piecewise linear)."""
+    top = num_levels - 2
+    lo = (roughness.clamp(MIN_ROUGHNESS, MAX_ROUGHNESS) - MIN_ROUGHNESS) / (MAX_ROUGHNESS - MIN_ROUGHNESS) * top
+    hi = (roughness.clamp(MAX_ROUGHNESS, 1.0) - MAX_ROUGHNESS) / (1.0 - MAX_ROUGHNESS) + top
+    return torch.where(roughness < MAX_ROUGHNESS, lo, hi)
+
+
+def rotation_y(deg: torch.Tensor) -> torch.Tensor:
+    """``[B, 3, 3]`` rotations about +Y by ``deg [B]`` (right-handed)."""
+    a = torch.deg2rad(deg.to(torch.float32))
+    c, s = torch.cos(a), torch.sin(a)
+    z, o = torch.zeros_like(a), torch.ones_like(a)
+    return torch.stack([c, z, s, z, o, z, -s, z, c], -1).view(-1, 3, 3)
+
+
+# --- the light -----------------------------------------------------------------------------
+@dataclass
+class EnvLight:
+    """A prefiltered environment light (see module docstring).
+
+    specular: levels ``[h_k, w_k, 3]`` (roughness :func:`mip_roughness`); irradiance
+    ``[h, w, 3]`` (already divided by π); dfg ``[S, S, 2]``; ``scale`` multiplies all
+    radiance at lookup; ``meta`` records where it came from.
+    """
+
+    specular: list[torch.Tensor]
+    irradiance: torch.Tensor
+    dfg: torch.Tensor
+    scale: float = 1.0
+    meta: dict[str, Any] = field(default_factory=dict)
+    _padded: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    def _pad(self, key: str, img: torch.Tensor) -> torch.Tensor:
+        if key not in self._padded:
+            self._padded[key] = pad_latlong(img)
+        return self._padded[key]
+
+    # --- construction ----------------------------------------------------------
+    @classmethod
+    def from_latlong(cls, image: torch.Tensor | np.ndarray, scale: float = 1.0, *, base_height: int = 128,
+                     num_levels: int = 6, samples: int | None = None, device: torch.device | str = "cpu",
+                     meta: dict[str, Any] | None = None) -> "EnvLight":
+        """Prefilter a linear lat-long radiance image ``[H, W, 3]`` (W = 2H)."""
+        img = torch.as_tensor(np.asarray(image, dtype=np.float32)).to(torch.float32)
+        if img.ndim != 3 or img.shape[2] < 3 or img.shape[1] < 2:
+            raise ValueError(f"lat-long image must be [H, W, 3], got {tuple(img.shape)}")
+        img = img[..., :3].clamp_min(0.0)
+        img = torch.nan_to_num(img, nan=0.0, posinf=0.0)
+        chain = latlong_pyramid(img)
+        rough = mip_roughness(num_levels)
+        specular = []
+        for k, r in enumerate(rough):
+            hk = max(base_height >> k, 16) if k < num_levels - 1 else 16
+            # sharp levels are large and need few filtered samples; rough ones are small and get many
+            n_samples = samples or int(min(1024, max(64, 2 ** 21 // (2 * hk * hk))))
+            specular.append(prefilter_specular(chain, r, (hk, 2 * hk), samples=n_samples))
+        irradiance = compute_irradiance(img)
+        light = cls(specular, irradiance, dfg_table(), float(scale),
+                    {"source_shape": list(img.shape), "spec_roughness": rough, **(meta or {})})
+        return light.to(device)
+
+    @classmethod
+    def from_file(cls, path: str | Path, scale: float = 1.0, device: torch.device | str = "cpu",
+                  cache: bool = True, **kwargs: Any) -> "EnvLight":
+        """Read an HDR/EXR lat-long map with OpenImageIO and prefilter it.
+
+        With ``cache`` the prefiltered light is kept under the cache folder
+        (``$CASTEX_CACHE_DIR`` or ``~/.cache/castex``), keyed by the file's content and
+        the prefilter settings, so the same map is prefiltered once per machine.
+        """
+        from ..io import sha256_file
+
+        path = Path(path)
+        image = read_envmap(path)  # validates the file even when cached
+        key = hashlib.sha256(f"{sha256_file(path)}|{FORMAT_VERSION}|{DFG_SIZE}|{DFG_SAMPLES}|"
+                             f"{sorted(kwargs.items())}".encode()).hexdigest()[:16]
+        cached = _cache_dir() / f"light_{key}.pt"
+        if cache and cached.is_file():
+            try:
+                return cls.load(cached, device=device).with_scale(scale)
+            except InputError:
+                pass
+        light = cls.from_latlong(image, 1.0, meta={"source": str(path)}, **kwargs)
+        if cache:
+            try:
+                light.save(cached)
+            except OSError:
+                pass
+        return light.with_scale(scale).to(device)
+
+    @classmethod
+    def default(cls, scale: float = 1.0, device: torch.device | str = "cpu") -> "EnvLight":
+        """A built-in procedural studio light (no file needed), cached on disk."""
+        return _default_light().with_scale(scale).to(device)
+
+    @classmethod
+    def uniform(cls, radiance: float = 1.0, device: torch.device | str = "cpu") -> "EnvLight":
+        """A constant sky of ``radiance`` (the white-furnace light)."""
+        return cls.from_latlong(torch.full((16, 32, 3), float(radiance)), 1.0, base_height=16, samples=64,
+                                device=device, meta={"source": f"uniform {radiance}"})
+
+    def with_scale(self, scale: float) -> "EnvLight":
+        return EnvLight(self.specular, self.irradiance, self.dfg, float(scale), dict(self.meta))
+
+    def to(self, device: torch.device | str) -> "EnvLight":
+        return EnvLight([s.to(device) for s in self.specular], self.irradiance.to(device), self.dfg.to(device),
+                        self.scale, dict(self.meta))
+
+    @property
+    def device(self) -> torch.device:
+        return self.irradiance.device
+
+    # --- on-disk form ------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        with atomic_path(path) as tmp:
+            torch.save({"version": FORMAT_VERSION, "specular": [s.cpu() for s in self.specular],
+                        "irradiance": self.irradiance.cpu(), "dfg": self.dfg.cpu(), "scale": self.scale,
+                        "meta": self.meta}, tmp)
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | Path, device: torch.device | str = "cpu") -> "EnvLight":
+        path = Path(path)
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=True)
+            if data.get("version") != FORMAT_VERSION:
+                raise ValueError(f"format version {data.get('version')} != {FORMAT_VERSION}")
+            light = cls(list(data["specular"]), data["irradiance"], data["dfg"], float(data["scale"]),
+                        dict(data["meta"]))
+        except Exception as exc:
+            raise InputError(f"not a castex light file ({exc})", path=path,
+                             hint="rerun prepare_light (delete the light/ folder of the run)") from exc
+        return light.to(device)
+
+    # --- lookups (differentiable w.r.t. directions and roughness) --------------------
+    def diffuse(self, n: torch.Tensor) -> torch.Tensor:
+        """Irradiance/π ``[P, 3]`` around unit normals ``[P, 3]`` (world, already rotated)."""
+        return sample_padded(self._pad("irr", self.irradiance), n) * self.scale
+
+    def specular_radiance(self, r: torch.Tensor, roughness: torch.Tensor) -> torch.Tensor:
+        """Prefiltered radiance ``[P, 3]`` in reflected directions ``r [P, 3]`` at ``roughness [P]``."""
+        n_levels = len(self.specular)
+        level = roughness_to_level(roughness, n_levels)
+        l0 = torch.floor(level).detach().long().clamp(0, n_levels - 2)
+        frac = (level - l0.to(level.dtype)).unsqueeze(-1)
+        out = torch.zeros((r.shape[0], 3), dtype=r.dtype, device=r.device)
+        for k in range(n_levels - 1):
+            sel = torch.nonzero(l0 == k).squeeze(1)
+            if sel.numel() == 0:
+                continue
+            lo = sample_padded(self._pad(f"spec{k}", self.specular[k]), r[sel])
+            hi = sample_padded(self._pad(f"spec{k + 1}", self.specular[k + 1]), r[sel])
+            f = frac[sel]
+            out = out.index_put((sel,), (1 - f) * lo + f * hi)
+        return out * self.scale
+
+    def radiance(self, d: torch.Tensor) -> torch.Tensor:
+        """The sharpest level (roughness 0.08) in directions ``d [P, 3]`` — for checks and backgrounds."""
+        return sample_padded(self._pad("spec0", self.specular[0]), d) * self.scale
+
+
+def read_envmap(path: str | Path) -> np.ndarray:
+    """``[H, W, 3]`` float32 linear radiance from an HDR/EXR (any OpenImageIO format)."""
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("environment map not found", path=path, hint="pass an existing .hdr or .exr file")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise InputError(f"OpenImageIO cannot read it ({oiio.geterror()})", path=path,
+                         hint="use a Radiance .hdr or OpenEXR .exr lat-long map")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, min(spec.nchannels, 3), oiio.FLOAT)
+    finally:
+        inp.close()
+    if pixels is None:
+        raise InputError(f"reading pixels failed ({oiio.geterror()})", path=path)
+    img = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, -1)
+    if img.shape[2] == 1:
+        img = np.repeat(img, 3, axis=2)
+    if abs(spec.width - 2 * spec.height) > 1:
+        raise InputError(f"environment map is {spec.width}×{spec.height}, not a 2:1 lat-long image", path=path,
+                         hint="convert cube maps or other layouts to equirectangular (2:1) first")
+    if not np.isfinite(img).all():
+        img = np.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0)
+    return img
+
+
+def procedural_studio(h: int = 128) -> torch.Tensor:
+    """``[h, 2h, 3]`` a soft studio: warm key light upper front-right, cool fill left, sky/floor gradient."""
+    d = latlong_dirs(h, 2 * h)
+    y = d[..., 1]
+    sky = torch.tensor([0.55, 0.6, 0.7], dtype=torch.float64)
+    horizon = torch.tensor([0.8, 0.8, 0.8], dtype=torch.float64)
+    ground = torch.tensor([0.25, 0.22, 0.2], dtype=torch.float64)
+    t_up = y.clamp_min(0)[..., None]
+    t_dn = (-y).clamp_min(0)[..., None]
+    img = horizon * (1 - t_up - t_dn) + sky * t_up + ground * t_dn
+
+    def lobe(az_deg, el_deg, width_deg, colour):
+        a, e = math.radians(az_deg), math.radians(el_deg)
+        c = torch.tensor([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)], dtype=torch.float64)
+        cosang = (d * c).sum(-1)
+        k = 1.0 / (1 - math.cos(math.radians(width_deg)))
+        return torch.exp((cosang - 1) * k)[..., None] * torch.tensor(colour, dtype=torch.float64)
+
+    img = img + lobe(40, 45, 15, [6.0, 5.6, 5.0]) + lobe(-70, 20, 25, [1.2, 1.3, 1.5]) + lobe(180, 30, 20, [2.0, 2.0, 2.0])
+    return img.to(torch.float32)
+
+
+@lru_cache(maxsize=1)
+def _default_light() -> EnvLight:
+    key = hashlib.sha256(f"studio-v{FORMAT_VERSION}-{DFG_SIZE}-{DFG_SAMPLES}".encode()).hexdigest()[:12]
+    path = _cache_dir() / f"studio_light_{key}.pt"
+    if path.is_file():
+        try:
+            return EnvLight.load(path)
+        except InputError:
+            pass
+    light = EnvLight.from_latlong(procedural_studio(), 1.0, meta={"source": "castex built-in studio"})
+    try:
+        light.save(path)
+    except OSError:
+        pass
+    return light

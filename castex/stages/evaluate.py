@@ -1,0 +1,102 @@
+"""Evaluate stage: render a textured GLB with the paper's protocol (Blender Cycles).
+
+File in: a GLB (``RUN/asset.glb`` or a ground-truth asset). Files out, under
+``out_dir``::
+
+    eval/views/view_00.png … view_19.png   RGBA 512², transparent background
+    eval/render.json, eval/job.json, eval/blender.log   Blender's own report, job and log
+    eval/studio_builtin_512.hdr            only when no HDRI is configured
+    eval/eval.json                         the stage report, written last
+
+The protocol (DESIGN §4, :mod:`castex.eval.blender_render`): 20 views at
+distance 1.4 around the object normalized to unit extent, 35 mm lens, HDRI at
+strength 0.7, Cycles 32 samples + OpenImageDenoise, 512², transparent film.
+FID/KID need a *set* of assets and are computed by ``castex eval`` /
+:mod:`castex.eval.library` over many such folders, not here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ..config import EvalConfig
+from ..errors import InputError
+from ..eval.blender import render_glb
+from ..eval.protocol import load_views, resolve_hdri, view_names
+from ..io import read_json, sha256_file
+from . import finish_stage, start_stage
+
+REPORT_NAME = "eval.json"
+
+
+def protocol_settings(cfg: EvalConfig) -> dict[str, Any]:
+    """The settings that decide what the renders look like (compared to reuse earlier renders)."""
+    views, distance = load_views(cfg.views_file)
+    return {
+        "views": [[v.azimuth_deg, v.elevation_deg] for v in views],
+        "distance": cfg.distance or distance,
+        "hdri": cfg.hdri, "strength": cfg.strength, "hdri_rotation_deg": cfg.hdri_rotation_deg,
+        "samples": cfg.samples, "denoise": cfg.denoise, "resolution": cfg.resolution,
+        "view_transform": cfg.view_transform,
+    }
+
+
+def is_current(glb: Path, cfg: EvalConfig, out_dir: Path) -> bool:
+    """True when ``out_dir/eval`` already holds renders of this very GLB with these settings."""
+    report_path = Path(out_dir) / "eval" / REPORT_NAME
+    if not report_path.is_file() or not Path(glb).is_file():
+        return False
+    try:
+        rep = read_json(report_path)
+        same = (rep["inputs"]["glb"]["sha256"] == sha256_file(glb) and rep["protocol"] == protocol_settings(cfg))
+        return same and all((Path(out_dir) / "eval" / "views" / n).is_file() for n in rep["views"])
+    except (KeyError, TypeError, ValueError, OSError):
+        return False
+
+
+def view_files(out_dir: Path) -> list[Path]:
+    """The rendered view PNGs of a finished evaluate stage (in view order)."""
+    report_path = Path(out_dir) / "eval" / REPORT_NAME
+    if not report_path.is_file():
+        raise InputError("no evaluation renders here (eval/eval.json missing)", path=out_dir,
+                         hint="run the evaluate stage (castex eval renders what is missing)")
+    rep = read_json(report_path)
+    return [Path(out_dir) / "eval" / "views" / n for n in rep["views"]]
+
+
+def run(glb: Path, cfg: EvalConfig, out_dir: Path) -> dict:
+    """Render ``glb`` from the protocol's views into ``out_dir/eval/views``; → the report (eval.json)."""
+    glb = Path(glb)
+    if not glb.is_file():
+        raise InputError("GLB to evaluate not found", path=glb, hint="run the export stage first (it writes asset.glb)")
+    eval_dir = Path(out_dir) / "eval"
+    report_path = eval_dir / REPORT_NAME
+    started = start_stage(report_path)
+    views, distance = load_views(cfg.views_file)
+    names = view_names(len(views))
+    hdri, light = resolve_hdri(cfg.hdri, eval_dir)
+    views_dir = eval_dir / "views"
+    for stale in views_dir.glob("view_*.png") if views_dir.is_dir() else []:
+        if stale.name not in names:
+            stale.unlink()
+    blender = render_glb(
+        glb, views_dir, views, distance=cfg.distance or distance, hdri=hdri, strength=cfg.strength,
+        hdri_rotation_deg=cfg.hdri_rotation_deg, resolution=cfg.resolution, samples=cfg.samples,
+        denoise=cfg.denoise, device=cfg.device, view_transform=cfg.view_transform, names=names,
+        blender_python=cfg.blender_python, timeout_s=cfg.render_timeout_s, work_dir=eval_dir,
+    )
+    body = {
+        "views": names,
+        "light": light,
+        "builtin_light": cfg.hdri is None,
+        "protocol": protocol_settings(cfg),
+        "blender": blender.get("blender"),
+        "device": blender.get("device"),
+        "render_seconds": round(float(blender.get("total_s", 0.0)), 3),
+        "seconds_per_view": [round(float(t), 3) for t in blender.get("render_s", [])],
+        "normalize": blender.get("normalize"),
+    }
+    outputs = {n: views_dir / n for n in names}
+    finish_stage(report_path, "evaluate", {"glb": glb, "hdri": hdri}, outputs, started, body)
+    return read_json(report_path)

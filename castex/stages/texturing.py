@@ -1,0 +1,159 @@
+"""What stage I, stage II and refine share: set-up of renderer and guidance, the
+optimization call, and the stage's outputs (``maps.pt`` + a JSON report last).
+
+Pure functions, files in → files out; no Prefect.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from .. import __version__, plugins
+from ..config import CastexConfig, GuidanceConfig, OptimConfig, RenderConfig
+from ..errors import InputError
+from ..io import sha256_file, sha256_text, write_json_atomic
+from ..mesh import MeshData
+from ..optimize import ViewBatch, optimize_textures, resolve_device
+from ..textures import PBRMaps
+
+log = logging.getLogger(__name__)
+
+
+def maps_from_material(mesh: MeshData, size: int | None, roughness: float, metallic: float,
+                       source: str | Path) -> PBRMaps:
+    """PBR maps from a mesh's own base-colour texture (sRGB file → linear kd)."""
+    from ..render.encoding import srgb_to_linear
+
+    image = mesh.textures.get("base_color")
+    if image is None:
+        raise InputError("has no base-colour texture to use as the reference",
+                         path=source, hint="give a mesh whose material has map_Kd / baseColorTexture")
+    kd = torch.from_numpy(image[..., :3].astype("float32") / 255.0)
+    if size is not None and tuple(kd.shape[:2]) != (size, size):
+        kd = torch.nn.functional.interpolate(kd.permute(2, 0, 1)[None], size=(size, size), mode="bilinear",
+                                             antialias=True, align_corners=False)[0].permute(1, 2, 0)
+    kd = srgb_to_linear(kd.clamp(0, 1))
+    maps = PBRMaps.constant(tuple(kd.shape[:2]), roughness=roughness, metallic=metallic)
+    maps.kd.copy_(kd)
+    return maps
+
+
+def reference_target_fn(gcfg: GuidanceConfig, mesh: MeshData, render_cfg: RenderConfig, light,
+                        device: torch.device) -> Callable[[ViewBatch, int], torch.Tensor]:
+    """Targets x* for `reference` guidance: renders of a known textured mesh, same views and light.
+
+    Uses ``gcfg.reference_mesh`` (normalized like the preprocess stage does) or,
+    when unset, the mesh being textured with its own material.
+    """
+    from ..render import Renderer
+    from ..render.encoding import to_guidance
+
+    if gcfg.reference_mesh:
+        from ..meshio import load_mesh
+        from ..meshproc import normalize_mesh
+
+        ref_mesh = normalize_mesh(load_mesh(gcfg.reference_mesh))
+        source: str | Path = gcfg.reference_mesh
+    else:
+        ref_mesh, source = mesh, mesh.meta.get("source", "the input mesh")
+    ref_maps = maps_from_material(ref_mesh, None, gcfg.reference_roughness, gcfg.reference_metallic, source).to(device)
+    ref_renderer = Renderer(ref_mesh, light, render_cfg, device)
+
+    @torch.no_grad()
+    def target(views: ViewBatch, resolution: int) -> torch.Tensor:
+        out = ref_renderer.render(ref_maps, views.cameras, resolution,
+                                  light_rotation_deg=views.light_rotation_deg, background=views.background)
+        return to_guidance(out.rgb)
+
+    return target
+
+
+def build_guidance(gcfg: GuidanceConfig, stage: int, device: torch.device, *, mesh: MeshData,
+                   render_cfg: RenderConfig, light) -> Any:
+    factory = plugins.get("guidance", gcfg.name)
+    kwargs: dict[str, Any] = {}
+    if gcfg.name == "reference":
+        kwargs["target_fn"] = reference_target_fn(gcfg, mesh, render_cfg, light, device)
+    return factory(gcfg, stage, device, **kwargs)
+
+
+def stage_run_key(stage_name: str, inputs: dict[str, Path], cfg: CastexConfig, opt_cfg: OptimConfig) -> str:
+    """Identifies one stage's inputs + configuration: a checkpoint is resumed only under the same key."""
+    payload = {
+        "stage": stage_name,
+        "version": __version__,
+        "inputs": {k: sha256_file(p) for k, p in sorted(inputs.items())},
+        "optim": opt_cfg.model_dump(mode="json"),
+        "render": cfg.render.model_dump(mode="json"),
+        "texture": cfg.texture.model_dump(mode="json"),
+        "seed": cfg.seed,
+    }
+    return sha256_text(json.dumps(payload, sort_keys=True))
+
+
+def run_optimization_stage(
+    stage_name: str,
+    stage: int,
+    *,
+    uv_mesh: Path,
+    embeddings: Path,
+    light: Path,
+    init_maps: PBRMaps,
+    condition_maps: PBRMaps | None,
+    opt_cfg: OptimConfig,
+    cfg: CastexConfig,
+    out_dir: Path,
+    extra_inputs: dict[str, Path] | None = None,
+    resume: bool = True,
+    progress: bool = True,
+) -> dict[str, str]:
+    """Shared body of stage I / stage II / refine: writes ``<stage>/maps.pt`` and ``<stage>/<stage>.json``."""
+    from ..guidance.base import PromptEmbeddings
+    from ..render import Renderer
+    from ..render.light import EnvLight
+
+    stage_dir = Path(out_dir) / stage_name
+    report_path = stage_dir / f"{stage_name}.json"
+    report_path.unlink(missing_ok=True)  # a stage is finished iff its report exists
+    device = resolve_device(cfg.render.device)
+    inputs = {"uv_mesh": Path(uv_mesh), "embeddings": Path(embeddings), "light": Path(light), **(extra_inputs or {})}
+    run_key = stage_run_key(stage_name, inputs, cfg, opt_cfg)
+
+    mesh = MeshData.load(uv_mesh)
+    env = EnvLight.load(light, device=device)
+    emb = PromptEmbeddings.load(embeddings, device=device)
+    renderer = Renderer(mesh, env, cfg.render, device)
+    guidance = build_guidance(opt_cfg.guidance, stage, device, mesh=mesh, render_cfg=cfg.render, light=env)
+    # distinct streams per stage from one user seed
+    seed = cfg.seed * 1000 + stage
+    result = optimize_textures(
+        renderer=renderer, guidance=guidance, embeddings=emb, init_maps=init_maps, cfg=opt_cfg,
+        render_cfg=cfg.render, stage_dir=stage_dir, seed=seed, run_key=run_key,
+        condition_maps=condition_maps, resume=resume, progress=progress, stage_name=stage_name,
+    )
+    maps_path = result.maps.save(stage_dir / "maps.pt")
+    losses = [h["loss"] for h in result.history if h["loss"] == h["loss"]]
+    write_json_atomic(report_path, {
+        "stage": stage_name,
+        "steps": result.steps,
+        "resumed_from_step": result.resumed_from,
+        "skipped_steps": result.skipped_steps,
+        "seconds": round(result.seconds, 3),
+        "device": str(device),
+        "guidance": opt_cfg.guidance.name,
+        "model_id": opt_cfg.guidance.model_id,
+        "views_per_step": opt_cfg.views_per_step,
+        "resolution": opt_cfg.resolution,
+        "texture_size": list(result.maps.size),
+        "trained_maps": list(opt_cfg.train_maps),
+        "final_loss": losses[-1] if losses else None,
+        "run_key": run_key,
+        "history": result.history,
+        "maps": str(maps_path),
+    })
+    return {"maps": str(maps_path), "report": str(report_path)}

@@ -1,0 +1,208 @@
+"""Shared pytest fixtures.
+
+Test data lives outside the repository, read-only, in ``../shared/data``
+(relative to the repository root). A test that needs it fails with a clear
+message when it is absent — it is never silently skipped.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+
+# Prefect reads its settings when first imported: give the whole test session one
+# private, throw-away Prefect home (ephemeral API + SQLite) before anything imports it.
+os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="castex-test-prefect-"))
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
+os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DATA_DIR = REPO_ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    """``Path`` to ``../shared/data``; fails (not skips) when it is missing."""
+    if not (DATA_DIR / "meshes").is_dir():
+        pytest.fail(
+            f"test data folder {DATA_DIR} (with meshes/) is missing: the tests read the shared, "
+            "read-only data set from ../shared/data relative to the repository root",
+            pytrace=False,
+        )
+    return DATA_DIR
+
+
+def _need(path: Path) -> Path:
+    if not path.is_file():
+        pytest.fail(f"test data file {path} is missing", pytrace=False)
+    return path
+
+
+@pytest.fixture(scope="session")
+def spot_obj(data_dir: Path) -> Path:
+    """Keenan Crane's Spot: 2930 v / 3225 vt / 5856 triangles, UVs + albedo texture."""
+    return _need(data_dir / "meshes" / "spot" / "spot.obj")
+
+
+@pytest.fixture(scope="session")
+def bob_obj(data_dir: Path) -> Path:
+    """Bob the duck: 5344 v / 5647 vt / 10688 triangles, genus 1, UVs + albedo."""
+    return _need(data_dir / "meshes" / "bob" / "bob_tri.obj")
+
+
+@pytest.fixture(scope="session")
+def blub_obj(data_dir: Path) -> Path:
+    """Blub the fish: 7106 v / 14208 triangles, no UVs."""
+    return _need(data_dir / "meshes" / "blub" / "blub_no_texture.obj")
+
+
+@pytest.fixture(scope="session")
+def tiny_cache(tmp_path_factory) -> Path:
+    """A private castex cache with the tiny IF-shaped test models built once per session.
+
+    Use with ``monkeypatch.setenv("CASTEX_CACHE", str(tiny_cache))`` so the
+    guidance loaders find ``castex/tiny-if-I`` / ``-II`` there.
+    """
+    from castex.guidance.tiny import TINY_MODEL_IDS, ensure_tiny_model
+
+    root = tmp_path_factory.mktemp("castex-cache")
+    for model_id in TINY_MODEL_IDS:
+        ensure_tiny_model(model_id, root=root / "models")
+    return root
+
+
+# --- export tests (castex/export): external tools and exported runs ----------------
+JS_DIR = REPO_ROOT / "tests" / "js"
+BPY_PYTHON = REPO_ROOT / ".venv" / "bpy" / "bin" / "python"
+
+
+def _missing_tool(what: str) -> None:
+    """Skip when a tool scripts/setup.sh installs is absent — but fail in CI, where setup ran."""
+    import os
+
+    msg = f"{what} is not installed: run `bash scripts/setup.sh` (it installs it)"
+    if os.environ.get("CI"):
+        pytest.fail(msg, pytrace=False)
+    pytest.skip(msg)
+
+
+@pytest.fixture(scope="session")
+def node_js_dir() -> Path:
+    """tests/js with its node_modules (gltf-validator, playwright-core) installed."""
+    import shutil
+
+    if shutil.which("node") is None:
+        _missing_tool("node (Debian nodejs)")
+    for pkg in ("gltf-validator", "playwright-core"):
+        if not (JS_DIR / "node_modules" / pkg / "package.json").is_file():
+            _missing_tool(f"npm package {pkg} (tests/js/node_modules)")
+    return JS_DIR
+
+
+@pytest.fixture(scope="session")
+def gltf_validate(node_js_dir: Path):
+    """``validate(*paths) -> list[report]``: the Khronos glTF validator run with node."""
+    import json
+    import subprocess
+
+    def validate(*paths: Path) -> list[dict]:
+        proc = subprocess.run(["node", str(node_js_dir / "validate_gltf.cjs"), *map(str, paths)],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, f"gltf-validator failed to run: {proc.stderr[-2000:]}"
+        return json.loads(proc.stdout)
+
+    return validate
+
+
+@pytest.fixture(scope="session")
+def bpy_python() -> Path:
+    """A Python with Blender's ``bpy`` (own venv: bpy pins numpy 1.26, castex uses numpy 2)."""
+    import os
+
+    path = Path(os.environ.get("CASTEX_BPY_PYTHON", BPY_PYTHON))
+    if not path.is_file():
+        _missing_tool(f"Blender's bpy (expected a venv python at {path})")
+    return path
+
+
+def make_test_maps(size: int, seed: int = 0):
+    """Deterministic, non-trivial PBR maps ``size``² (smooth colour, gradient, checker, tilted normals)."""
+    import math
+
+    import torch
+
+    from castex.textures import PBRMaps
+
+    y, x = torch.meshgrid(torch.linspace(0, 1, size), torch.linspace(0, 1, size), indexing="ij")
+    kd = torch.stack([0.5 + 0.4 * torch.sin(2 * math.pi * (3 * x + seed)),
+                      0.5 + 0.4 * torch.cos(2 * math.pi * 2 * y),
+                      0.3 + 0.6 * x * y], dim=-1)
+    rough = (0.05 + 0.9 * x)[..., None]
+    metal = (((x * 8).floor() + (y * 8).floor()) % 2 * 0.8 + 0.1)[..., None]
+    n = torch.stack([0.3 * torch.sin(2 * math.pi * 4 * x), 0.3 * torch.cos(2 * math.pi * 4 * y), torch.ones_like(x)], -1)
+    return PBRMaps(kd, rough, metal, n / n.norm(dim=-1, keepdim=True))
+
+
+@pytest.fixture(scope="session")
+def export_runs(tmp_path_factory, spot_obj: Path, blub_obj: Path) -> dict:
+    """Spot (UVs kept) and Blub (xatlas atlas) through load → preprocess → unwrap → export at 256².
+
+    ``{"spot": {...}, "blub": {...}}`` each with ``run`` (run folder), ``source``,
+    ``outputs`` (the export stage's ``{name: path}``), ``maps`` (the PBRMaps saved).
+    Previews are off here (tests/test_export_previews.py renders them).
+    """
+    from castex.config import load_config
+    from castex.stages import export, load, preprocess, unwrap
+
+    cfg = load_config("smoke")
+    runs = {}
+    for name, src, mode in (("spot", spot_obj, "keep"), ("blub", blub_obj, "auto")):
+        run = tmp_path_factory.mktemp(f"export-{name}")
+        a = load.run(src, run)
+        b = preprocess.run(a["mesh"], cfg.mesh, run)
+        c = unwrap.run(b["mesh"], cfg.unwrap.model_copy(update={"mode": mode}), 256, run)
+        maps = make_test_maps(256, seed=len(name))
+        maps_path = maps.save(run / "stage_1" / "maps.pt")
+        ecfg = cfg.export.model_copy(update={"contact_sheet": False, "turntable": False})
+        out = export.run(c["mesh"], maps_path, ecfg, run, metadata={"prompt": f"a {name}", "seed": 7, "name": name})
+        runs[name] = {"run": run, "source": src, "outputs": out, "maps": maps, "uv_mesh": c["mesh"]}
+    return runs
+
+
+# --- renderer test geometry (issue #3) ------------------------------------------------
+def make_uv_sphere(n_lat: int = 32, n_lon: int = 64, radius: float = 1.0):
+    """A UV sphere with analytic normals, UVs (u = longitude, v = latitude, seam duplicated)
+    and tangents along +u (w = +1: bitangent = cross(n, t) points along +v, up).
+
+    u = 0.5 + atan2(x, z) / 2π, v = 0.5 + asin(y) / π; triangles counter-clockwise seen
+    from outside.
+    """
+    import numpy as np
+
+    from castex.mesh import MeshData
+
+    lat = np.linspace(-np.pi / 2, np.pi / 2, n_lat + 1)  # v = 0 .. 1
+    lon = np.linspace(-np.pi, np.pi, n_lon + 1)  # u = 0 .. 1
+    th, ph = np.meshgrid(lat, lon, indexing="ij")  # [n_lat+1, n_lon+1]
+    n = np.stack([np.cos(th) * np.sin(ph), np.sin(th), np.cos(th) * np.cos(ph)], -1).reshape(-1, 3)
+    uv = np.stack([(ph + np.pi) / (2 * np.pi), (th + np.pi / 2) / np.pi], -1).reshape(-1, 2)
+    t = np.stack([np.cos(ph), np.zeros_like(ph), -np.sin(ph)], -1).reshape(-1, 3)
+    idx = np.arange((n_lat + 1) * (n_lon + 1)).reshape(n_lat + 1, n_lon + 1)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    pos = n * radius
+    area = np.linalg.norm(np.cross(pos[faces[:, 1]] - pos[faces[:, 0]], pos[faces[:, 2]] - pos[faces[:, 0]]), axis=1)
+    faces = faces[area > 1e-12]  # drop the degenerate pole triangles
+    tangents = np.concatenate([t, np.ones((len(t), 1))], 1)
+    return MeshData(pos, faces, uv, n, tangents, meta={"source": "uv sphere (tests)"})
+
+
+@pytest.fixture(scope="session")
+def uv_sphere():
+    """Unit UV sphere, 32 × 64 (see :func:`make_uv_sphere`)."""
+    return make_uv_sphere()
