@@ -37,3 +37,14 @@ deployments:
     work_pool:
       name: castex-pool
       job_variables: {}
+
+  - name: evaluate-library
+    description: Blender Cycles protocol renders + FID/KID over finished runs (after the nightly library).
+    entrypoint: flows/evaluate.py:evaluate_library
+    parameters:
+      runs: ["{{ $CASTEX_LIBRARY_OUT }}"]
+      out: "{{ $CASTEX_LIBRARY_OUT }}/eval"
+      reference: "{{ $CASTEX_REFERENCE }}"
+    work_pool:
+      name: castex-pool
+      job_variables: {}

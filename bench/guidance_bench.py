@@ -6,8 +6,8 @@ Cases (each in its own subprocess so peak memory is per case):
 - ``tiny-II``: the tiny stage-II model (castex/tiny-if-II), 8 views at 256² + condition, CFG → 16
 - ``if-i-m``:  a randomly initialised UNet shaped like IF-I-M (model_channels 192 × (1,2,3,4),
   3 res blocks per level, simple cross-attention at 32/16/8, head dim 64, T5-XXL 4096-d text
-  projection, 6 output channels), 8 views at 64², CFG → 16 — the cost of a real stage-I step
-  without the gated weights.
+  projection, 6 output channels; castex.guidance.random_if), 8 views at 64², CFG → 16 — the
+  cost of a real stage-I step without the gated weights.
 
 A step is one full guidance call (resize, noise, UNet with CFG, x̂0, loss) plus the
 backward pass into the image tensor. Peak memory: ``torch.cuda.max_memory_allocated``
@@ -38,24 +38,13 @@ CASES = ("tiny-I", "tiny-II", "if-i-m")
 VIEWS = 8
 
 
-def if_i_m_kwargs() -> dict:
-    mc = 192
-    return dict(sample_size=64, in_channels=3, out_channels=6, layers_per_block=3,
-                block_out_channels=[mc, 2 * mc, 3 * mc, 4 * mc],
-                down_block_types=["ResnetDownsampleBlock2D"] + ["SimpleCrossAttnDownBlock2D"] * 3,
-                up_block_types=["SimpleCrossAttnUpBlock2D"] * 3 + ["ResnetUpsampleBlock2D"],
-                mid_block_type="UNetMidBlock2DSimpleCrossAttn", cross_attention_dim=4 * mc, encoder_hid_dim=4096,
-                attention_head_dim=64, addition_embed_type="text", addition_embed_type_num_heads=64,
-                cross_attention_norm="group_norm", resnet_time_scale_shift="scale_shift", act_fn="gelu")
-
-
-def _worker(case: str, steps: int, device_name: str) -> dict:
+def _worker(case: str, steps: int, device_name: str, views: int = VIEWS) -> dict:
     import torch
 
     from castex.config import GuidanceConfig
     from castex.guidance.base import PromptEmbeddings
-    from castex.guidance.deepfloyd import DeepFloydGuidance, IFStage, resolve_device, resolve_dtype
-    from castex.guidance.tiny import T5_DIM, build_schedulers
+    from castex.guidance.deepfloyd import DeepFloydGuidance, resolve_device, resolve_dtype
+    from castex.guidance.tiny import T5_DIM
 
     device = resolve_device(device_name)
     stage = 2 if case == "tiny-II" else 1
@@ -63,20 +52,9 @@ def _worker(case: str, steps: int, device_name: str) -> dict:
                           model_id={"tiny-I": "castex/tiny-if-I", "tiny-II": "castex/tiny-if-II"}.get(case, "random/IF-I-M"))
     t0 = time.perf_counter()
     if case == "if-i-m":
-        from diffusers import UNet2DConditionModel
+        from castex.guidance.random_if import random_if_stage_1
 
-        dtype = resolve_dtype("auto", device)
-        torch.manual_seed(0)
-        with torch.device("meta"):
-            unet = UNet2DConditionModel(**if_i_m_kwargs())
-        unet = unet.to_empty(device=device)
-        with torch.no_grad():  # random weights, variance-preserving-ish, no real init cost
-            for p in unet.parameters():
-                p.normal_(0.0, 0.02 if p.ndim > 1 else 0.0)
-        unet = unet.to(dtype).eval().requires_grad_(False)
-        if device.type == "cuda":
-            unet.to(memory_format=torch.channels_last)
-        model = IFStage("random/IF-I-M", Path("."), 1, unet, build_schedulers(1)["scheduler"], None, device, dtype)
+        model = random_if_stage_1("M", device, resolve_dtype("auto", device))
         guidance = DeepFloydGuidance(gcfg, 1, device, model=model)
         dim = 4096
     else:
@@ -89,9 +67,9 @@ def _worker(case: str, steps: int, device_name: str) -> dict:
     emb = PromptEmbeddings("bench", gcfg.model_id, {n: torch.randn(77, dim, generator=g) for n in names},
                            torch.randn(77, dim, generator=g))
     res = guidance.resolution
-    images = torch.rand(VIEWS, 3, res, res, generator=g, device="cpu").to(device).requires_grad_(True)
-    condition = torch.rand(VIEWS, 3, res, res, generator=g).to(device) if stage == 2 else None
-    az, el = torch.rand(VIEWS, generator=g) * 360, torch.rand(VIEWS, generator=g) * 120 - 60
+    images = torch.rand(views, 3, res, res, generator=g, device="cpu").to(device).requires_grad_(True)
+    condition = torch.rand(views, 3, res, res, generator=g).to(device) if stage == 2 else None
+    az, el = torch.rand(views, generator=g) * 360, torch.rand(views, generator=g) * 120 - 60
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
 
@@ -118,7 +96,7 @@ def _worker(case: str, steps: int, device_name: str) -> dict:
         peak_kind = "peak RSS"
     times.sort()
     return {"case": case, "device": str(device), "dtype": str(guidance.model.dtype).replace("torch.", ""),
-            "params_M": round(params / 1e6, 2), "views": VIEWS, "unet_batch": 2 * VIEWS, "resolution": res,
+            "params_M": round(params / 1e6, 2), "views": views, "unet_batch": 2 * views, "resolution": res,
             "steps": steps, "s_per_step_median": round(times[len(times) // 2], 4),
             "s_per_step_mean": round(sum(times) / len(times), 4), "s_per_step_min": round(times[0], 4),
             "load_s": round(load_s, 2), "peak_MiB": round(peak, 1), "peak_kind": peak_kind,
@@ -154,16 +132,18 @@ def commit() -> str:
         return "unknown"
 
 
-def section(rows: list[dict], steps: int) -> str:
+def section(rows: list[dict], steps: int, views: int = VIEWS) -> str:
     lines = [
         "## Guidance",
         "",
         f"- date: {dt.datetime.now(dt.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- machine: {machine()}",
         f"- commit: {commit()}",
-        f"- command: `python bench/guidance_bench.py --steps {steps}`",
+        f"- load average at the end (1/5/15 min): {' / '.join(f'{x:.1f}' for x in os.getloadavg())} "
+        f"(other jobs share this machine; timings are inflated when it exceeds the core count)",
+        f"- command: `python bench/guidance_bench.py --steps {steps} --views {views}`",
         f"- a step = guidance call (resize, noise, UNet with CFG, x̂0, loss) + backward into the renders; "
-        f"{VIEWS} views, CFG doubles the UNet batch; median of {steps} timed steps after 1 warm-up",
+        f"{views} views, CFG doubles the UNet batch; median of {steps} timed steps after 1 warm-up",
         "",
         "| case | device | dtype | UNet params (M) | UNet batch × res | s/step (median) | s/step (min) | peak memory (MiB) |",
         "|---|---|---|---|---|---|---|---|",
@@ -195,12 +175,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--views", type=int, default=VIEWS, help="views per step (the UNet batch is twice this)")
     ap.add_argument("--results", type=Path, default=REPO / "bench" / "RESULTS.md")
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        print(json.dumps(_worker(args.worker, args.steps, args.device)))
+        print(json.dumps(_worker(args.worker, args.steps, args.device, args.views)))
         return 0
     rows = []
     cache = os.environ.get("CASTEX_CACHE") or tempfile.mkdtemp(prefix="castex-bench-cache-")
@@ -208,14 +189,14 @@ def main(argv: list[str] | None = None) -> int:
         if case not in CASES:
             ap.error(f"unknown case {case!r}; cases: {', '.join(CASES)}")
         proc = subprocess.run([sys.executable, __file__, "--worker", case, "--steps", str(args.steps),
-                               "--device", args.device], capture_output=True, text=True,
+                               "--device", args.device, "--views", str(args.views)], capture_output=True, text=True,
                               env={**os.environ, "CASTEX_CACHE": cache})
         if proc.returncode != 0:
             rows.append({"case": case, "error": proc.stderr.strip().splitlines()[-1][:200] if proc.stderr else "?"})
         else:
             rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), flush=True)
-    text = section(rows, args.steps)
+    text = section(rows, args.steps, args.views)
     print(text)
     if not args.no_write:
         append_section(args.results, text)

@@ -127,9 +127,69 @@ def render(
     envmap: Optional[Path] = typer.Option(None, "--envmap", help="HDR/EXR environment map (default: built-in studio light)"),
     views: str = typer.Option("eval", "--views", help="'eval' for the 20 evaluation views, or a number of random views"),
     resolution: int = typer.Option(512, "--resolution", help="image size in pixels"),
+    scale: float = typer.Option(1.0, "--scale", help="environment light intensity"),
+    background: tuple[float, float, float] = typer.Option((1.0, 1.0, 1.0), "--background", help="linear RGB background"),
+    supersample: int = typer.Option(2, "--supersample", help="antialiasing: samples per pixel side"),
+    seed: int = typer.Option(0, "--seed", help="seed for --views N"),
+    device: str = typer.Option("auto", "--device", help="auto, cpu, cuda"),
+    rasterizer: str = typer.Option("auto", "--rasterizer", help="auto, embree, nvdiffrast, torch"),
 ) -> None:
     """Render a mesh with its textures to PNG images with castex's own renderer."""
-    _not_yet("render", 3)
+    import torch
+
+    from .camera import eval_cameras, sample_training_cameras
+    from .config import RenderConfig, UnwrapConfig
+    from .errors import ConfigError
+    from .io import write_json_atomic
+    from .meshio import load_mesh
+    from .meshproc import normalize_mesh
+    from .render import Renderer
+    from .render.light import EnvLight
+    from .render.preview import maps_from_material, maps_from_path, write_png
+
+    if resolution < 8 or resolution > 4096:
+        raise ConfigError(f"--resolution {resolution} is out of range", hint="use 8 … 4096")
+    try:
+        cfg = RenderConfig(device=device, rasterizer=rasterizer, supersample=supersample)
+    except ValueError as exc:  # pydantic's ValidationError is a ValueError
+        raise ConfigError(f"invalid render option: {exc}") from None
+    mesh_data = normalize_mesh(load_mesh(mesh))
+    if mesh_data.uvs is None:
+        if textures is not None:
+            raise ConfigError("the mesh has no UVs, so --textures cannot be mapped onto it", path=mesh,
+                              hint="render the textured asset castex exported (asset.glb / asset.obj) instead")
+        from .unwrap import unwrap_mesh
+
+        mesh_data, _ = unwrap_mesh(mesh_data, UnwrapConfig(mode="xatlas"), 1024)
+    maps = maps_from_path(textures) if textures is not None else maps_from_material(mesh_data)
+    if views == "eval":
+        cams = eval_cameras(extent=2.0)
+    else:
+        try:
+            n = int(views)
+        except ValueError:
+            raise ConfigError(f"--views {views!r} is neither 'eval' nor a number") from None
+        if n < 1:
+            raise ConfigError("--views must be at least 1")
+        cams = sample_training_cameras(n, cfg, torch.Generator().manual_seed(seed))
+    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
+    light = EnvLight.from_file(envmap, scale=scale, device=dev) if envmap else EnvLight.default(scale=scale, device=dev)
+    renderer = Renderer(mesh_data, light, cfg, dev)
+    maps = maps.to(dev)
+    bg = torch.tensor(background, dtype=torch.float32)
+    written = []
+    with torch.no_grad():
+        for i in range(len(cams)):
+            out_i = renderer.render(maps, cams[i], resolution, background=bg)
+            written.append(write_png(out / f"view_{i:03d}.png", out_i.rgb[0]))
+    write_json_atomic(out / "views.json", {
+        "mesh": str(mesh), "textures": str(textures) if textures else "mesh material",
+        "envmap": str(envmap) if envmap else "builtin:studio", "resolution": resolution,
+        "rasterizer": renderer.backend_name, "device": str(dev),
+        "views": [{"file": p.name, "azimuth_deg": float(cams.azimuth_deg[i]), "elevation_deg": float(cams.elevation_deg[i]),
+                   "eye": cams.eye[i].tolist(), "fov_deg": float(cams.fov_deg[i])} for i, p in enumerate(written)],
+    })
+    typer.echo(f"wrote {len(written)} renders to {out}")
 
 
 @app.command()
@@ -213,7 +273,7 @@ def refine(
 @friendly_errors
 def export_cmd(
     source: Path = typer.Argument(..., help="run folder or a maps checkpoint (.pt)"),
-    out: Path = typer.Option(..., "-o", "--out"),
+    out: Path = typer.Option(..., "-o", "--out", help="output folder"),
     formats: str = typer.Option("glb,obj,maps", "--format", help="comma-separated: glb, obj, maps"),
     mesh: Optional[Path] = typer.Option(None, "--mesh", help="UV mesh (RUN/mesh/uv.npz) for a .pt outside its run folder"),
     bit_depth: Optional[int] = typer.Option(None, "--bit-depth", help="8 or 16 for roughness/metallic/normal/ORM files"),
@@ -222,7 +282,7 @@ def export_cmd(
     size: Optional[str] = typer.Option(None, "--size", help="resample the maps: 1k, 2k, 4k or a number of texels"),
     gutter: Optional[int] = typer.Option(None, "--gutter", help="UV gutter padding in texels (default scales with size)"),
     previews: Optional[bool] = typer.Option(None, "--previews/--no-previews", help="render the contact sheet and turntable"),
-    report: bool = typer.Option(True, "--report/--no-report", help="write manifest.json's report.html"),
+    report: bool = typer.Option(True, "--report/--no-report", help="also write report.html (manifest.json is always written)"),
 ) -> None:
     """Re-export an asset from saved maps (a run folder, its maps.pt or a checkpoint)."""
     from .export.reexport import parse_formats, reexport

@@ -85,6 +85,8 @@ class GuidanceConfig(_Section):
     t_min: tuple[float, float] = Field((0.30, 0.20), description="lower end of the t window at progress 0 and 1 (fraction of T)")
     view_prompts: bool = True
     negative_prompt: str = ""
+    view_front_deg: float = Field(45.0, gt=0, lt=90, description="front/back prompt sectors: azimuth within ± this of 0°/180°")
+    view_overhead_deg: float = Field(45.0, gt=0, le=90, description="overhead/bottom prompt when |elevation| ≥ this")
     # `reference` guidance only: the closed-form model of known target renders x*
     # (DESIGN §7). Targets are renders of this mesh with its own material, with
     # roughness/metallic set to these constants, from the same camera and light.
@@ -149,7 +151,7 @@ class ExportConfig(_Section):
     turntable_elevation_deg: float = Field(20.0, ge=-89, le=89, description="camera elevation of the turntable")
     turntable_fps: int = Field(12, ge=1, le=60)
     preview_device: str = Field("auto", description="device for preview renders: auto, cpu, cuda")
-    preview_supersample: int = Field(2, ge=1, le=4, description="supersampling of the preview renders")
+    preview_supersample: int = Field(1, ge=1, le=4, description="supersampling of the preview renders (2 = smoother, 4x the render cost)")
 
 
 class EvalConfig(_Section):

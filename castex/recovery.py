@@ -39,11 +39,13 @@ def masked_psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> float:
 
 
 def ssim(a: torch.Tensor, b: torch.Tensor) -> float:
-    """Mean SSIM of ``[B, H, W, 3]`` images in [0, 1] (torchmetrics' Gaussian-window SSIM)."""
-    from torchmetrics.functional.image import structural_similarity_index_measure
+    """Mean SSIM of ``[B, H, W, 3]`` images in [0, 1] (scikit-image, Gaussian window as Wang et al.)."""
+    from skimage.metrics import structural_similarity
 
-    return float(structural_similarity_index_measure(a.permute(0, 3, 1, 2).double(), b.permute(0, 3, 1, 2).double(),
-                                                      data_range=1.0))
+    scores = [structural_similarity(x.cpu().double().numpy(), y.cpu().double().numpy(), data_range=1.0,
+                                    channel_axis=-1, gaussian_weights=True, sigma=1.5, use_sample_covariance=False)
+              for x, y in zip(a, b)]
+    return float(np.mean(scores))
 
 
 @dataclass

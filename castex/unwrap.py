@@ -156,8 +156,10 @@ def compute_tangents(positions: np.ndarray, faces: np.ndarray, uvs: np.ndarray, 
     angle; the result is re-orthogonalised (Gram–Schmidt). Written by hand because
     the Python binding of MikkTSpace on PyPI ships only as a source package that
     needs a C compiler and Cython. Difference from the C library: it splits a
-    vertex whose faces disagree in handedness; castex keeps the vertex (topology is
-    fixed), and takes the sign of the accumulated bitangent.
+    vertex whose faces disagree in handedness or do not form one edge-connected
+    fan; castex keeps the vertex (topology is fixed), and takes the sign of the
+    accumulated bitangent. tests/test_unwrap.py checks this against Blender's
+    MikkTSpace (``calc_tangents``): on Spot every other corner agrees within 0.1°.
     """
     p = np.asarray(positions, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)

@@ -9,6 +9,11 @@ need_apt=()
 # Mitsuba 3's LLVM (CPU) variant, used only by the renderer's cross-check tests,
 # needs LLVM 19; the default LLVM crashes at render time.
 dpkg -s libllvm19 >/dev/null 2>&1 || need_apt+=(libllvm19)
+# Export tests (docs/export.md): Node runs the Khronos glTF validator and drives
+# Debian's Chromium (playwright-core, no browser download) to open report.html.
+command -v node >/dev/null 2>&1 || need_apt+=(nodejs)
+command -v npm >/dev/null 2>&1 || need_apt+=(npm)
+[ -x /usr/bin/chromium ] || need_apt+=(chromium)
 if ((${#need_apt[@]})); then
   export DEBIAN_FRONTEND=noninteractive
   apt-get update -qq
@@ -17,3 +22,31 @@ fi
 
 # Python package (pins torch==2.13.0; see README for CUDA installs).
 python -m pip install -q -e ".[test]"
+
+# Evaluation (castex/eval, docs/evaluation.md).
+# 1. torch-fidelity supplies InceptionV3 for FID/KID; --no-deps because its torchvision
+#    requirement is only for datasets/other extractors, and PyPI's torchvision is a CUDA
+#    build that cannot load against a CPU-only torch (castex imports just the Inception part).
+python -c "import importlib.util as u, sys; sys.exit(u.find_spec('torch_fidelity') is None)" 2>/dev/null \
+  || python -m pip install -q --no-deps "torch-fidelity==0.4.0"
+# 2. Blender as a Python module (bpy, Cycles) for the protocol renders, in its own venv:
+#    bpy 5.0.1 needs Python 3.11 and pins numpy<2, which must not touch this environment.
+blender_venv="${CASTEX_BLENDER_VENV:-$HOME/.cache/castex/blender-venv}"
+if ! "$blender_venv/bin/python" -c "import bpy" >/dev/null 2>&1; then
+  if python -c "import sys; sys.exit(sys.version_info[:2] != (3, 11))"; then
+    python -m venv "$blender_venv"
+    "$blender_venv/bin/python" -m pip install -q "bpy==5.0.1"
+  else
+    echo "setup.sh: bpy 5.0.1 needs Python 3.11; set CASTEX_BLENDER_PYTHON to a Python with bpy for castex eval" >&2
+  fi
+fi
+
+# Export tests: gltf-validator + playwright-core (+ @google/model-viewer, the source of the
+# vendored viewer) into tests/js/node_modules, pinned by tests/js/package-lock.json.
+# Project-local, never global; skipped when the lock file has not changed since the last install.
+js_stamp=tests/js/node_modules/.castex-lock-sha256
+js_lock_sha=$(sha256sum tests/js/package-lock.json | cut -d' ' -f1)
+if [ "$(cat "$js_stamp" 2>/dev/null)" != "$js_lock_sha" ]; then
+  (cd tests/js && npm ci --no-audit --no-fund --loglevel=error)
+  echo "$js_lock_sha" > "$js_stamp"
+fi

@@ -77,7 +77,6 @@ def tiny_cache(tmp_path_factory) -> Path:
 
 # --- export tests (castex/export): external tools and exported runs ----------------
 JS_DIR = REPO_ROOT / "tests" / "js"
-BPY_PYTHON = REPO_ROOT / ".venv" / "bpy" / "bin" / "python"
 
 
 def _missing_tool(what: str) -> None:
@@ -120,13 +119,14 @@ def gltf_validate(node_js_dir: Path):
 
 @pytest.fixture(scope="session")
 def bpy_python() -> Path:
-    """A Python with Blender's ``bpy`` (own venv: bpy pins numpy 1.26, castex uses numpy 2)."""
-    import os
+    """A Python with Blender's ``bpy``: the venv scripts/setup.sh makes (castex.eval.blender finds it)."""
+    from castex.errors import CastexError
+    from castex.eval.blender import find_blender_python
 
-    path = Path(os.environ.get("CASTEX_BPY_PYTHON", BPY_PYTHON))
-    if not path.is_file():
-        _missing_tool(f"Blender's bpy (expected a venv python at {path})")
-    return path
+    try:
+        return find_blender_python()[0]
+    except CastexError as exc:
+        _missing_tool(f"Blender's bpy ({exc})")
 
 
 def make_test_maps(size: int, seed: int = 0):

@@ -158,19 +158,22 @@ def test_inception_code_path_with_a_weights_file(tmp_path, monkeypatch):
         mp.setattr(torch.nn.Module, "load_state_dict", lambda self, sd, *a, **k: None)
         net = NoTrain(name="inception-v3-compat", features_list=["2048"])
     torch.manual_seed(0)
-    for p in net.parameters():
-        p.data.normal_(0, 0.05)
+    for m in net.modules():  # He init keeps activations alive through the 94 conv layers
+        if isinstance(m, torch.nn.Conv2d):
+            torch.nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
     weights = tmp_path / "random-inception.pth"
     torch.save(net.state_dict(), weights)
 
-    real = _save(_shapes(3, size=64, seed=3), tmp_path / "a")
-    fake = _save(_shapes(3, size=64, seed=4), tmp_path / "b")
-    r = M.fid_kid(real, fake, weights=weights, image_size=64, kid_subsets=3)
-    assert "inception-v3" in r["extractor"] and str(weights) in r["extractor"]
-    assert np.isfinite(r["fid"]) and np.isfinite(r["kid"]) and r["fid"] > 0
-    # the loaded network is the file's: its first conv weights are the ones saved
-    net2, _ = M.build_extractor("inception", weights)
+    # InceptionV3 at 299² costs seconds per image on this CPU, and FID on 2048-d features an
+    # eigen-decomposition of a 2048² matrix (~25 s here): the FID arithmetic is checked above on
+    # small features; here, that the weights file is what gets loaded and yields 2048-d features.
+    net2, desc = M.build_extractor("inception", weights)
+    assert desc.startswith("inception-v3") and str(weights) in desc
     assert torch.equal(net2.Conv2d_1a_3x3.conv.weight, net.Conv2d_1a_3x3.conv.weight)
+    files = M.list_images(_save(_shapes(2, size=64, seed=3), tmp_path / "a"))
+    feats = M.features_of_files(files, net2, image_size=64)
+    assert feats.shape == (2, 2048) and torch.isfinite(feats).all()
+    assert not torch.equal(feats[0], feats[1]) and feats.abs().sum() > 0
 
 
 def test_missing_inception_weights_is_a_clear_model_error(tmp_path, monkeypatch):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import io
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -113,15 +112,27 @@ def variant_runs(export_runs, tmp_path_factory) -> dict:
     make_test_maps(64).save(mdir / "maps.pt")
     resm = export_stage.run(mdir / "uv.npz", mdir / "maps.pt", ExportConfig(contact_sheet=False, turntable=False),
                             mdir / "out", metadata={})
+    # no normals, no tangents (computed at export) and one degenerate triangle (zero area, zero UV area)
+    bare = uv_sphere_band(8, 4)
+    pos = np.concatenate([bare.positions, [[2.0, 0, 0], [2.0, 0, 0], [2.0, 0, 0]]])
+    uvs = np.concatenate([bare.uvs, [[0.5, 0.5], [0.5, 0.5], [0.5, 0.5]]])
+    faces = np.concatenate([bare.faces, [[len(pos) - 3, len(pos) - 2, len(pos) - 1]]])
+    bdir = tmp_path_factory.mktemp("export-bare")
+    MeshData(pos, faces, uvs=uvs).save(bdir / "uv.npz")
+    make_test_maps(32).save(bdir / "maps.pt")
+    resb = export_stage.run(bdir / "uv.npz", bdir / "maps.pt",
+                            ExportConfig(formats=["glb"], contact_sheet=False, turntable=False), bdir / "out", metadata={})
     return {"spot16": {"dir": out16, "outputs": res16, "cfg": cfg},
-            "mirror": {"dir": mdir / "out", "outputs": resm, "mesh": mesh}}
+            "mirror": {"dir": mdir / "out", "outputs": resm, "mesh": mesh},
+            "bare": {"dir": bdir / "out", "outputs": resb}}
 
 
 def test_every_glb_passes_the_khronos_validator(export_runs, variant_runs, gltf_validate):
     glbs = [export_runs["spot"]["outputs"]["glb"], export_runs["blub"]["outputs"]["glb"],
-            variant_runs["spot16"]["outputs"]["glb"], variant_runs["mirror"]["outputs"]["glb"]]
+            variant_runs["spot16"]["outputs"]["glb"], variant_runs["mirror"]["outputs"]["glb"],
+            variant_runs["bare"]["outputs"]["glb"]]
     reports = gltf_validate(*glbs)
-    assert len(reports) == 4
+    assert len(reports) == 5
     for rep in reports:
         assert rep["numErrors"] == 0 and rep["numWarnings"] == 0, json.dumps(rep["messages"], indent=1)[:3000]
 
@@ -246,9 +257,9 @@ def test_map_files_16bit_directx_and_exr(export_runs, variant_runs):
     assert np.abs(exr[inside] - up(maps.kd)[inside]).max() < 2e-3  # half float
 
 
-def test_tangent_frame_is_valid(export_runs):
-    for name in ("spot", "blub"):
-        path = export_runs[name]["outputs"]["glb"]
+def test_tangent_frame_is_valid(export_runs, variant_runs):
+    paths = [export_runs[n]["outputs"]["glb"] for n in ("spot", "blub")] + [variant_runs["bare"]["outputs"]["glb"]]
+    for path in paths:  # bare: normals and tangents computed at export, one degenerate triangle
         n = glb_accessor(path, "NORMAL").astype(np.float64)
         t = glb_accessor(path, "TANGENT").astype(np.float64)
         assert np.abs(np.linalg.norm(n, axis=1) - 1).max() < 1e-5
@@ -312,23 +323,37 @@ def test_obj_mtl_round_trip(export_runs):
     assert "base_color" in back.textures  # map_Kd resolved relative to the MTL
 
 
-def test_failure_mid_export_leaves_no_glb(export_runs, tmp_path, monkeypatch):
+@pytest.mark.parametrize("target", ["castex.export.obj.write_obj", "castex.export.previews.write_previews"])
+def test_failure_mid_export_leaves_no_glb(export_runs, tmp_path, monkeypatch, target):
+    """A failure in the OBJ writer (after the maps) or in the previews (after the GLB is built) publishes nothing."""
     run = export_runs["spot"]
     calls = []
 
     def boom(*args, **kwargs):
         calls.append(1)
-        raise RuntimeError("injected failure while writing the OBJ")
+        raise RuntimeError(f"injected failure in {target}")
 
-    monkeypatch.setattr("castex.export.obj.write_obj", boom)
+    monkeypatch.setattr(target, boom)
     out = tmp_path / "out"
     with pytest.raises(RuntimeError, match="injected"):
-        export_stage.run(run["uv_mesh"], run["run"] / "stage_1" / "maps.pt",
-                         ExportConfig(contact_sheet=False, turntable=False), out, metadata={})
+        export_stage.run(run["uv_mesh"], run["run"] / "stage_1" / "maps.pt", ExportConfig(), out, metadata={})
     assert calls, "the failure was not reached"
     assert not (out / "asset.glb").exists()
     assert not (out / "export.json").exists()
     assert list(out.iterdir()) == []  # nothing half-published, no staging folder left
+
+
+def test_stale_staging_folder_is_cleared(export_runs, tmp_path):
+    run = export_runs["spot"]
+    out = tmp_path / "out"
+    stale = out / f"{export_stage.STAGING_PREFIX}killed"
+    stale.mkdir(parents=True)
+    (stale / "asset.glb").write_bytes(b"half")
+    res = export_stage.run(run["uv_mesh"], run["run"] / "stage_1" / "maps.pt",
+                           ExportConfig(formats=["glb"], contact_sheet=False, turntable=False), out, metadata={})
+    assert not stale.exists()
+    assert sorted(p.name for p in out.iterdir()) == ["asset.glb", "export.json"]
+    assert res["glb"].read_bytes()[:4] == b"glTF"
 
 
 def test_bad_inputs_give_clear_errors(export_runs, tmp_path):
@@ -341,6 +366,11 @@ def test_bad_inputs_give_clear_errors(export_runs, tmp_path):
     torch.save({"kd": torch.zeros(4, 4, 3)}, bad)
     with pytest.raises(InputError, match="not a castex maps file"):
         export_stage.run(run["uv_mesh"], bad, ExportConfig(), tmp_path / "o", metadata={})
+    nan = run["maps"].clone()
+    nan.roughness[0, 0] = float("nan")
+    nan.save(tmp_path / "nan.pt")
+    with pytest.raises(InputError, match="roughness map"):
+        export_stage.run(run["uv_mesh"], tmp_path / "nan.pt", ExportConfig(), tmp_path / "o", metadata={})
     with pytest.raises(InputError, match="UV mesh not found"):
         export_stage.run(tmp_path / "uv.npz", run["run"] / "stage_1" / "maps.pt", ExportConfig(), tmp_path / "o",
                          metadata={})
@@ -390,6 +420,8 @@ print("CASTEX_RESULT " + json.dumps(out))
 
 
 def test_blender_imports_the_glb(export_runs, variant_runs, bpy_python, tmp_path):
+    from castex.eval.blender import _clean_env  # Blender's Python must not see our NumPy 2
+
     script = tmp_path / "check.py"
     script.write_text(BLENDER_SCRIPT)
     results = {}
@@ -397,7 +429,7 @@ def test_blender_imports_the_glb(export_runs, variant_runs, bpy_python, tmp_path
                                 ("blub", export_runs["blub"]["outputs"]["glb"], variant_runs["spot16"]["outputs"]["normal"])):
         npy = tmp_path / f"{name}_normal16.npy"
         proc = subprocess.run([str(bpy_python), str(script), str(glb), str(normal16), str(npy)],
-                              capture_output=True, text=True, timeout=180)
+                              capture_output=True, text=True, timeout=180, env=_clean_env())
         line = [ln for ln in proc.stdout.splitlines() if ln.startswith("CASTEX_RESULT ")]
         assert proc.returncode == 0 and line, f"Blender failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}"
         results[name] = (json.loads(line[0].split(" ", 1)[1]), npy)

@@ -110,8 +110,10 @@ def test_stage2_noise_level_and_condition_reach_the_unet(tiny_env):
 
 
 def test_noise_level_changes_the_prediction(tiny_env):
-    a, b = _stage2(), _stage2(noise_level=0.25)
-    assert b.noise_level == 250
+    a = _stage2()
+    assert _stage2(noise_level=0.25).noise_level == 250
+    b = _stage2()
+    b.noise_level = 250
     x_t = torch.randn(1, 3, 64, 64, generator=torch.Generator().manual_seed(7))
     cond = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(8))
     args = (x_t, 500, _embeddings(), torch.zeros(1), torch.zeros(1))

@@ -96,3 +96,17 @@ def test_missing_text_encoder_gives_the_clear_error(tmp_path, monkeypatch):
     msg = str(err.value)
     assert "licence" in msg and "hf auth login" in msg and "model_path" in msg
     assert not (tmp_path / "run" / "prompt" / "embeddings.json").exists()
+
+
+def test_text_encoder_from_model_path_and_view_thresholds(tiny_env, tmp_path, monkeypatch):
+    from castex.guidance.deepfloyd import resolve_model_dir
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # the XL id below must not be looked up
+    folder = resolve_model_dir("castex/tiny-if-I")
+    cfg = GuidanceConfig(model_id="DeepFloyd/IF-I-XL-v1.0", text_encoder_id="DeepFloyd/IF-I-XL-v1.0",
+                         model_path=str(folder), view_front_deg=60.0, view_overhead_deg=30.0)
+    report = encode_prompt.run("a cow", cfg, tmp_path / "run", cache_dir=tmp_path / "cache")
+    assert report["text_encoder_path"] == str(folder)
+    emb = PromptEmbeddings.load(tmp_path / "run" / "prompt" / "embeddings.pt")
+    sel = emb.select(torch.tensor([55.0, 0.0]), torch.tensor([0.0, 35.0]))
+    assert torch.equal(sel[0], emb.cond["front"]) and torch.equal(sel[1], emb.cond["top"])

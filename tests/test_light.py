@@ -185,3 +185,21 @@ def test_default_light_is_usable():
     # a bilinear lookup of an image at texel centres reproduces the texel (lat-long sampler sanity)
     src = torch.rand(8, 16, 3, dtype=torch.float64)
     torch.testing.assert_close(sample_latlong(src, latlong_dirs(8, 16).reshape(-1, 3)), src.reshape(-1, 3))
+
+
+def test_prepare_light_stage(tmp_path, data_dir):
+    from castex.config import RenderConfig
+    from castex.io import read_json
+    from castex.stages import prepare_light
+
+    out = prepare_light.run(None, RenderConfig(envmap_scale=2.0), tmp_path)
+    report = read_json(out["report"])
+    assert report["source"] == "builtin:studio" and report["scale"] == 2.0
+    light = EnvLight.load(out["light"])
+    assert light.scale == 2.0 and len(light.specular) == len(report["specular_levels"])
+    hdr = data_dir / "envmaps" / "mud_road_puresky_1k.hdr"
+    out2 = prepare_light.run(hdr, RenderConfig(), tmp_path / "b")
+    assert read_json(out2["report"])["inputs"]["envmap"]["path"] == str(hdr)
+    with pytest.raises(InputError):
+        prepare_light.run(tmp_path / "nope.exr", RenderConfig(), tmp_path / "c")
+    assert not (tmp_path / "c" / "light" / "light.json").exists()

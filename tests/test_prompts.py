@@ -74,3 +74,24 @@ def test_t5_encoding_pads_to_77_and_masks_padding(tiny_text):
     assert torch.allclose(e77[0, :n], e20[0, :n], atol=1e-5)
     # IF lower-cases and strips prompts before tokenizing
     assert torch.equal(encode_texts(tokenizer, encoder, ["  A Red COW, Front View"]), e77[:1])
+
+
+def test_if_style_sentencepiece_tokenizer_loads(tmp_path):
+    """The real IF repositories ship tokenizer/spiece.model + a T5Tokenizer config (no tokenizer.json)."""
+    import json
+
+    import sentencepiece as spm
+
+    from castex.guidance.deepfloyd import load_tokenizer
+
+    (tmp_path / "tokenizer").mkdir()
+    corpus = ["a cow in a field", "a red car", "front view of a house", "side view", "back view"] * 50
+    spm.SentencePieceTrainer.train(sentence_iterator=iter(corpus), model_prefix=str(tmp_path / "tokenizer" / "spiece"),
+                                   vocab_size=24, model_type="unigram", pad_id=0, eos_id=1, unk_id=2, bos_id=-1,
+                                   minloglevel=2)
+    (tmp_path / "tokenizer" / "tokenizer_config.json").write_text(
+        json.dumps({"tokenizer_class": "T5Tokenizer", "model_max_length": 77, "extra_ids": 0}))
+    tok = load_tokenizer(tmp_path)
+    sp = spm.SentencePieceProcessor(model_file=str(tmp_path / "tokenizer" / "spiece.model"))
+    ids = tok("a cow, front view").input_ids
+    assert ids == sp.encode("a cow, front view") + [1]  # SentencePiece ids + EOS, as T5 does

@@ -75,3 +75,21 @@ def test_gradcheck_texture_sampling():
     # non-square, odd size (ceil-mode pooling)
     tex2 = torch.rand(3, 5, 1, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda t: sample_trilinear(t, uv, lod), (tex2,))
+
+
+def test_sample_maps_equals_per_map_sampling():
+    from castex.render.texture_sampling import sample_maps
+
+    torch.manual_seed(2)
+    for h, w in ((16, 16), (10, 6)):  # even (stacked fast path) and odd (fallback)
+        texs = [torch.rand(h, w, c, dtype=torch.float64) for c in (3, 1, 1, 3)]
+        uv = torch.rand(40, 2, dtype=torch.float64)
+        lod = torch.rand(40, dtype=torch.float64) * 4
+        taps = make_taps(uv, lod, (h, w))
+        joint = sample_maps(texs, taps)
+        separate = torch.cat([sample_trilinear(t, uv, lod) for t in texs], -1)
+        torch.testing.assert_close(joint, separate)
+    small = [torch.rand(4, 4, c, dtype=torch.float64, requires_grad=True) for c in (2, 1)]
+    uv, lod = torch.rand(10, 2, dtype=torch.float64), torch.rand(10, dtype=torch.float64) * 2
+    taps = make_taps(uv, lod, (4, 4))
+    assert torch.autograd.gradcheck(lambda a, b: sample_maps([a, b], taps), tuple(small))

@@ -191,3 +191,20 @@ def test_encoding():
     assert g.shape == (2, 3, 4, 5)
     torch.testing.assert_close(g, torch.ones_like(g))
     assert math.isclose(float(to_guidance(torch.full((1, 1, 1, 3), 0.5))[0, 0, 0, 0]), 0.735357, abs_tol=1e-4)
+
+
+def test_backward_is_deterministic(uv_sphere):
+    """Identical steps give bit-identical gradients (a resumed run must match an uninterrupted one)."""
+    r = Renderer(uv_sphere, EnvLight.default(), RenderConfig(supersample=2))
+    cams = orbit_cameras([0.0, 100.0, 220.0], [10.0, 40.0, -20.0], 3.0)
+    gb = r.rasterize(cams, 24)
+    grads = []
+    for _ in range(3):
+        torch.manual_seed(0)
+        maps = _maps(64)
+        maps.kd.uniform_()
+        for t in maps.tensors().values():
+            t.requires_grad_()
+        r.render(maps, cams, 24, gbuffer=gb, light_rotation_deg=torch.tensor([10.0, 50.0, 90.0])).rgb.square().sum().backward()
+        grads.append(torch.cat([t.grad.reshape(-1) for t in maps.tensors().values()]))
+    assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0], grads[2])

@@ -306,3 +306,73 @@ def test_two_material_obj_end_to_end(tmp_path):
     assert rep["uv_source"] == "xatlas" and sorted(rep["merged_materials"]) == ["a", "b"]
     assert any("merged into one UV atlas" in w for w in rep["warnings"])
     assert out.num_faces == 12 and uv_overlap(out.uvs, out.faces, 128) < 0.01
+
+
+# --------------------------------------------------------------------------- independent reference: Blender
+BLENDER_TANGENTS = '''
+import sys, numpy as np, bpy
+d = np.load(sys.argv[1])
+me = bpy.data.meshes.new("m")
+me.from_pydata(d["positions"].tolist(), [], d["faces"].tolist())
+me.update()
+me.shade_smooth()  # corner normals = Blender's angle-weighted vertex normals
+uv = me.uv_layers.new(name="UV")
+uv.data.foreach_set("uv", d["corner_uv"].astype(np.float32).ravel())
+me.calc_tangents(uvmap="UV")  # Blender's MikkTSpace
+n = len(me.loops)
+t = np.zeros(n * 3, np.float32); me.loops.foreach_get("tangent", t)
+s = np.zeros(n, np.float32); me.loops.foreach_get("bitangent_sign", s)
+nr = np.zeros(n * 3, np.float32); me.loops.foreach_get("normal", nr)
+lv = np.zeros(n, np.int64); me.loops.foreach_get("vertex_index", lv)
+np.savez(sys.argv[2], loop_vertex=lv, tangent=t.reshape(-1, 3), sign=s, normal=nr.reshape(-1, 3))
+'''
+
+
+def test_tangents_match_blenders_mikktspace(bpy_python, spot_obj, tmp_path):
+    """Blender's calc_tangents is MikkTSpace: per corner, ours must agree (float32 precision).
+
+    Blender gets the surface with seam copies welded (its vertices are positions; UVs
+    live on corners), so its smooth vertex normals are the same angle-weighted normals
+    and MikkTSpace splits at UV seams exactly where castex's vertices are split.
+    """
+    import subprocess
+
+    from castex.meshproc import weld_by_position
+
+    m, _ = preprocess_mesh(load_mesh(spot_obj), MeshConfig())
+    upos, ufaces = weld_by_position(m.positions, m.faces)
+    (tmp_path / "tangents.py").write_text(BLENDER_TANGENTS)
+    np.savez(tmp_path / "in.npz", positions=upos, faces=ufaces, corner_uv=m.uvs[m.faces].reshape(-1, 2))
+    proc = subprocess.run([str(bpy_python), str(tmp_path / "tangents.py"), str(tmp_path / "in.npz"),
+                           str(tmp_path / "out.npz")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ref = np.load(tmp_path / "out.npz")
+    np.testing.assert_array_equal(ref["loop_vertex"].reshape(-1, 3), ufaces)  # corners in our face order
+    corner = m.faces.reshape(-1)
+    cos_n = np.einsum("ij,ij->i", ref["normal"], m.normals[corner])
+    assert cos_n.min() > np.cos(np.radians(0.1))  # same normals
+    ours = compute_tangents(m.positions, m.faces, m.uvs, m.normals)
+    ang = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", ref["tangent"], ours[corner, :3]), -1, 1)))
+    agree = (ang < 0.1) & (ref["sign"] == ours[corner, 3])
+    # MikkTSpace gives one vertex several tangents where (a) its UV triangles have both
+    # orientations (mirrored UVs) or (b) its faces do not form one edge-connected fan
+    # (UV triangles touching only at that corner). castex keeps the vertex (fixed
+    # topology, one tangent per vertex), so only corners of such vertices may differ.
+    f = m.faces
+    tuv = m.uvs[f]
+    d1, d2 = tuv[:, 1] - tuv[:, 0], tuv[:, 2] - tuv[:, 0]
+    orient = np.sign(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+    pos_seen = np.zeros(m.num_vertices, bool)
+    neg_seen = np.zeros(m.num_vertices, bool)
+    np.logical_or.at(pos_seen, corner, np.repeat(orient > 0, 3))
+    np.logical_or.at(neg_seen, corner, np.repeat(orient < 0, 3))
+    faces_at = np.bincount(corner, minlength=m.num_vertices)
+    spokes = np.concatenate([f[:, [0, 1]], f[:, [1, 0]], f[:, [1, 2]], f[:, [2, 1]], f[:, [2, 0]], f[:, [0, 2]]])
+    keys, counts = np.unique(spokes, axis=0, return_counts=True)  # (v, w): faces at v sharing edge v-w
+    shared_at = np.bincount(keys[counts == 2, 0], minlength=m.num_vertices)
+    fans = np.maximum(faces_at - shared_at, 1)  # connected fans around a manifold vertex
+    splits = (pos_seen & neg_seen) | (fans > 1)
+    special = splits[corner]
+    assert special.sum() < 0.005 * len(corner)
+    assert agree[~special].all(), f"max deviation {ang[~special].max():.3f} deg"
+    assert agree.mean() > 0.998

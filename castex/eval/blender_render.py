@@ -15,7 +15,8 @@ What it does, per the paper's protocol (DESIGN §4; the numbers come from
 CasTex's Objaverse evaluation script as recorded in
 ``castex/data/castex_eval_20_viewpoints.json``):
 
-- empty scene; import the GLB with Blender's own glTF importer;
+- empty scene; import the GLB with Blender's own glTF importer (lights and cameras
+  that come with the file are removed: the HDRI is the only light);
 - normalize the imported objects so the largest bounding-box extent is 1 and the
   box is centred at the origin;
 - camera: 35 mm lens, 32 mm sensor, at ``d·(cos el·cos az, cos el·sin az, sin el)``
@@ -68,6 +69,11 @@ def _reset_scene(bpy) -> None:
 def _import_glb(bpy, path: str) -> list:
     before = set(bpy.data.objects)
     bpy.ops.import_scene.gltf(filepath=path)
+    objs = [o for o in bpy.data.objects if o not in before]
+    # Lights and cameras that came with the file (KHR_lights_punctual, glTF cameras)
+    # would change the protocol's lighting/framing: the HDRI is the only light.
+    for o in [o for o in objs if o.type in ("LIGHT", "CAMERA")]:
+        bpy.data.objects.remove(o, do_unlink=True)
     objs = [o for o in bpy.data.objects if o not in before]
     if not any(o.type == "MESH" for o in objs):
         raise RuntimeError(f"{path}: the GLB holds no mesh object")

@@ -32,7 +32,7 @@ from ..config import EvalConfig
 from ..errors import InputError
 from ..io import read_json, write_json_atomic
 from ..stages import evaluate
-from .metrics import IMAGE_SUFFIXES, fid_kid_images
+from .metrics import IMAGE_SUFFIXES, build_extractor, features_of_files, fid_kid_from_features
 from .table import Row, guidance_size, write_tables
 
 MESH_SUFFIXES = (".glb", ".gltf")
@@ -137,6 +137,10 @@ def evaluate_runs(
     """Render, score and tabulate. Writes ``out/results.md``, ``results.csv``, ``results.json``; → the JSON."""
     out = Path(out)
     weights = inception_weights or (Path(cfg.inception_weights) if cfg.inception_weights else None)
+    net = extractor = None
+    if reference is not None:  # fail on missing weights before hours of rendering, not after
+        net, extractor = build_extractor(cfg.feature_extractor, weights)
+        log(f"features: {extractor}")
     methods = []
     for arg in runs:
         assets = find_run_assets(Path(arg))
@@ -149,13 +153,18 @@ def evaluate_runs(
     ref_files, ref_desc = (reference_images(reference, out / "reference", cfg, log) if reference else ([], None))
     light = evaluate.protocol_settings(cfg)["hdri"] or "built-in studio"
     rows, results = [], []
+    ref_feats = None
+    if ref_files:  # one pass over the reference for every row
+        ref_feats = features_of_files(ref_files, net, image_size=cfg.image_size, device=cfg.metric_device)
     for m in methods:
         scores = None
         if ref_files:
             log(f"FID/KID: {m['method']} ({len(m['views'])} images) vs reference ({len(ref_files)} images)")
-            scores = fid_kid_images(ref_files, m["views"], weights=weights, feature_extractor=cfg.feature_extractor,
-                                    image_size=cfg.image_size, kid_subsets=cfg.kid_subsets,
-                                    kid_subset_size=cfg.kid_subset_size, device=cfg.metric_device)
+            feats = features_of_files(m["views"], net, image_size=cfg.image_size, device=cfg.metric_device)
+            scores = fid_kid_from_features(ref_feats, feats, kid_subsets=cfg.kid_subsets,
+                                           kid_subset_size=cfg.kid_subset_size)
+            scores.update({"extractor": extractor, "n_real": int(ref_feats.shape[0]), "n_fake": int(feats.shape[0]),
+                           "image_size": cfg.image_size})
         notes = [f"{len(m['assets'])} objects", f"light: {light}"]
         if scores:
             notes.append(f"features: {scores['extractor'].split(' (')[0]}")

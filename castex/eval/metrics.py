@@ -266,16 +266,28 @@ def fid_kid(real_dir: Path, fake_dir: Path, *, weights: Path | None = None, feat
     return out
 
 
+def features_of_files(files: Sequence[Path], net: torch.nn.Module, *, image_size: int = 256, batch: int = 32,
+                      device: str = "auto") -> torch.Tensor:
+    """``[N, D]`` float64 features of image files, loaded batch by batch (8200 renders need not fit in memory)."""
+    if not files:
+        raise InputError("no images to score")
+    out = []
+    for i in range(0, len(files), batch):
+        chunk = np.stack([load_image(Path(p), image_size) for p in files[i:i + batch]])
+        out.append(extract_features(torch.from_numpy(chunk).permute(0, 3, 1, 2).contiguous(), net, batch=batch,
+                                    device=device))
+    return torch.cat(out)
+
+
 def fid_kid_images(real: Sequence[Path], fake: Sequence[Path], *, weights: Path | None = None,
                    feature_extractor: str = "inception", image_size: int = 256, kid_subsets: int = 100,
                    kid_subset_size: int = 1000, device: str = "auto") -> dict:
-    """:func:`fid_kid` over explicit lists of files (used by ``castex eval`` across many run folders)."""
-    net, desc = build_extractor(feature_extractor, weights)
-    load = lambda files: torch.from_numpy(np.stack([load_image(Path(p), image_size) for p in files])).permute(0, 3, 1, 2)  # noqa: E731
+    """:func:`fid_kid` over explicit lists of files."""
     if not real or not fake:
         raise InputError(f"FID/KID need images in both sets (got {len(real)} reference and {len(fake)} generated)")
-    fr = extract_features(load(real), net, device=device)
-    ff = extract_features(load(fake), net, device=device)
+    net, desc = build_extractor(feature_extractor, weights)
+    fr = features_of_files(real, net, image_size=image_size, device=device)
+    ff = features_of_files(fake, net, image_size=image_size, device=device)
     out = fid_kid_from_features(fr, ff, kid_subsets=kid_subsets, kid_subset_size=kid_subset_size)
     out.update({"extractor": desc, "n_real": int(fr.shape[0]), "n_fake": int(ff.shape[0]), "image_size": image_size})
     return out

@@ -25,8 +25,10 @@ as-is in Blender with a +90° rotation of the environment about Z
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -108,23 +110,29 @@ def write_hdr(path: str | Path, img: np.ndarray) -> Path:
     return Path(path)
 
 
+@lru_cache(maxsize=2)
 def builtin_studio_blender(height: int = STUDIO_HEIGHT) -> np.ndarray:
-    """``[height, 2·height, 3]`` castex's procedural studio in Blender's lat-long orientation."""
+    """``[height, 2·height, 3]`` castex's procedural studio in Blender's lat-long orientation (read-only)."""
     from ..render.light import procedural_studio
 
-    return castex_to_blender_latlong(procedural_studio(height).numpy())
+    img = castex_to_blender_latlong(procedural_studio(height).numpy())
+    img.setflags(write=False)
+    return img
 
 
 def resolve_hdri(hdri: str | Path | None, work_dir: Path) -> tuple[Path, str]:
     """The HDRI file Blender should load, and a description for reports.
 
-    ``hdri`` None → castex's built-in studio, written to ``work_dir/studio_builtin.hdr``
-    (deterministic, rewritten only when absent). Otherwise the file must exist.
+    ``hdri`` None → castex's built-in studio, written to ``work_dir/studio_builtin_<sha>.hdr``
+    (named by its content; written only when absent). Otherwise the file must exist.
     """
     if hdri is None:
-        path = Path(work_dir) / f"studio_builtin_{STUDIO_HEIGHT}.hdr"
+        img = builtin_studio_blender()
+        # named by content, so renders made under an older version of the studio are not reused
+        digest = hashlib.sha256(img.tobytes()).hexdigest()[:12]
+        path = Path(work_dir) / f"studio_builtin_{digest}.hdr"
         if not path.is_file():
-            write_hdr(path, builtin_studio_blender())
+            write_hdr(path, img)
         return path, BUILTIN_STUDIO
     path = Path(hdri).expanduser()
     if not path.is_file():

@@ -68,7 +68,11 @@ def guidance_size(model_ids: Iterable[str | None]) -> str:
 
 
 def _fmt(x: float | None, spec: str) -> str:
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "—"
+    out = format(x, spec)
+    # -1e-9 (a numerically zero FID) must not print as "-0.00"
+    return out[1:] if out.startswith("-") and float(out) == 0 else out
 
 
 def _cells(row: Row) -> list[str]:

@@ -62,14 +62,6 @@ def _any_perpendicular(n: np.ndarray) -> np.ndarray:
     return t / np.linalg.norm(t, axis=1, keepdims=True)
 
 
-def vertex_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``[V, 3]`` area-weighted vertex normals (trimesh), +Y for isolated vertices."""
-    import trimesh
-
-    mesh = trimesh.Trimesh(positions, faces, process=False)
-    return _unit(np.asarray(mesh.vertex_normals, dtype=np.float64), np.tile([0.0, 1.0, 0.0], (len(positions), 1)))
-
-
 def to_original_frame(
     positions: np.ndarray, normals: np.ndarray, tangents: np.ndarray | None, to_original: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -105,11 +97,17 @@ def export_geometry(mesh: MeshData) -> dict[str, np.ndarray]:
 
     Returns positions ``[V, 3]``, normals ``[V, 3]``, tangents ``[V, 4]``, uvs
     ``[V, 2]`` (OBJ convention) and faces ``[F, 3]``. Missing normals are computed
-    (area-weighted); missing tangents with :func:`castex.unwrap.compute_tangents`.
+    (:func:`castex.meshproc.vertex_normals`); missing tangents with
+    :func:`castex.unwrap.compute_tangents`.
     """
     if mesh.uvs is None:
         raise ValueError("the mesh has no UVs: run the unwrap stage before exporting")
-    normals = mesh.normals if mesh.normals is not None else vertex_normals(mesh.positions, mesh.faces)
+    if mesh.normals is not None:
+        normals = mesh.normals
+    else:
+        from ..meshproc import vertex_normals
+
+        normals = vertex_normals(mesh.positions, mesh.faces)
     normals = _unit(normals, np.tile([0.0, 1.0, 0.0], (mesh.num_vertices, 1)))
     tangents = mesh.tangents
     if tangents is None:

@@ -185,7 +185,7 @@ def write_library_index(library_dir: Path, assets: list[dict]) -> Path:
         report = a.get("report") or (run / "report.html" if run is not None and (run / "report.html").is_file() else None)
         thumb = None
         if run is not None:
-            for cand in ("previews/contact_sheet.png", "textures/albedo.png"):
+            for cand in ("previews/turntable.gif", "previews/contact_sheet.png", "textures/albedo.png"):
                 if (run / cand).is_file():
                     thumb = run / cand
                     break

@@ -235,6 +235,17 @@ def load_scheduler(folder: Path, subfolder: str = "scheduler"):
         raise ModelError(f"cannot load the {subfolder}: {exc}", path=folder / subfolder) from None
 
 
+def load_tokenizer(folder: Path):
+    """``AutoTokenizer`` from ``folder/tokenizer`` (IF: SentencePiece ``spiece.model``, T5Tokenizer)."""
+    from transformers import AutoTokenizer
+
+    try:
+        return AutoTokenizer.from_pretrained(folder, subfolder="tokenizer")
+    except (OSError, ValueError, ImportError) as exc:
+        raise ModelError(f"cannot load the tokenizer: {exc}", path=folder / "tokenizer",
+                         hint="reading IF's SentencePiece tokenizer needs `pip install sentencepiece protobuf`") from None
+
+
 def load_text_encoder(folder: Path, device: torch.device, dtype: torch.dtype, *, eight_bit: bool | None = None):
     """(tokenizer, T5EncoderModel) from ``folder/tokenizer`` and ``folder/text_encoder``.
 
@@ -243,7 +254,7 @@ def load_text_encoder(folder: Path, device: torch.device, dtype: torch.dtype, *,
     """
     import importlib.util
 
-    from transformers import AutoTokenizer, T5EncoderModel
+    from transformers import T5EncoderModel
 
     _quiet()
     if eight_bit is None:
@@ -254,7 +265,7 @@ def load_text_encoder(folder: Path, device: torch.device, dtype: torch.dtype, *,
 
         kwargs.update(quantization_config=BitsAndBytesConfig(load_in_8bit=True), device_map={"": device.index or 0})
     try:
-        tokenizer = AutoTokenizer.from_pretrained(folder, subfolder="tokenizer")
+        tokenizer = load_tokenizer(folder)
         encoder = T5EncoderModel.from_pretrained(folder, subfolder="text_encoder", **kwargs)
     except (OSError, ValueError, RuntimeError) as exc:
         raise ModelError(f"cannot load the T5 text encoder: {exc}", path=folder / "text_encoder") from None

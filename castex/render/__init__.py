@@ -26,7 +26,7 @@ from .gbuffer import GBuffer, pixel_rays, pixel_steps, ray_triangle_bary
 from .light import EnvLight
 from .rasterizer import make_rasterizer
 from .shading import perturb_normal, shade
-from .texture_sampling import build_mip_chain, make_taps, uv_lod
+from .texture_sampling import make_taps, sample_maps, uv_lod
 
 __all__ = ["GBuffer", "RenderOutput", "Renderer", "EnvLight", "prepare_mesh_attributes"]
 
@@ -76,9 +76,15 @@ class Renderer:
     # --- visibility (no gradient) ------------------------------------------------
     @torch.no_grad()
     def rasterize(self, cameras: Cameras, resolution: int) -> GBuffer:
-        """G-buffer at ``resolution · cfg.supersample`` (pass it back to :meth:`render` to reuse it)."""
+        """G-buffer at ``resolution · cfg.supersample`` (pass it back to :meth:`render` to reuse it).
+
+        Also computes (once, no gradient) the per-pixel geometry shading needs: interpolated
+        UVs and their screen-space derivatives, normals, tangents, view directions.
+        """
         size = int(resolution) * self.cfg.supersample
-        return self.backend.rasterize(cameras.to(self.device), size, size).to(self.device)
+        gb = self.backend.rasterize(cameras.to(self.device), size, size).to(self.device)
+        self._geometry(gb, cameras)
+        return gb
 
     @torch.no_grad()
     def _geometry(self, gb: GBuffer, cameras: Cameras) -> dict[str, torch.Tensor]:
@@ -163,11 +169,9 @@ class Renderer:
         """Sample the maps and shade the hit points of a cached geometry → ``[P, 3]``."""
         size = maps.size
         taps = make_taps(g["uv"], uv_lod(g["uv_dx"], g["uv_dy"], size), size)
-        sample = lambda tex: taps.apply(build_mip_chain(tex, taps.num_levels))  # noqa: E731
-        kd = sample(maps.kd)
-        rough = sample(maps.roughness)
-        metal = sample(maps.metallic)
-        n_ts = F.normalize(sample(maps.normal), dim=-1, eps=1e-12)
+        values = sample_maps([maps.kd, maps.roughness, maps.metallic, maps.normal], taps)  # [P, 8]
+        kd, rough, metal = values[:, 0:3], values[:, 3:4], values[:, 4:5]
+        n_ts = F.normalize(values[:, 5:8], dim=-1, eps=1e-12)
         n = perturb_normal(g["n"], g["t"], g["sign"], n_ts)
         rot = None
         if light_rotation_deg is not None:

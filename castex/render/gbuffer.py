@@ -45,7 +45,6 @@ def pixel_rays(cameras: Cameras, height: int, width: int) -> tuple[torch.Tensor,
     Directions are not unit: their camera-space z is −1, so a hit distance along them
     is the camera-space depth. Row 0 is the top of the image.
     """
-    b = len(cameras)
     dev = cameras.device
     tan_y = torch.tan(torch.deg2rad(cameras.fov_deg.to(torch.float64)) / 2)  # [B]
     tan_x = tan_y * (width / height)

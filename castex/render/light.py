@@ -37,7 +37,7 @@ from ..io import atomic_path
 
 MIN_ROUGHNESS = 0.08
 MAX_ROUGHNESS = 0.5
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 DFG_SIZE = 128
 DFG_SAMPLES = 1024
 
@@ -140,14 +140,17 @@ def ggx_sample_h(xi: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
 
 
 def compute_dfg_table(size: int = DFG_SIZE, samples: int = DFG_SAMPLES) -> torch.Tensor:
-    """``[size, size, 2]`` (A, B) over (row: roughness, column: n·v), at texel centres (i + 0.5)/size.
+    """``[size, size, 2]`` (A, B) over (row: roughness, column: n·v) on the grid i/(size − 1).
+
+    Grid points include the ends (roughness 1 and n·v 1 are common), so lookups use
+    ``align_corners=True``; n·v = 0 is evaluated at 1e-3 (the estimator divides by it).
 
     Estimator per entry (GGX importance sampling of h, l = reflect(−v, h)):
     f·cos/pdf = G(v, l)·(v·h) / ((n·h)(n·v)); A weights it by 1 − Fc, B by Fc,
     Fc = (1 − v·h)^5.
     """
-    t = (torch.arange(size, dtype=torch.float64) + 0.5) / size
-    rough, nv = torch.meshgrid(t, t, indexing="ij")  # [S, S]
+    t = torch.linspace(0.0, 1.0, size, dtype=torch.float64)
+    rough, nv = torch.meshgrid(t, t.clamp_min(1e-3), indexing="ij")  # [S, S]
     alpha = (rough * rough).clamp_min(1e-4)[..., None]
     xi = hammersley(samples)  # [N, 2]
     out = torch.zeros((size, size, 2), dtype=torch.float64)
@@ -197,7 +200,7 @@ def lookup_dfg(table: torch.Tensor, n_dot_v: torch.Tensor, roughness: torch.Tens
     """Bilinear DFG lookup: ``[P]``, ``[P]`` → ``[P, 2]`` (A, B); differentiable in both arguments."""
     nchw = table.permute(2, 0, 1).unsqueeze(0).to(n_dot_v.dtype)
     grid = torch.stack([n_dot_v * 2 - 1, roughness * 2 - 1], -1).view(1, 1, -1, 2)
-    out = F.grid_sample(nchw, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    out = F.grid_sample(nchw, grid, mode="bilinear", padding_mode="border", align_corners=True)
     return out[0, :, 0].transpose(0, 1)
 
 
@@ -298,14 +301,6 @@ def roughness_to_level(roughness: torch.Tensor, num_levels: int) -> torch.Tensor
     lo = (roughness.clamp(MIN_ROUGHNESS, MAX_ROUGHNESS) - MIN_ROUGHNESS) / (MAX_ROUGHNESS - MIN_ROUGHNESS) * top
     hi = (roughness.clamp(MAX_ROUGHNESS, 1.0) - MAX_ROUGHNESS) / (1.0 - MAX_ROUGHNESS) + top
     return torch.where(roughness < MAX_ROUGHNESS, lo, hi)
-
-
-def rotation_y(deg: torch.Tensor) -> torch.Tensor:
-    """``[B, 3, 3]`` rotations about +Y by ``deg [B]`` (right-handed)."""
-    a = torch.deg2rad(deg.to(torch.float32))
-    c, s = torch.cos(a), torch.sin(a)
-    z, o = torch.zeros_like(a), torch.ones_like(a)
-    return torch.stack([c, z, s, z, o, z, -s, z, c], -1).view(-1, 3, 3)
 
 
 # --- the light -----------------------------------------------------------------------------

@@ -18,7 +18,6 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 
 
 def max_levels(size: tuple[int, int]) -> int:
@@ -26,21 +25,52 @@ def max_levels(size: tuple[int, int]) -> int:
     return int(math.floor(math.log2(max(1, min(size))))) + 1
 
 
+class _Box2x2(torch.autograd.Function):
+    """2×2 box downsample of a channels-last ``[H, W, C]`` map with even H and W.
+
+    Hand-written because it is the one per-step cost that grows with the texture:
+    two strided adds forward, one broadcast copy backward (avg_pool2d's backward and
+    the autograd of slicing both materialise extra full-size buffers).
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        h, w, c = x.shape
+        rows = x.view(h // 2, 2, w * c)
+        rows = (rows[:, 0] + rows[:, 1]).view(h // 2, w // 2, 2, c)
+        return (rows[:, :, 0] + rows[:, :, 1]) * 0.25
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor) -> torch.Tensor:
+        h2, w2, c = g.shape
+        return (g * 0.25).view(h2, 1, w2, 1, c).expand(h2, 2, w2, 2, c).reshape(h2 * 2, w2 * 2, c)
+
+
+def downsample2x(x: torch.Tensor) -> torch.Tensor:
+    """``[H, W, C]`` → ``[ceil(H/2), ceil(W/2), C]`` box filter (odd sizes: the edge row/column is repeated)."""
+    h, w = x.shape[:2]
+    if h % 2 or w % 2:
+        x = torch.cat([x, x[-1:]], 0) if h % 2 else x
+        x = torch.cat([x, x[:, -1:]], 1) if w % 2 else x
+    if h == 1:
+        x = torch.cat([x, x], 0)
+    if w == 1:
+        x = torch.cat([x, x], 1)
+    return _Box2x2.apply(x.contiguous())
+
+
 def build_mip_chain(tex: torch.Tensor, levels: int) -> list[torch.Tensor]:
     """``[H, W, C]`` → ``levels`` maps ``[H >> l, W >> l, C]`` by 2×2 box filtering.
 
-    Odd sizes round up (the last row/column averages what is there). Differentiable;
-    each level costs a quarter of the previous, so the chain is 4/3 of one read.
+    Odd sizes round up (the last row/column is repeated). Differentiable; each level
+    costs a quarter of the previous, so the chain is 4/3 of one read.
     """
     chain = [tex]
     for _ in range(1, levels):
         cur = chain[-1]
         if min(cur.shape[:2]) <= 1:
             break
-        # [h, w, C] viewed as a channels_last NCHW tensor: avg_pool2d runs on it without a copy
-        nchw = cur.permute(2, 0, 1).unsqueeze(0)
-        nxt = F.avg_pool2d(nchw, 2, ceil_mode=True)
-        chain.append(nxt[0].permute(1, 2, 0))
+        chain.append(downsample2x(cur))
     return chain
 
 
@@ -70,10 +100,36 @@ class MipTaps:
         c = chain[0].shape[-1]
         out = chain[0].new_zeros((self.num_points, c))
         for level, rows, index, weight in self.levels:
-            flat = chain[level].reshape(-1, c)
-            vals = flat[index.reshape(-1)].view(*index.shape, c)  # [n, 4, C]
-            out = out.index_add(0, rows, (vals * weight.unsqueeze(-1).to(vals.dtype)).sum(1))
+            out = out.index_add(0, rows, _gather_level(chain[level], index, weight))
         return out
+
+
+class _GatherRows(torch.autograd.Function):
+    """``flat[index]`` whose backward is deterministic: autograd's own backward of advanced
+    indexing accumulates with ``index_put_(accumulate=True)``, which on CPU sums in a
+    thread-dependent order, so two identical steps gave different gradients (and a resumed
+    run drifted from an uninterrupted one); ``index_add_`` sums in index order."""
+
+    @staticmethod
+    def forward(ctx, flat: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(index)
+        ctx.rows = flat.shape[0]
+        return flat[index]
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        (index,) = ctx.saved_tensors
+        grad = g.new_zeros((ctx.rows, g.shape[1])).index_add_(0, index, g)
+        return grad, None
+
+
+def _gather_level(tex: torch.Tensor, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``sum_k weight[:, k] · tex.flat[index[:, k]]`` → ``[n, C]`` (one gather; the 4-term sum unrolled,
+    which is faster on CPU than a batched matmul of 1×4 by 4×C matrices)."""
+    c = tex.shape[-1]
+    vals = _GatherRows.apply(tex.reshape(-1, c), index.reshape(-1)).view(*index.shape, c)  # [n, 4, C]
+    w = weight.to(vals.dtype).unsqueeze(-1)  # [n, 4, 1]
+    return vals[:, 0] * w[:, 0] + vals[:, 1] * w[:, 1] + vals[:, 2] * w[:, 2] + vals[:, 3] * w[:, 3]
 
 
 def _bilinear_taps(uv: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -127,6 +183,65 @@ def _level_size(n: int, level: int) -> int:
     for _ in range(level):
         n = max(1, (n + 1) // 2)
     return n
+
+
+class _Box2x2Stack(torch.autograd.Function):
+    """2×2 box downsample of several ``[H, W, C_i]`` maps (even H, W) into one ``[H/2, W/2, ΣC_i]``.
+
+    Stacking the maps' level 1 lets every coarser level be built and gathered once for all
+    maps, without ever copying the full-resolution maps (a 4K set is 0.5 GB).
+    """
+
+    @staticmethod
+    def forward(ctx, *texs: torch.Tensor) -> torch.Tensor:
+        h, w = texs[0].shape[:2]
+        ctx.channels = [t.shape[-1] for t in texs]
+        out = texs[0].new_empty((h // 2, w // 2, sum(ctx.channels)))
+        start = 0
+        for t, c in zip(texs, ctx.channels):
+            rows = t.reshape(h // 2, 2, w * c)
+            rows = (rows[:, 0] + rows[:, 1]).view(h // 2, w // 2, 2, c)
+            torch.mul(rows[:, :, 0] + rows[:, :, 1], 0.25, out=out[..., start:start + c])
+            start += c
+        return out
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        h2, w2, _ = g.shape
+        grads, start = [], 0
+        for c in ctx.channels:
+            part = g[..., start:start + c] * 0.25
+            grads.append(part.reshape(h2, 1, w2, 1, c).expand(h2, 2, w2, 2, c).reshape(h2 * 2, w2 * 2, c))
+            start += c
+        return tuple(grads)
+
+
+def sample_maps(texs: list[torch.Tensor], taps: MipTaps) -> torch.Tensor:
+    """Sample several maps of one size at the same taps → ``[P, ΣC]`` (channels in order).
+
+    Level 0 is gathered from each map directly (when any point needs it); level 1 and
+    coarser are built on the stacked maps, so each is gathered once.
+    """
+    channels = [t.shape[-1] for t in texs]
+    total = sum(channels)
+    out = texs[0].new_zeros((taps.num_points, total))
+    if not taps.levels:
+        return out
+    stacked: list[torch.Tensor] = []
+    if taps.num_levels > 1:
+        h, w = texs[0].shape[:2]
+        if h % 2 == 0 and w % 2 == 0:
+            stacked = [_Box2x2Stack.apply(*texs)]
+        else:
+            stacked = [torch.cat([downsample2x(t) for t in texs], -1)]
+        stacked = build_mip_chain(stacked[0], taps.num_levels - 1)
+    for level, rows, index, weight in taps.levels:
+        if level == 0:
+            vals = torch.cat([_gather_level(t, index, weight) for t in texs], -1)
+        else:
+            vals = _gather_level(stacked[level - 1], index, weight)
+        out = out.index_add(0, rows, vals)
+    return out
 
 
 def sample_trilinear(tex: torch.Tensor, uv: torch.Tensor, lod: torch.Tensor | None) -> torch.Tensor:

@@ -28,9 +28,9 @@ STAGE_VERSION = 1
 
 
 def text_encoder_source(cfg: GuidanceConfig) -> tuple[str, str | None]:
-    """(id, local folder or None) of the T5 encoder: ``text_encoder_id``; a ``model_path``
-    holding ``text_encoder/`` and ``tokenizer/`` is used when the ids match."""
-    if cfg.model_path and cfg.text_encoder_id == cfg.model_id:
+    """(id, local folder or None) of the T5 encoder: ``text_encoder_id``, unless ``model_path``
+    holds ``text_encoder/`` and ``tokenizer/`` (every IF repository ships the same T5-XXL)."""
+    if cfg.model_path:
         p = Path(cfg.model_path).expanduser()
         if (p / "text_encoder").is_dir() and (p / "tokenizer").is_dir():
             return cfg.text_encoder_id, str(p)
@@ -38,10 +38,10 @@ def text_encoder_source(cfg: GuidanceConfig) -> tuple[str, str | None]:
 
 
 def cache_key(prompt: str, encoder_id: str, texts: dict[str, str], negative_prompt: str,
-              encoder_path: str | None = None) -> str:
+              encoder_path: str | None = None, view_thresholds: tuple[float, float] = (45.0, 45.0)) -> str:
     return sha256_text(json.dumps({"v": STAGE_VERSION, "prompt": prompt, "encoder": encoder_id, "path": encoder_path,
-                                   "texts": texts, "negative": negative_prompt, "max_length": IF_MAX_LENGTH},
-                                  sort_keys=True))
+                                   "texts": texts, "negative": negative_prompt, "max_length": IF_MAX_LENGTH,
+                                   "views": list(view_thresholds)}, sort_keys=True))
 
 
 def _encode(texts: list[str], encoder_id: str, encoder_path: str | None, device: str) -> torch.Tensor:
@@ -69,7 +69,8 @@ def run(prompt: str, cfg: GuidanceConfig, out_dir: Path, *, cache_dir: Path | No
     cache_dir = Path(cache_dir) if cache_dir is not None else cache_root() / "embeddings"
     encoder_id, encoder_path = text_encoder_source(cfg)
     texts = view_prompts(prompt, cfg.view_prompts)
-    key = cache_key(prompt, encoder_id, texts, cfg.negative_prompt, encoder_path)
+    key = cache_key(prompt, encoder_id, texts, cfg.negative_prompt, encoder_path,
+                    (cfg.view_front_deg, cfg.view_overhead_deg))
     cached = cache_dir / f"{key}.pt"
     embeddings_path = out_dir / "prompt" / "embeddings.pt"
 
@@ -84,7 +85,8 @@ def run(prompt: str, cfg: GuidanceConfig, out_dir: Path, *, cache_dir: Path | No
         names = list(texts)
         enc = _encode([texts[n] for n in names] + [cfg.negative_prompt], encoder_id, encoder_path, device)
         emb = PromptEmbeddings(prompt=prompt, model_id=encoder_id, cond={n: enc[i] for i, n in enumerate(names)},
-                               uncond=enc[-1], texts=texts, negative_prompt=cfg.negative_prompt)
+                               uncond=enc[-1], texts=texts, negative_prompt=cfg.negative_prompt,
+                               front_deg=cfg.view_front_deg, overhead_deg=cfg.view_overhead_deg)
         emb.save(cached)
     with atomic_path(embeddings_path) as tmp:
         shutil.copyfile(cached, tmp)

@@ -5,7 +5,7 @@ File in: a GLB (``RUN/asset.glb`` or a ground-truth asset). Files out, under
 
     eval/views/view_00.png … view_19.png   RGBA 512², transparent background
     eval/render.json, eval/job.json, eval/blender.log   Blender's own report, job and log
-    eval/studio_builtin_512.hdr            only when no HDRI is configured
+    eval/studio_builtin_<sha>.hdr          only when no HDRI is configured
     eval/eval.json                         the stage report, written last
 
 The protocol (DESIGN §4, :mod:`castex.eval.blender_render`): 20 views at
@@ -49,9 +49,11 @@ def is_current(glb: Path, cfg: EvalConfig, out_dir: Path) -> bool:
         return False
     try:
         rep = read_json(report_path)
-        same = (rep["inputs"]["glb"]["sha256"] == sha256_file(glb) and rep["protocol"] == protocol_settings(cfg))
+        hdri, _ = resolve_hdri(cfg.hdri, Path(out_dir) / "eval")
+        same = (rep["inputs"]["glb"]["sha256"] == sha256_file(glb) and rep["protocol"] == protocol_settings(cfg)
+                and rep["inputs"]["hdri"]["sha256"] == sha256_file(hdri))
         return same and all((Path(out_dir) / "eval" / "views" / n).is_file() for n in rep["views"])
-    except (KeyError, TypeError, ValueError, OSError):
+    except (KeyError, TypeError, ValueError, OSError, InputError):
         return False
 
 
@@ -66,7 +68,11 @@ def view_files(out_dir: Path) -> list[Path]:
 
 
 def run(glb: Path, cfg: EvalConfig, out_dir: Path) -> dict:
-    """Render ``glb`` from the protocol's views into ``out_dir/eval/views``; → the report (eval.json)."""
+    """Render ``glb`` from the protocol's views into ``out_dir/eval/views``.
+
+    Returns the stage report (``eval/eval.json``) with ``report`` (its path) and
+    ``views_dir`` added.
+    """
     glb = Path(glb)
     if not glb.is_file():
         raise InputError("GLB to evaluate not found", path=glb, hint="run the export stage first (it writes asset.glb)")
@@ -99,4 +105,5 @@ def run(glb: Path, cfg: EvalConfig, out_dir: Path) -> dict:
     }
     outputs = {n: views_dir / n for n in names}
     finish_stage(report_path, "evaluate", {"glb": glb, "hdri": hdri}, outputs, started, body)
-    return read_json(report_path)
+    # the stage report, plus top-level paths for callers (flows hash the string values that are files)
+    return read_json(report_path) | {"report": str(report_path), "views_dir": str(views_dir)}

@@ -39,6 +39,7 @@ from . import finish_stage, start_stage
 
 REPORT_NAME = "export.json"
 FORMAT_ORDER = ("maps", "obj", "glb")
+STAGING_PREFIX = ".export-staging-"
 
 
 def load_maps_file(path: str | Path) -> PBRMaps:
@@ -56,9 +57,14 @@ def load_maps_file(path: str | Path) -> PBRMaps:
         raise InputError(f"not a castex maps file: expected tensors {', '.join(MAP_NAMES)}", path=path,
                          hint="a maps.pt written by stage_1/stage_2 or a checkpoint step_*.pt")
     try:
-        return PBRMaps(**{n: data[n].float() for n in MAP_NAMES})
+        maps = PBRMaps(**{n: data[n].float() for n in MAP_NAMES})
     except (ValueError, AttributeError) as exc:
         raise InputError(f"maps have inconsistent shapes: {exc}", path=path) from exc
+    bad = [n for n, t in maps.tensors().items() if not torch.isfinite(t).all()]
+    if bad:
+        raise InputError(f"the {', '.join(bad)} map(s) hold NaN or infinite values", path=path,
+                         hint="the optimization diverged: export an earlier checkpoint (…/checkpoints/step_*.pt)")
+    return maps
 
 
 def _load_mesh(path: Path) -> MeshData:
@@ -114,7 +120,9 @@ def run(uv_mesh: Path, maps: Path, cfg: ExportConfig, out_dir: Path, *, metadata
     timings: dict[str, float] = {}
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".export-staging-", dir=out_dir))
+    for stale in out_dir.glob(f"{STAGING_PREFIX}*"):  # left by a killed export; never published
+        shutil.rmtree(stale, ignore_errors=True)
+    staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=out_dir))
     try:
         ctx = ExportContext(mesh=mesh, maps=padded, cfg=cfg, out_dir=staging, metadata=extras,
                             name=_asset_name(metadata))

@@ -73,12 +73,17 @@ def reference_target_fn(gcfg: GuidanceConfig, mesh: MeshData, render_cfg: Render
     return target
 
 
-def build_guidance(gcfg: GuidanceConfig, stage: int, device: torch.device, *, mesh: MeshData,
+def build_guidance(opt_cfg: OptimConfig, stage: int, device: torch.device, *, mesh: MeshData,
                    render_cfg: RenderConfig, light) -> Any:
+    """The stage's guidance plugin, working at the stage's render resolution."""
+    gcfg = opt_cfg.guidance
     factory = plugins.get("guidance", gcfg.name)
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = {"resolution": opt_cfg.resolution}
+    if stage == 2:
+        kwargs.update(condition_resolution=opt_cfg.condition_resolution, noise_level=opt_cfg.noise_level)
     if gcfg.name == "reference":
-        kwargs["target_fn"] = reference_target_fn(gcfg, mesh, render_cfg, light, device)
+        kwargs = {"resolution": opt_cfg.resolution,
+                  "target_fn": reference_target_fn(gcfg, mesh, render_cfg, light, device)}
     return factory(gcfg, stage, device, **kwargs)
 
 
@@ -128,7 +133,7 @@ def run_optimization_stage(
     env = EnvLight.load(light, device=device)
     emb = PromptEmbeddings.load(embeddings, device=device)
     renderer = Renderer(mesh, env, cfg.render, device)
-    guidance = build_guidance(opt_cfg.guidance, stage, device, mesh=mesh, render_cfg=cfg.render, light=env)
+    guidance = build_guidance(opt_cfg, stage, device, mesh=mesh, render_cfg=cfg.render, light=env)
     # distinct streams per stage from one user seed
     seed = cfg.seed * 1000 + stage
     result = optimize_textures(

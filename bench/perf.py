@@ -1,0 +1,234 @@
+"""Per-step time breakdown of an SDS texture step, and peak memory, at 1K/2K/4K maps.
+
+A step, as the optimization loop runs it (castex.optimize): sample 8 training
+views, **render** the four maps (forward, incl. sRGB encoding for the model),
+**guidance** (resize, noise, UNet with CFG → batch 16, x̂0, loss), **backward**
+(through the renderer into the maps; guidance is stop-gradient), **optimizer**
+(Adam step + projection). Each (model, map size) case runs in its own process so
+peak memory is per case (CUDA: max allocated; CPU: peak RSS).
+
+Models: ``tiny`` (castex/tiny-if-I, tests and the smoke preset), ``m`` and, on
+CUDA, ``xl`` — random UNets with the shape of IF-I-M / IF-I-XL
+(castex.guidance.random_if), fp16 on CUDA, fp32 on CPU. The same script runs on a
+CUDA machine unchanged and records the device.
+
+    python bench/perf.py                       # tiny + m at 1K/2K/4K, appends to bench/RESULTS.md
+    python bench/perf.py --models tiny --sizes 1024 --steps 5 --no-write
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+SPOT = DATA / "meshes" / "spot" / "spot.obj"
+if not SPOT.is_file():
+    SPOT = REPO / "examples" / "spot" / "spot.obj"
+ENVMAP = DATA / "envmaps" / "mud_road_puresky_1k.hdr"
+VIEWS = 8
+
+
+def _sync(device) -> None:
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def worker(model: str, size: int, steps: int, device_name: str) -> dict:
+    import torch
+
+    from castex.config import GuidanceConfig, MeshConfig, RenderConfig, UnwrapConfig
+    from castex.guidance.base import PromptEmbeddings
+    from castex.guidance.deepfloyd import DeepFloydGuidance, resolve_dtype
+    from castex.mesh import MeshData
+    from castex.optimize import resolve_device, sample_views
+    from castex.render import Renderer
+    from castex.render.encoding import to_guidance
+    from castex.render.light import EnvLight
+    from castex.stages import load, preprocess, unwrap
+    from castex.textures import PBRMaps
+
+    device = resolve_device(device_name)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        mesh_path = load.run(SPOT, out)["mesh"]
+        mesh_path = preprocess.run(Path(mesh_path), MeshConfig(), out)["mesh"]
+        mesh_path = unwrap.run(Path(mesh_path), UnwrapConfig(mode="keep"), size, out)["mesh"]
+        mesh = MeshData.load(mesh_path)
+    render_cfg = RenderConfig(device=str(device), envmap=str(ENVMAP) if ENVMAP.is_file() else None)
+    light = EnvLight.from_file(ENVMAP, scale=render_cfg.envmap_scale, device=device) if ENVMAP.is_file() \
+        else EnvLight.default(device=device)
+    renderer = Renderer(mesh, light, render_cfg, device)
+
+    if model == "tiny":
+        gcfg = GuidanceConfig(name="tiny", model_id="castex/tiny-if-I")
+        guidance = DeepFloydGuidance(gcfg, 1, device, model_id=gcfg.model_id, resolution=64)
+    else:
+        from castex.guidance.random_if import random_if_stage_1
+
+        gcfg = GuidanceConfig(name="deepfloyd-if", model_id=f"random/IF-I-{model.upper()}")
+        guidance = DeepFloydGuidance(gcfg, 1, device, model=random_if_stage_1(model.upper(), device,
+                                                                              resolve_dtype("auto", device)))
+    dim = guidance.text_dim
+    g = torch.Generator().manual_seed(0)
+    emb = PromptEmbeddings("bench", gcfg.model_id,
+                           {n: torch.randn(77, dim, generator=g) for n in ("front", "side", "back", "top", "bottom")},
+                           torch.randn(77, dim, generator=g)).to(device)
+
+    maps = PBRMaps.constant(size, device=device)
+    params = list(maps.tensors().values())
+    for p in params:
+        p.requires_grad_(True)
+    optimizer = torch.optim.Adam(params, lr=0.01)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
+    def step(i: int) -> dict[str, float]:
+        t = {}
+        t0 = time.perf_counter()
+        views = sample_views(VIEWS, render_cfg, g).to(device)
+        out = renderer.render(maps, views.cameras, 64, light_rotation_deg=views.light_rotation_deg,
+                              background=views.background)
+        images = to_guidance(out.rgb)
+        _sync(device)
+        t1 = time.perf_counter()
+        result = guidance(images, emb, views.cameras.azimuth_deg, views.cameras.elevation_deg, i / 10,
+                          generator=g)
+        _sync(device)
+        t2 = time.perf_counter()
+        optimizer.zero_grad(set_to_none=True)
+        result.loss.backward()
+        _sync(device)
+        t3 = time.perf_counter()
+        optimizer.step()
+        maps.project_()
+        _sync(device)
+        t4 = time.perf_counter()
+        return {"render": t1 - t0, "guidance": t2 - t1, "backward": t3 - t2, "optimizer": t4 - t3, "step": t4 - t0}
+
+    step(0)  # warm-up
+    runs = [step(i + 1) for i in range(steps)]
+    median = {k: sorted(r[k] for r in runs)[len(runs) // 2] for k in runs[0]}
+    if device.type == "cuda":
+        peak, kind = torch.cuda.max_memory_allocated(device) / 2**20, "CUDA max allocated"
+    else:
+        peak, kind = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "peak RSS"
+    return {"model": model, "size": size, "device": str(device),
+            "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+            "dtype": str(guidance.model.dtype).replace("torch.", ""),
+            "params_M": round(sum(p.numel() for p in guidance.model.unet.parameters()) / 1e6, 1),
+            "steps": steps, **{k: round(v, 4) for k, v in median.items()}, "peak_MiB": round(peak, 1),
+            "peak_kind": kind, "threads": torch.get_num_threads()}
+
+
+def machine(device: str) -> str:
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    text = f"{cpu}, {os.cpu_count()} cores; torch {torch.__version__}"
+    if device.startswith("cuda") and torch.cuda.is_available():
+        text += f"; GPU {torch.cuda.get_device_name(0)}"
+    return text
+
+
+def commit() -> str:
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+        return sha + (" (+ uncommitted changes)" if dirty else "")
+    except OSError:
+        return "unknown"
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+
+    from castex.config import RenderConfig
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    cuda = torch.cuda.is_available()
+    ap.add_argument("--models", default="tiny,m,xl" if cuda else "tiny,m")
+    ap.add_argument("--sizes", default="1024,2048,4096")
+    ap.add_argument("--steps", type=int, default=3, help="timed steps per case (after one warm-up)")
+    ap.add_argument("--device", default="cuda" if cuda else "cpu")
+    ap.add_argument("--no-write", action="store_true", help="print only; do not append to bench/RESULTS.md")
+    ap.add_argument("--worker", nargs=2, metavar=("MODEL", "SIZE"), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        print("RESULT " + json.dumps(worker(args.worker[0], int(args.worker[1]), args.steps, args.device)))
+        return 0
+
+    rows = []
+    t_start = time.perf_counter()
+    load_before = Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").exists() else ["?"] * 3
+    for model in args.models.split(","):
+        for size in (int(s) for s in args.sizes.split(",")):
+            proc = subprocess.run([sys.executable, __file__, "--worker", model, str(size), "--steps", str(args.steps),
+                                   "--device", args.device], capture_output=True, text=True)
+            line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+            if line is None:
+                print(f"{model} {size}: failed\n{proc.stderr[-2000:]}", file=sys.stderr)
+                continue
+            row = json.loads(line[len("RESULT "):])
+            rows.append(row)
+            print(json.dumps(row))
+    if not rows:
+        return 1
+    load_after = Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").exists() else ["?"] * 3
+    lines = [
+        "",
+        "## Per-step breakdown (bench/perf.py)",
+        "",
+        f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; commit `{commit()}`",
+        f"- machine: {machine(args.device)}; device {rows[0]['device']} ({rows[0]['device_name']})",
+        f"- load average before/after: {' '.join(load_before)} / {' '.join(load_after)} (timings are inflated when it exceeds the core count)",
+        f"- command: `python bench/perf.py --models {args.models} --sizes {args.sizes} --steps {args.steps}`",
+        f"- spot (5856 triangles), {VIEWS} views per step at 64² (supersampling {RenderConfig().supersample}), all four maps trainable,"
+        " CFG (UNet batch 16); medians of the timed steps after one warm-up; seconds",
+        "",
+        "| model | params (M) | dtype | maps | render | guidance | backward | optimizer | step | peak MiB |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(f"| {r['model']} | {r['params_M']} | {r['dtype']} | {r['size']}² | {r['render']:.3f} | "
+                     f"{r['guidance']:.3f} | {r['backward']:.3f} | {r['optimizer']:.3f} | {r['step']:.3f} | "
+                     f"{r['peak_MiB']:.0f} ({r['peak_kind']}) |")
+    for model in sorted({r["model"] for r in rows}):
+        by = {r["size"]: r for r in rows if r["model"] == model}
+        if 1024 in by and 4096 in by:
+            lines.append(f"- {model}: peak memory growth 1K → 4K maps: {by[4096]['peak_MiB'] - by[1024]['peak_MiB']:.0f} MiB; "
+                         f"step time 1K {by[1024]['step']:.3f} s → 4K {by[4096]['step']:.3f} s")
+        if model in ("m", "xl") and 1024 in by:
+            lines.append(f"- {model}: 500 stage-I steps at 1K ≈ {500 * by[1024]['step']:.0f} s on this device "
+                         f"(paper, A100: {'38' if model == 'm' else '174'} s)")
+    lines.append(f"- benchmark wall time {time.perf_counter() - t_start:.0f} s")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if not args.no_write:
+        with open(REPO / "bench" / "RESULTS.md", "a", encoding="utf-8") as f:
+            f.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,43 @@
+"""prepare_light stage: environment map → ``light/light.pt`` (prefiltered split-sum light) + ``light/light.json``.
+
+The HDR/EXR (``envmap`` argument, else ``cfg.envmap``, else castex's built-in
+studio light) is read with OpenImageIO, GGX-prefiltered into a specular mip chain
+(roughness 0.08…0.5, 1.0 at the last level), convolved into a diffuse irradiance
+map, and stored with the DFG table and ``cfg.envmap_scale``
+(:class:`castex.render.light.EnvLight`). The report is written last.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..config import RenderConfig
+from ..render.light import EnvLight
+from . import finish_stage, start_stage
+
+
+def run(envmap: Path | None, cfg: RenderConfig, out_dir: Path) -> dict[str, Path]:
+    """→ {"light": out_dir/light/light.pt, "report": out_dir/light/light.json}."""
+    folder = Path(out_dir) / "light"
+    light_path, report_path = folder / "light.pt", folder / "light.json"
+    started = start_stage(report_path)
+    source = Path(envmap) if envmap is not None else (Path(cfg.envmap) if cfg.envmap else None)
+    if source is not None:
+        light = EnvLight.from_file(source, scale=cfg.envmap_scale)
+        inputs = {"envmap": source}
+    else:
+        light = EnvLight.default(scale=cfg.envmap_scale)
+        inputs = {}
+    light.save(light_path)
+    body = {
+        "source": str(source) if source is not None else "builtin:studio",
+        "scale": light.scale,
+        "specular_levels": [list(s.shape) for s in light.specular],
+        "specular_roughness": light.meta.get("spec_roughness"),
+        "irradiance_shape": list(light.irradiance.shape),
+        "dfg_shape": list(light.dfg.shape),
+        "mean_irradiance": [round(float(x), 6) for x in light.irradiance.mean((0, 1)) * light.scale],
+    }
+    finish_stage(report_path, "prepare_light", inputs, {"light": light_path}, started, body,
+                 config={"envmap_scale": cfg.envmap_scale})
+    return {"light": light_path, "report": report_path}

@@ -1,0 +1,119 @@
+"""`castex eval` end to end: run folder + reference GLBs → renders, FID/KID, the table.
+
+Known answers: the run's asset.glb and the reference are the same GLB rendered
+with the same deterministic Cycles settings, so the two image sets are identical
+and FID is 0; runtime is the sum of the manifest's stage seconds without
+`evaluate`; size comes from the run's config.yaml (M+L → 400M+1.2B).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+from typer.testing import CliRunner
+
+from castex.cli import app
+from castex.config import load_config
+from castex.errors import ModelError
+from castex.eval import blender as blender_mod
+
+
+def _have_blender() -> bool:
+    try:
+        blender_mod.find_blender_python()
+        return True
+    except ModelError:
+        return False
+
+
+pytestmark = pytest.mark.skipif(not _have_blender(), reason="Blender's bpy is not installed: run scripts/setup.sh")
+
+FAST = ["--samples", "1", "--resolution", "64", "--set", "eval.denoise=false", "--feature-extractor", "random"]
+
+
+@pytest.fixture(scope="module")
+def run_and_reference(tmp_path_factory, spot_obj):
+    root = tmp_path_factory.mktemp("cli_eval")
+    run = root / "spot-mpl"
+    run.mkdir()
+    trimesh.load(spot_obj, process=False).export(run / "asset.glb")
+    (run / "config.yaml").write_text(load_config("m+l").to_yaml())
+    (run / "manifest.json").write_text(json.dumps({"schema": "castex.manifest/1", "stages": {
+        "stage_1": {"status": "ok", "seconds": 12.0}, "stage_2": {"status": "ok", "seconds": 30.0},
+        "export": {"status": "ok", "seconds": 1.5}, "evaluate": {"status": "ok", "seconds": 500.0}}}))
+    ref = root / "reference"
+    ref.mkdir()
+    shutil.copy(run / "asset.glb", ref / "spot.glb")
+    return run, ref, root / "out"
+
+
+def test_castex_eval_writes_the_table(run_and_reference):
+    run, ref, out = run_and_reference
+    res = CliRunner().invoke(app, ["eval", str(run), "--reference", str(ref), "-o", str(out)] + FAST)
+    assert res.exit_code == 0, res.output
+    assert len(list((run / "eval" / "views").glob("view_*.png"))) == 20
+    assert len(list((out / "reference" / "spot" / "eval" / "views").glob("view_*.png"))) == 20
+    a = np.asarray(Image.open(run / "eval" / "views" / "view_07.png"))
+    b = np.asarray(Image.open(out / "reference" / "spot" / "eval" / "views" / "view_07.png"))
+    assert a.shape == (64, 64, 4) and np.array_equal(a, b)  # same GLB, same settings, deterministic
+    rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    ours = rows[0]
+    assert ours["method"] == "spot-mpl" and ours["size"] == "400M+1.2B"
+    assert abs(float(ours["FID"])) < 1e-6
+    assert float(ours["runtime_s"]) == pytest.approx(43.5)
+    assert "random-cnn" in ours["notes"] and "TEST-ONLY" in ours["notes"]
+    assert any(r["method"] == "CasTex XL+L (paper)" for r in rows)
+    md = (out / "results.md").read_text()
+    assert "| spot-mpl | 400M+1.2B | 0.00 |" in md and "44 s" in md
+    assert "| method | size | FID | KID×1e3 | runtime |" in res.output
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["methods"][0]["scores"]["n_real"] == 20 and doc["methods"][0]["scores"]["n_fake"] == 20
+
+
+def test_castex_eval_reuses_renders(run_and_reference):
+    run, ref, out = run_and_reference
+    before = (run / "eval" / "eval.json").stat().st_mtime_ns
+    res = CliRunner().invoke(app, ["eval", str(run), "-o", str(out)] + FAST)
+    assert res.exit_code == 0, res.output
+    assert (run / "eval" / "eval.json").stat().st_mtime_ns == before  # nothing re-rendered
+    rows = list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))
+    assert rows[0]["FID"] == "" and float(rows[0]["runtime_s"]) == pytest.approx(43.5)
+
+
+def test_castex_eval_errors_are_friendly(tmp_path):
+    res = CliRunner().invoke(app, ["eval", str(tmp_path / "nope")] + FAST)
+    assert res.exit_code == 2 and "run folder not found" in res.output
+    (tmp_path / "empty").mkdir()
+    res = CliRunner().invoke(app, ["eval", str(tmp_path / "empty")] + FAST)
+    assert res.exit_code == 2 and "no asset.glb" in res.output
+
+
+def test_missing_inception_weights_fail_before_rendering(tmp_path, monkeypatch, spot_obj):
+    import urllib.error
+
+    from castex.eval import metrics
+
+    run, ref = tmp_path / "run", tmp_path / "ref"
+    run.mkdir()
+    ref.mkdir()
+    trimesh.load(spot_obj, process=False).export(run / "asset.glb")
+    shutil.copy(run / "asset.glb", ref / "spot.glb")
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch-home"))
+    monkeypatch.delenv("CASTEX_INCEPTION_WEIGHTS", raising=False)
+    metrics._import_torchmetrics_image()
+    import torch_fidelity.feature_extractor_inceptionv3 as fe
+
+    def offline(*a, **k):
+        raise urllib.error.URLError("no network (simulated)")
+
+    monkeypatch.setattr(fe, "load_state_dict_from_url", offline)
+    res = CliRunner().invoke(app, ["eval", str(run), "--reference", str(ref), "-o", str(tmp_path / "out")])
+    assert res.exit_code == 2 and "--inception-weights" in res.output
+    assert not (run / "eval").exists()  # nothing was rendered
