@@ -50,7 +50,8 @@ def worker(model: str, size: int, steps: int, device_name: str) -> dict:
     from castex.guidance.base import PromptEmbeddings
     from castex.guidance.deepfloyd import DeepFloydGuidance, resolve_dtype
     from castex.mesh import MeshData
-    from castex.optimize import resolve_device, sample_views
+    from castex.device import resolve_device
+    from castex.optimize import sample_views
     from castex.render import Renderer
     from castex.render.encoding import to_guidance
     from castex.render.light import EnvLight
@@ -93,7 +94,6 @@ def worker(model: str, size: int, steps: int, device_name: str) -> dict:
         torch.cuda.reset_peak_memory_stats(device)
 
     def step(i: int) -> dict[str, float]:
-        t = {}
         t0 = time.perf_counter()
         views = sample_views(VIEWS, render_cfg, g).to(device)
         out = renderer.render(maps, views.cameras, 64, light_rotation_deg=views.light_rotation_deg,

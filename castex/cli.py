@@ -172,7 +172,9 @@ def render(
         if n < 1:
             raise ConfigError("--views must be at least 1")
         cams = sample_training_cameras(n, cfg, torch.Generator().manual_seed(seed))
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
+    from .device import resolve_device
+
+    dev = resolve_device(device)
     light = EnvLight.from_file(envmap, scale=scale, device=dev) if envmap else EnvLight.default(scale=scale, device=dev)
     renderer = Renderer(mesh_data, light, cfg, dev)
     maps = maps.to(dev)

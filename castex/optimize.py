@@ -24,18 +24,10 @@ import torch
 from . import __version__
 from .config import OptimConfig, RenderConfig
 from .errors import StageError
-from .io import atomic_path, write_json_atomic
-from .mesh import MeshData
+from .io import atomic_path
 from .textures import MAP_NAMES, PBRMaps
 
 log = logging.getLogger(__name__)
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    """``auto`` → CUDA when available, else CPU."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 @dataclass

@@ -19,6 +19,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+import pymeshlab  # noqa: F401  (see below)
 import yaml
 from prefect import flow, task
 from prefect.artifacts import create_table_artifact
@@ -26,6 +27,11 @@ from prefect.artifacts import create_table_artifact
 from castex.config import load_config
 from castex.errors import CastexError, InputError
 from castex.io import write_json_atomic
+
+# pymeshlab must first be imported on the main thread: imported first from a worker
+# thread (the thread task runner runs each asset in one), it corrupts the heap at
+# interpreter exit ("malloc_consolidate(): unaligned fastbin chunk detected", exit 134)
+# even when every asset succeeded. Importing it here, before any worker exists, avoids that.
 
 
 def _parse_overrides(value: Any, where: str) -> list[str]:

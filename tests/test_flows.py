@@ -18,14 +18,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from cli_helpers import castex_cli, cli_env
+
 SMOKE = ["--preset", "smoke"]
-
-
-def castex_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run the real console entry point in a fresh process (its own Prefect home per run root)."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_HOME")}
-    return subprocess.run([sys.executable, "-m", "castex.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
 
 
 def stage_status(run_dir: Path) -> dict[str, str]:
@@ -87,9 +82,8 @@ def test_sigkill_during_stage_2_resumes_from_checkpoint(spot_obj, tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
     out = tmp_path / "killed"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_HOME")}
     child = subprocess.Popen([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
-                              *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                              *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=cli_env(),
                              start_new_session=True)
     ckpts = out / "stage_2" / "checkpoints"
     deadline = time.time() + 300

@@ -31,6 +31,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..device import resolve_device
 from ..errors import InputError, ModelError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
@@ -189,16 +190,12 @@ def build_extractor(name: str = "inception", weights: str | Path | None = None) 
     return net, f"inception-v3-compat 2048-d pool (torch-fidelity weights {source})"
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 @torch.no_grad()
 def extract_features(images: torch.Tensor, net: torch.nn.Module, *, batch: int = 32, device: str = "auto") -> torch.Tensor:
     """``[N, 3, H, W]`` uint8 → ``[N, D]`` float64 features."""
-    dev = _device(device)
+    dev = resolve_device(device)
     net = net.to(dev)
     out = []
     for i in range(0, images.shape[0], batch):

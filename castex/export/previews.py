@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ..config import ExportConfig, RenderConfig
+from ..device import resolve_device
 from ..io import atomic_path
 from ..mesh import MeshData
 from ..textures import PBRMaps
@@ -26,10 +27,6 @@ GRID_COLUMNS = 5
 WHITE = (1.0, 1.0, 1.0)
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def render_views(renderer, maps: PBRMaps, cameras, resolution: int, batch: int = 5) -> np.ndarray:
@@ -78,7 +75,7 @@ def write_previews(mesh: MeshData, maps: PBRMaps, cfg: ExportConfig, out_dir: Pa
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    device = _device(cfg.preview_device)
+    device = resolve_device(cfg.preview_device)
     rcfg = RenderConfig(device=str(device), supersample=cfg.preview_supersample)
     renderer = Renderer(mesh, EnvLight.default(scale=rcfg.envmap_scale), rcfg, device)
     res = int(cfg.preview_resolution)

@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 
 from ..config import GuidanceConfig
+from ..device import resolve_device
 from ..errors import ConfigError, ModelError
 from .base import PromptEmbeddings
 from .sds import SDSGuidance, cfg_combine, randn
@@ -134,7 +135,11 @@ def resolve_model_dir(model_id: str, model_path: str | os.PathLike | None = None
         return resolve_model_dir(model_id, Path(model_id), components=components, setting=setting)
 
     from huggingface_hub import snapshot_download
-    from huggingface_hub.errors import GatedRepoError, HFValidationError, RepositoryNotFoundError
+    from huggingface_hub.errors import (
+        GatedRepoError,
+        HFValidationError,
+        RepositoryNotFoundError,
+    )
 
     try:
         for fp16 in (True, False):
@@ -178,10 +183,6 @@ def resolve_model_dir(model_id: str, model_path: str | os.PathLike | None = None
 
 # --------------------------------------------------------------------------- loaders
 
-def resolve_device(device: torch.device | str | None) -> torch.device:
-    if device is None or str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
 
 
 def resolve_dtype(name: str, device: torch.device) -> torch.dtype:

@@ -18,7 +18,8 @@ from ..config import CastexConfig, GuidanceConfig, OptimConfig, RenderConfig
 from ..errors import InputError
 from ..io import sha256_file, sha256_text, write_json_atomic
 from ..mesh import MeshData
-from ..optimize import ViewBatch, optimize_textures, resolve_device
+from ..device import resolve_device
+from ..optimize import ViewBatch, optimize_textures
 from ..textures import PBRMaps
 
 log = logging.getLogger(__name__)
