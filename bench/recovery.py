@@ -32,7 +32,7 @@ def recover(name: str, overrides: list[str], work: Path) -> dict:
     from castex.recovery import score_recovery
     from castex.render.light import EnvLight
     from castex.stages import encode_prompt, load, prepare_light, preprocess, stage_1, stage_2, unwrap
-    from castex.stages.texturing import maps_from_material
+    from castex.stages.texturing import reference_maps
     from castex.textures import PBRMaps
 
     cfg = load_config("bake", ["unwrap.mode=keep", f"render.envmap={ENVMAP}", *overrides])
@@ -45,7 +45,7 @@ def recover(name: str, overrides: list[str], work: Path) -> dict:
     emb_path = out / "prompt" / "embeddings.pt"
     mesh, light = MeshData.load(mesh_path), EnvLight.load(light_path)
     g = cfg.stage_1.guidance
-    reference = maps_from_material(mesh, cfg.texture.size, g.reference_roughness, g.reference_metallic, MESHES[name])
+    reference = reference_maps(mesh, cfg.texture.size, g.reference_roughness, g.reference_metallic, MESHES[name])
 
     t0 = time.perf_counter()
     s1 = stage_1.run(mesh_path, emb_path, light_path, cfg, out, resume=False, progress=False)

@@ -235,8 +235,8 @@ def optimize_textures(
             optimizer.step()
             maps.project_()
         scheduler.step()
-        record = {"step": step + 1, "loss": float(loss.detach()) if finite else math.nan, **{
-            k: float(v) for k, v in (out.diagnostics or {}).items() if isinstance(v, (int, float))}}
+        record = {**{k: float(v) for k, v in (out.diagnostics or {}).items() if isinstance(v, (int, float))},
+                  "step": step + 1, "loss": float(loss.detach()) if finite else math.nan}
         history.append(record)
         bar.update(1)
         bar.set_postfix(loss=f"{record['loss']:.4g}", t=record.get("t", "-"))

@@ -52,15 +52,26 @@ class StageRecorder:
                 state = task_fn.with_options(result_storage=self.storage, refresh_cache=True)(**params, return_state=True)
                 status = "completed"
         if not state.is_completed():
-            self.stages[name] = {"status": "failed", "seconds": round(time.perf_counter() - started, 3),
-                                 "state": state.name}
-            state.result()  # raises the stage's exception
+            try:
+                state.result()  # raises the stage's exception
+            except Exception as exc:
+                self.stages[name] = {"status": "failed", "seconds": round(time.perf_counter() - started, 3),
+                                     "state": state.name, "error": str(exc)}
+                raise
         result = state.result()
         self.stages[name] = {"status": status, "seconds": round(time.perf_counter() - started, 3),
                              "state": state.name, "outputs": result["outputs"]}
         if self.progress_id is not None:
             update_progress_artifact(self.progress_id, progress=100.0 * len(self.stages) / self.total)
         return result["outputs"]
+
+
+def _write_failed_manifest(out_dir: Path, rec: StageRecorder, cfg: CastexConfig, inputs: dict[str, Path]) -> None:
+    """A failed run still says what ran, what was cached and which stage failed with what error."""
+    from castex.export.manifest import write_manifest
+
+    write_manifest(out_dir, inputs={k: v for k, v in inputs.items() if Path(v).is_file()},
+                   config=cfg.model_dump(mode="json"), stages=rec.stages, outputs={}, metrics=None)
 
 
 def _finish(out_dir: Path, rec: StageRecorder, cfg: CastexConfig, inputs: dict[str, Path], outputs: dict[str, str],
@@ -132,17 +143,21 @@ def texture_asset(mesh: str, prompt: str, out: str, config: dict | None = None, 
     total = 6 + cfg.stage_1.enabled + cfg.stage_2.enabled + cfg.eval.enabled
     rec = StageRecorder(out_dir, resume, total)
     out_s = str(out_dir)
-    uv, emb, light = _common_front(rec, mesh_path, prompt, cfg, out_s, config)
-    maps = None
-    if cfg.stage_1.enabled:
-        maps = rec.run("stage_1", tasks.stage_1_task, uv_mesh=uv["mesh"], embeddings=emb["embeddings"],
-                       light=light["light"], config=config, out_dir=out_s, resume=resume)["maps"]
-    if cfg.stage_2.enabled:
-        if maps is None:
-            raise CastexError("stage_2 needs input maps: enable stage_1 or use `castex refine --diffuse`")
-        maps = rec.run("stage_2", tasks.stage_2_task, uv_mesh=uv["mesh"], embeddings=emb["embeddings"],
-                       light=light["light"], input_maps=maps, config=config, out_dir=out_s, resume=resume)["maps"]
-    outputs = _back(rec, uv, maps, cfg, config, out_s, prompt)
+    try:
+        uv, emb, light = _common_front(rec, mesh_path, prompt, cfg, out_s, config)
+        maps = None
+        if cfg.stage_1.enabled:
+            maps = rec.run("stage_1", tasks.stage_1_task, uv_mesh=uv["mesh"], embeddings=emb["embeddings"],
+                           light=light["light"], config=config, out_dir=out_s, resume=resume)["maps"]
+        if cfg.stage_2.enabled:
+            if maps is None:
+                raise CastexError("stage_2 needs input maps: enable stage_1 or use `castex refine --diffuse`")
+            maps = rec.run("stage_2", tasks.stage_2_task, uv_mesh=uv["mesh"], embeddings=emb["embeddings"],
+                           light=light["light"], input_maps=maps, config=config, out_dir=out_s, resume=resume)["maps"]
+        outputs = _back(rec, uv, maps, cfg, config, out_s, prompt)
+    except Exception:
+        _write_failed_manifest(out_dir, rec, cfg, {"mesh": mesh_path})
+        raise
     _finish(out_dir, rec, cfg, {"mesh": mesh_path}, outputs, None)
     return {"out": out_s, "stages": rec.stages, "outputs": outputs}
 
@@ -160,11 +175,16 @@ def refine_texture(mesh: str, prompt: str, diffuse: str, out: str, config: dict 
                           hint="set unwrap.mode=keep (the `castex refine` command does)")
     rec = StageRecorder(out_dir, resume, 8)
     out_s = str(out_dir)
-    uv, emb, light = _common_front(rec, mesh_path, prompt, cfg, out_s, config)
-    start = rec.run("import_diffuse", tasks.import_diffuse_task, diffuse=str(Path(diffuse).resolve()),
-                    config=config, out_dir=out_s)["maps"]
-    maps = rec.run("stage_2", tasks.stage_2_task, uv_mesh=uv["mesh"], embeddings=emb["embeddings"],
-                   light=light["light"], input_maps=start, config=config, out_dir=out_s, resume=resume)["maps"]
-    outputs = _back(rec, uv, maps, cfg, config, out_s, prompt)
-    _finish(out_dir, rec, cfg, {"mesh": mesh_path, "diffuse": Path(diffuse).resolve()}, outputs, None)
+    inputs = {"mesh": mesh_path, "diffuse": Path(diffuse).resolve()}
+    try:
+        uv, emb, light = _common_front(rec, mesh_path, prompt, cfg, out_s, config)
+        start = rec.run("import_diffuse", tasks.import_diffuse_task, diffuse=str(inputs["diffuse"]),
+                        config=config, out_dir=out_s)["maps"]
+        maps = rec.run("stage_2", tasks.stage_2_task, uv_mesh=uv["mesh"], embeddings=emb["embeddings"],
+                       light=light["light"], input_maps=start, config=config, out_dir=out_s, resume=resume)["maps"]
+        outputs = _back(rec, uv, maps, cfg, config, out_s, prompt)
+    except Exception:
+        _write_failed_manifest(out_dir, rec, cfg, inputs)
+        raise
+    _finish(out_dir, rec, cfg, inputs, outputs, None)
     return {"out": out_s, "stages": rec.stages, "outputs": outputs}

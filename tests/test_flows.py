@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -161,3 +162,41 @@ def test_batch_with_dask_runner_gives_the_same_outputs(library_manifest, threads
         b = torch.load(out / asset / "stage_2" / "maps.pt")
         for name in a:
             torch.testing.assert_close(a[name], b[name], rtol=0, atol=0)
+
+
+REFINE = ["--preset", "smoke", "--set", "stage_2.steps=3", "--set", "export.turntable=false",
+          "--set", "export.contact_sheet=false"]
+
+
+@pytest.mark.parametrize("flag,trained", [("--freeze-diffuse", {"roughness", "metallic", "normal"}),
+                                          ("--diffuse-only", {"kd"})])
+def test_refine_trains_exactly_the_requested_maps(spot_obj, flag, trained, tmp_path):
+    from PIL import Image
+
+    from castex.render.encoding import srgb_to_linear
+
+    diffuse = spot_obj.parent / "spot_texture.png"
+    out = tmp_path / "refine"
+    proc = castex_cli("refine", str(spot_obj), "a cow", "--diffuse", str(diffuse), "-o", str(out), flag, *REFINE)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert (out / "asset.glb").is_file()
+    statuses = stage_status(out)
+    assert "stage_1" not in statuses and statuses["import_diffuse"] == "completed"
+    start = torch.load(out / "import_diffuse" / "maps.pt")
+    final = torch.load(out / "stage_2" / "maps.pt")
+    size = start["kd"].shape[0]
+    with Image.open(diffuse) as im:  # the imported kd is the file, resized, sRGB-decoded
+        srgb = np.asarray(im.convert("RGB").resize((size, size), Image.Resampling.LANCZOS), dtype=np.float32)
+    expected = srgb_to_linear(torch.from_numpy(srgb / 255.0))
+    torch.testing.assert_close(start["kd"], expected, rtol=0, atol=1e-6)
+    for name in ("kd", "roughness", "metallic", "normal"):
+        same = torch.equal(start[name], final[name])
+        assert same == (name not in trained), f"{name}: trained={name in trained} but unchanged={same}"
+
+
+def test_refine_rejects_contradictory_flags(spot_obj, tmp_path):
+    proc = castex_cli("refine", str(spot_obj), "a cow", "--diffuse", str(spot_obj.parent / "spot_texture.png"),
+                      "-o", str(tmp_path / "x"), "--freeze-diffuse", "--diffuse-only", "--preset", "smoke")
+    assert proc.returncode == 2
+    assert "exclude each other" in proc.stderr
+    assert not (tmp_path / "x").exists()

@@ -15,7 +15,7 @@ from castex.config import config_from_yaml
 from castex.mesh import MeshData
 from castex.recovery import score_recovery
 from castex.render.light import EnvLight
-from castex.stages.texturing import maps_from_material
+from castex.stages.texturing import reference_maps
 from castex.textures import PBRMaps
 
 from cli_helpers import castex_cli
@@ -37,7 +37,7 @@ def test_bake_recovers_spots_texture_on_held_out_views(spot_obj, data_dir, tmp_p
     mesh = MeshData.load(out / "mesh" / "uv.npz")
     light = EnvLight.load(out / "light" / "light.pt")
     g = cfg.stage_1.guidance
-    reference = maps_from_material(mesh, 512, g.reference_roughness, g.reference_metallic, spot_obj)
+    reference = reference_maps(mesh, 512, g.reference_roughness, g.reference_metallic, spot_obj)
     stage_1 = PBRMaps.load(out / "stage_1" / "maps.pt")
     stage_2 = PBRMaps.load(out / "stage_2" / "maps.pt")
     s1_64 = score_recovery(mesh, light, cfg.render, stage_1, reference, 64)

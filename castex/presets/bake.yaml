@@ -13,11 +13,13 @@ stage_1:
   resolution: 64
   lr: 0.02
   train_maps: [kd]
-  guidance: {name: reference, reference_roughness: 0.5, reference_metallic: 0.0}
+  # the reference model ignores the prompt; the tiny local T5 keeps encode_prompt free of gated weights
+  guidance: {name: reference, text_encoder_id: castex/tiny-if-I, reference_roughness: 0.5, reference_metallic: 0.0}
 stage_2:
   steps: 60
   views_per_step: 4
   resolution: 256
   lr: 0.02
   train_maps: [kd]
-  guidance: {name: reference, reference_roughness: 0.5, reference_metallic: 0.0}
+  # the reference model ignores the prompt; the tiny local T5 keeps encode_prompt free of gated weights
+  guidance: {name: reference, text_encoder_id: castex/tiny-if-I, reference_roughness: 0.5, reference_metallic: 0.0}

@@ -25,9 +25,10 @@ from ..textures import PBRMaps
 log = logging.getLogger(__name__)
 
 
-def maps_from_material(mesh: MeshData, size: int | None, roughness: float, metallic: float,
-                       source: str | Path) -> PBRMaps:
-    """PBR maps from a mesh's own base-colour texture (sRGB file → linear kd)."""
+def reference_maps(mesh: MeshData, size: int | None, roughness: float, metallic: float,
+                   source: str | Path) -> PBRMaps:
+    """Known target maps for `reference` guidance: the mesh's base-colour texture (sRGB file →
+    linear kd, resized to ``size`` if given) with constant ``roughness`` / ``metallic``."""
     from ..render.encoding import srgb_to_linear
 
     image = mesh.textures.get("base_color")
@@ -62,7 +63,7 @@ def reference_target_fn(gcfg: GuidanceConfig, mesh: MeshData, render_cfg: Render
         source: str | Path = gcfg.reference_mesh
     else:
         ref_mesh, source = mesh, mesh.meta.get("source", "the input mesh")
-    ref_maps = maps_from_material(ref_mesh, None, gcfg.reference_roughness, gcfg.reference_metallic, source).to(device)
+    ref_maps = reference_maps(ref_mesh, None, gcfg.reference_roughness, gcfg.reference_metallic, source).to(device)
     ref_renderer = Renderer(ref_mesh, light, render_cfg, device)
 
     @torch.no_grad()

@@ -1,0 +1,132 @@
+"""The SDS optimization loop (castex.optimize) with the real renderer on a UV sphere.
+
+Known answers: the closed-form `reference` model makes SDS a photometric fit, so
+the loss must fall; maps not in ``train_maps`` must stay bit-identical; a run
+resumed from a checkpoint must end bit-identical to an uninterrupted one; NaN
+steps are skipped and K in a row stop the stage with a clear error.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from castex.config import GuidanceConfig, OptimConfig, RenderConfig
+from castex.errors import StageError
+from castex.guidance.reference import make_reference_guidance
+from castex.optimize import Checkpoint, optimize_textures
+from castex.render import Renderer
+from castex.render.encoding import to_guidance
+from castex.render.light import EnvLight
+from castex.textures import PBRMaps
+
+from conftest import make_test_maps
+
+RENDER = RenderConfig(device="cpu", supersample=1)
+
+
+@pytest.fixture(scope="module")
+def setup(uv_sphere):
+    light = EnvLight.default()
+    renderer = Renderer(uv_sphere, light, RENDER, "cpu")
+    target_maps = make_test_maps(32)
+
+    @torch.no_grad()
+    def target_fn(views, resolution):
+        out = renderer.render(target_maps, views.cameras, resolution, light_rotation_deg=views.light_rotation_deg,
+                              background=views.background)
+        return to_guidance(out.rgb)
+
+    return renderer, target_fn
+
+
+def _cfg(**kw) -> OptimConfig:
+    base = dict(steps=12, views_per_step=2, resolution=32, lr=0.02, checkpoint_every=4, preview_every=100,
+                preview_views=2, guidance=GuidanceConfig(name="reference"))
+    base.update(kw)
+    return OptimConfig(**base)
+
+
+def _run(setup, tmp_path, cfg, guidance=None, **kw):
+    renderer, target_fn = setup
+    guidance = guidance or make_reference_guidance(cfg.guidance, 1, "cpu", target_fn=target_fn, resolution=cfg.resolution)
+    return optimize_textures(renderer=renderer, guidance=guidance, embeddings=None, init_maps=PBRMaps.constant(32),
+                             cfg=cfg, render_cfg=RENDER, stage_dir=tmp_path, seed=7, run_key="k", progress=False, **kw)
+
+
+def test_loss_falls_and_frozen_maps_stay_bit_identical(setup, tmp_path):
+    cfg = _cfg(steps=30, train_maps=["kd"])
+    result = _run(setup, tmp_path, cfg)
+    losses = [h["loss"] for h in result.history]
+    assert sum(losses[-5:]) < 0.5 * sum(losses[:5]), losses
+    init = PBRMaps.constant(32)
+    for name in ("roughness", "metallic", "normal"):
+        assert torch.equal(getattr(result.maps, name), getattr(init, name)), name
+    assert not torch.equal(result.maps.kd, init.kd)
+    assert (tmp_path / "previews" / "final.png").is_file()
+
+
+class Interrupt(Exception):
+    pass
+
+
+class StopAt:
+    """Wraps a guidance: raises on call ``n``, like a crash mid-stage."""
+
+    def __init__(self, inner, n):
+        self.inner, self.n, self.calls = inner, n, 0
+        self.resolution = inner.resolution
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        if self.calls == self.n:
+            raise Interrupt
+        return self.inner(*args, **kwargs)
+
+
+def test_resume_from_checkpoint_equals_uninterrupted_run(setup, tmp_path):
+    renderer, target_fn = setup
+    cfg = _cfg()
+    fresh = lambda: make_reference_guidance(cfg.guidance, 1, "cpu", target_fn=target_fn, resolution=32)  # noqa: E731
+    straight = _run(setup, tmp_path / "a", cfg, guidance=fresh())
+    with pytest.raises(Interrupt):  # crash during step 10, after the checkpoint of step 8
+        _run(setup, tmp_path / "b", cfg, guidance=StopAt(fresh(), 10))
+    assert Checkpoint.latest(tmp_path / "b" / "checkpoints", "k").step == 8
+    resumed = _run(setup, tmp_path / "b", cfg, guidance=fresh())
+    assert resumed.resumed_from == 8
+    for name, t in straight.maps.tensors().items():
+        assert torch.equal(t, getattr(resumed.maps, name)), name
+    # a checkpoint written under another run key (other inputs/config) is never resumed from
+    other = optimize_textures(renderer=renderer, guidance=fresh(), embeddings=None, init_maps=PBRMaps.constant(32),
+                              cfg=cfg, render_cfg=RENDER, stage_dir=tmp_path / "b", seed=7, run_key="other",
+                              progress=False)
+    assert other.resumed_from is None
+
+
+class NaNEvery:
+    """Wraps a guidance: its loss is NaN on the listed calls."""
+
+    def __init__(self, inner, bad_calls):
+        self.inner, self.bad, self.calls = inner, set(bad_calls), 0
+        self.resolution = inner.resolution
+
+    def __call__(self, images, *args, **kwargs):
+        out = self.inner(images, *args, **kwargs)
+        self.calls += 1
+        if self.calls in self.bad:
+            out.loss = out.loss * math.nan
+        return out
+
+
+def test_nan_steps_are_skipped_and_k_in_a_row_stop_the_stage(setup, tmp_path, caplog):
+    renderer, target_fn = setup
+    cfg = _cfg(steps=10, max_bad_steps=3)
+    inner = make_reference_guidance(cfg.guidance, 1, "cpu", target_fn=target_fn, resolution=32)
+    result = _run(setup, tmp_path / "skip", cfg, guidance=NaNEvery(inner, {3, 4}))
+    assert result.skipped_steps == 2
+    assert all(torch.isfinite(t).all() for t in result.maps.tensors().values())
+    assert "non-finite" in caplog.text
+    with pytest.raises(StageError, match="3 consecutive steps"):
+        _run(setup, tmp_path / "stop", cfg, guidance=NaNEvery(inner, {5, 6, 7}))
