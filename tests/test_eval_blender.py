@@ -24,23 +24,14 @@ from PIL import Image
 
 from castex.config import EvalConfig
 from castex.errors import ModelError
-from castex.eval import blender as blender_mod
 from castex.eval.blender_render import LENS_MM, SENSOR_MM, camera_location
 from castex.eval.metrics import composite_on_white
 from castex.eval.protocol import load_views
 from castex.stages import evaluate
 
 
-def _have_blender() -> bool:
-    try:
-        blender_mod.find_blender_python()
-        return True
-    except ModelError:
-        return False
 
-
-pytestmark = pytest.mark.skipif(not _have_blender(), reason="Blender's bpy is not installed: run scripts/setup.sh "
-                                "(it creates ~/.cache/castex/blender-venv with bpy==5.0.1)")
+pytestmark = pytest.mark.usefixtures("bpy_python")  # skips without bpy locally; fails in CI (setup.sh installs it)
 
 
 @pytest.fixture(scope="session")

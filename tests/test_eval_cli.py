@@ -21,19 +21,10 @@ from typer.testing import CliRunner
 
 from castex.cli import app
 from castex.config import load_config
-from castex.errors import ModelError
-from castex.eval import blender as blender_mod
 
 
-def _have_blender() -> bool:
-    try:
-        blender_mod.find_blender_python()
-        return True
-    except ModelError:
-        return False
 
-
-pytestmark = pytest.mark.skipif(not _have_blender(), reason="Blender's bpy is not installed: run scripts/setup.sh")
+pytestmark = pytest.mark.usefixtures("bpy_python")  # skips without bpy locally; fails in CI (setup.sh installs it)
 
 FAST = ["--samples", "1", "--resolution", "64", "--set", "eval.denoise=false", "--feature-extractor", "random"]
 

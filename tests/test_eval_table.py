@@ -95,7 +95,7 @@ def test_objaverse_manifest_errors(tmp_path, data_dir):
 
 def test_objaverse_manifest_is_read_by_castex_batch(tmp_path, data_dir):
     """The manifest is the input of `castex batch` (flows.library.read_manifest)."""
-    library = pytest.importorskip("flows.library", reason="flows/ (Prefect) not importable here")
+    from flows import library
     subset = data_dir / "eval" / "text2tex_objaverse_subset.csv"
     rows = objaverse.read_subset(subset)[:2]
     for r in rows:
