@@ -88,6 +88,18 @@ def save_npz_atomic(path: str | Path, **arrays: np.ndarray) -> Path:
     return Path(path)
 
 
+def cache_root() -> Path:
+    """castex's cache folder: ``$CASTEX_CACHE`` if set, else ``$XDG_CACHE_HOME/castex`` (``~/.cache/castex``).
+
+    Holds ``embeddings/`` (prompt embeddings), ``models/`` (the tiny test models)
+    and the renderer's DFG table and prefiltered lights. Safe to delete.
+    """
+    env = os.environ.get("CASTEX_CACHE")
+    if env:
+        return Path(env).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "castex"
+
+
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

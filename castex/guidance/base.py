@@ -14,7 +14,6 @@ Plugins are registered under kind ``guidance`` and built by a factory::
 from __future__ import annotations
 
 import io
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -24,17 +23,9 @@ import torch.nn.functional as F
 
 from ..errors import InputError
 from ..io import write_bytes_atomic
+from ..io import cache_root  # noqa: F401  (re-exported)
 
 EMBEDDINGS_FORMAT = 1
-
-
-def cache_root() -> Path:
-    """castex's cache folder: ``$CASTEX_CACHE`` if set, else ``~/.cache/castex``.
-
-    Holds ``embeddings/`` (prompt embeddings) and ``models/`` (the tiny test models).
-    """
-    env = os.environ.get("CASTEX_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "castex"
 
 
 def to_model_space(images: torch.Tensor, resolution: int) -> torch.Tensor:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -171,9 +170,9 @@ def compute_dfg_table(size: int = DFG_SIZE, samples: int = DFG_SAMPLES) -> torch
 
 
 def _cache_dir() -> Path:
-    base = os.environ.get("CASTEX_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "castex")
-    return Path(base)
+    from ..io import cache_root
+
+    return cache_root()
 
 
 @lru_cache(maxsize=4)
@@ -355,7 +354,7 @@ class EnvLight:
         """Read an HDR/EXR lat-long map with OpenImageIO and prefilter it.
 
         With ``cache`` the prefiltered light is kept under the cache folder
-        (``$CASTEX_CACHE_DIR`` or ``~/.cache/castex``), keyed by the file's content and
+        (:func:`castex.io.cache_root`, ``$CASTEX_CACHE`` or ``~/.cache/castex``), keyed by the file's content and
         the prefilter settings, so the same map is prefiltered once per machine.
         """
         from ..io import sha256_file
