@@ -26,8 +26,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import platform
-import subprocess
 import sys
 import time
 from dataclasses import replace
@@ -51,6 +49,8 @@ from castex.render.encoding import linear_to_srgb, srgb_to_linear  # noqa: E402
 from castex.render.light import procedural_studio  # noqa: E402
 from castex.stages import evaluate, export  # noqa: E402
 from castex.textures import PBRMaps  # noqa: E402
+
+from benchlib import commit, machine
 
 DATA = ROOT.parent / "shared" / "data"
 SPOT = DATA / "meshes" / "spot" / "spot.obj"
@@ -130,27 +130,8 @@ def compare(name: str, light: EnvLight, blender_cfg: EvalConfig, glb: Path, mesh
             "samples": blender_cfg.samples, "denoise": blender_cfg.denoise, "resolution": blender_cfg.resolution}
 
 
-def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import os
-
-    return f"{platform.node() or 'host'}: {cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, CPU only"
 
 
-def commit() -> str:
-    try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-        return sha + (" + uncommitted changes" if dirty else "")
-    except OSError:
-        return "unknown"
 
 
 def markdown(results: list[dict], args) -> str:

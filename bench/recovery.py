@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchlib import append_results, commit, machine
+
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
 MESHES = {"spot": DATA / "meshes" / "spot" / "spot.obj", "bob": DATA / "meshes" / "bob" / "bob_tri.obj"}
@@ -70,9 +72,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override KEY=VALUE")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(Path(__file__).parent))
-    from perf import commit, machine
-
     rows = []
     t_start = time.perf_counter()
     load_before = Path("/proc/loadavg").read_text().split()[:3]
@@ -106,8 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.no_write:
-        with open(REPO / "bench" / "RESULTS.md", "a", encoding="utf-8") as f:
-            f.write(text)
+        append_results(text)
     return 0 if ok else 1
 
 

@@ -24,12 +24,19 @@ import argparse
 import datetime as _dt
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from benchlib import machine
+
+
+def _machine_line(device: str) -> str:
+    import torch
+
+    return f"{machine(device)}; {torch.get_num_threads()} threads; load average at start {os.getloadavg()[0]:.1f}"
 
 ROOT = Path(__file__).resolve().parents[1]
 SPOT = ROOT.parent / "shared" / "data" / "meshes" / "spot" / "spot.obj"
@@ -159,20 +166,6 @@ def _sub(args: list[str]) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _machine(device: str) -> str:
-    import torch
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    dev = torch.cuda.get_device_name(0) if device.startswith("cuda") else f"CPU ({os.cpu_count()} cores, "\
-        f"torch {torch.__version__}, {torch.get_num_threads()} threads)"
-    return f"{cpu}; {dev}; load average at start {os.getloadavg()[0]:.1f}"
 
 
 def write_results(text: str, path: Path = ROOT / "bench" / "RESULTS.md") -> None:
@@ -218,7 +211,7 @@ def main() -> None:
         return
 
     started = time.time()
-    machine = _machine(a.device) + (f"; benchmark run with --threads {a.threads}" if a.threads else "")
+    machine = _machine_line(a.device) + (f"; benchmark run with --threads {a.threads}" if a.threads else "")
     sizes = [int(s) for s in a.sizes.split(",")]
     common = ["--steps", str(a.steps), "--device", a.device, "--threads", str(a.threads)]
     rows = []
