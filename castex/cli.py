@@ -48,18 +48,11 @@ def _not_yet(command: str, issue: int) -> None:
     )
 
 
-def _build_config(preset: str, overrides: List[str], *, texture_size: Optional[int] = None,
-                  seed: Optional[int] = None, uv: Optional[str] = None):
-    """Preset, then --set overrides, then the dedicated flags (which win)."""
+def _build_config(preset: str, overrides: List[str], flags: Optional[dict] = None):
+    """Preset, then --set overrides, then the dedicated flags (``{"texture.size": 2048}``; None = not given) win."""
     from .config import load_config
 
-    extra = list(overrides)
-    if texture_size is not None:
-        extra.append(f"texture.size={texture_size}")
-    if seed is not None:
-        extra.append(f"seed={seed}")
-    if uv is not None:
-        extra.append(f"unwrap.mode={uv}")
+    extra = list(overrides) + [f"{key}={json.dumps(value)}" for key, value in (flags or {}).items() if value is not None]
     return load_config(preset, extra)
 
 
@@ -208,7 +201,7 @@ def texture(
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. stage_1.steps=100"),
 ) -> None:
     """Texture one mesh from a prompt: the whole DAG (load → … → export)."""
-    cfg = _build_config(preset, overrides, texture_size=texture_size, seed=seed, uv=uv)
+    cfg = _build_config(preset, overrides, {"texture.size": texture_size, "seed": seed, "unwrap.mode": uv})
     flows = _flows(out)
     result = flows.texture_asset.texture_asset(str(mesh), prompt, str(out), cfg.model_dump(mode="json"), resume=resume)
     _print_stages(result)
@@ -313,17 +306,11 @@ def eval_cmd(
     overrides: List[str] = typer.Option([], "--set", help="eval config override KEY=VALUE, e.g. eval.device=cpu"),
 ) -> None:
     """Render with Blender Cycles (paper protocol) and compute FID/KID."""
-    from .config import load_config
     from .eval.library import evaluate_runs
 
-    extra = list(overrides) + [f"eval.feature_extractor={feature_extractor}"]
-    if hdri is not None:
-        extra.append(f"eval.hdri={hdri.resolve()}")
-    if samples is not None:
-        extra.append(f"eval.samples={samples}")
-    if resolution is not None:
-        extra.append(f"eval.resolution={resolution}")
-    cfg = load_config("paper", extra).eval
+    cfg = _build_config("paper", overrides, {"eval.feature_extractor": feature_extractor, "eval.samples": samples,
+                                             "eval.hdri": str(hdri.resolve()) if hdri is not None else None,
+                                             "eval.resolution": resolution}).eval
     out = out or Path("castex-eval")
     doc = evaluate_runs(runs, reference=reference, out=out, cfg=cfg, inception_weights=inception_weights,
                         log=lambda m: typer.echo(m, err=True))

@@ -9,6 +9,7 @@ Models plug in by implementing :meth:`SDSGuidance.predict_eps`.
 
 from __future__ import annotations
 
+import abc
 import math
 from typing import Any
 
@@ -82,7 +83,7 @@ def randn(shape: tuple[int, ...], generator: torch.Generator | None, device: tor
     return torch.randn(shape, generator=generator, device=gen_device, dtype=torch.float32).to(device)
 
 
-class SDSGuidance:
+class SDSGuidance(abc.ABC):
     """The x0-form SDS step; subclasses supply ε̂ through :meth:`predict_eps`.
 
     Attributes a subclass sets: ``resolution``, ``alphas_cumprod`` (``[T]`` float64
@@ -102,11 +103,11 @@ class SDSGuidance:
     def num_train_timesteps(self) -> int:
         return int(self.alphas_cumprod.shape[0])
 
+    @abc.abstractmethod
     def predict_eps(self, x_t: torch.Tensor, t: int, embeddings: PromptEmbeddings | None, azimuth_deg: torch.Tensor,
                     elevation_deg: torch.Tensor, *, condition: torch.Tensor | None, views: Any,
                     generator: torch.Generator | None) -> tuple[torch.Tensor, dict[str, float]]:
         """ε̂ ``[B, 3, R, R]`` (fp32, CFG applied) for x_t ``[B, 3, R, R]`` at integer t, plus diagnostics."""
-        raise NotImplementedError
 
     def __call__(self, images: torch.Tensor, embeddings: PromptEmbeddings | None, azimuth_deg: torch.Tensor,
                  elevation_deg: torch.Tensor, progress: float, *, condition: torch.Tensor | None = None,
