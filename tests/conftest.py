@@ -206,3 +206,24 @@ def make_uv_sphere(n_lat: int = 32, n_lon: int = 64, radius: float = 1.0):
 def uv_sphere():
     """Unit UV sphere, 32 × 64 (see :func:`make_uv_sphere`)."""
     return make_uv_sphere()
+
+
+@pytest.fixture
+def no_inception_weights(tmp_path, monkeypatch):
+    """Call it to make InceptionV3 weights unavailable: empty TORCH_HOME, no env path, no network."""
+    import urllib.error
+
+    def apply() -> None:
+        from castex.eval import metrics
+
+        monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch-home"))
+        monkeypatch.delenv("CASTEX_INCEPTION_WEIGHTS", raising=False)
+        metrics._import_torchmetrics_image()
+        import torch_fidelity.feature_extractor_inceptionv3 as fe
+
+        def offline(*a, **k):
+            raise urllib.error.URLError("no network (simulated)")
+
+        monkeypatch.setattr(fe, "load_state_dict_from_url", offline)
+
+    return apply

@@ -86,25 +86,15 @@ def test_castex_eval_errors_are_friendly(tmp_path):
     assert res.exit_code == 2 and "no asset.glb" in res.output
 
 
-def test_missing_inception_weights_fail_before_rendering(tmp_path, monkeypatch, spot_obj):
-    import urllib.error
+def test_missing_inception_weights_fail_before_rendering(tmp_path, spot_obj, no_inception_weights):
 
-    from castex.eval import metrics
 
     run, ref = tmp_path / "run", tmp_path / "ref"
     run.mkdir()
     ref.mkdir()
     trimesh.load(spot_obj, process=False).export(run / "asset.glb")
     shutil.copy(run / "asset.glb", ref / "spot.glb")
-    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch-home"))
-    monkeypatch.delenv("CASTEX_INCEPTION_WEIGHTS", raising=False)
-    metrics._import_torchmetrics_image()
-    import torch_fidelity.feature_extractor_inceptionv3 as fe
-
-    def offline(*a, **k):
-        raise urllib.error.URLError("no network (simulated)")
-
-    monkeypatch.setattr(fe, "load_state_dict_from_url", offline)
+    no_inception_weights()
     res = CliRunner().invoke(app, ["eval", str(run), "--reference", str(ref), "-o", str(tmp_path / "out")])
     assert res.exit_code == 2 and "--inception-weights" in res.output
     assert not (run / "eval").exists()  # nothing was rendered

@@ -6,7 +6,6 @@ fixed random CNN (TEST ONLY) — each test prints which one it used.
 
 from __future__ import annotations
 
-import urllib.error
 from pathlib import Path
 
 import numpy as np
@@ -176,16 +175,8 @@ def test_inception_code_path_with_a_weights_file(tmp_path, monkeypatch):
     assert not torch.equal(feats[0], feats[1]) and feats.abs().sum() > 0
 
 
-def test_missing_inception_weights_is_a_clear_model_error(tmp_path, monkeypatch):
-    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch-home"))
-    monkeypatch.delenv("CASTEX_INCEPTION_WEIGHTS", raising=False)
-    M._import_torchmetrics_image()
-    import torch_fidelity.feature_extractor_inceptionv3 as fe
-
-    def offline(*a, **k):
-        raise urllib.error.URLError("no network (simulated)")
-
-    monkeypatch.setattr(fe, "load_state_dict_from_url", offline)
+def test_missing_inception_weights_is_a_clear_model_error(tmp_path, no_inception_weights):
+    no_inception_weights()
     assert M.find_inception_weights() is None
     with pytest.raises(ModelError, match="--inception-weights"):
         M.build_extractor("inception")
