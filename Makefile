@@ -6,10 +6,12 @@
 #              and that is missing FAILS its tests instead of skipping them.
 .PHONY: setup demo test
 
-PYTHON ?= python
+# The active venv's interpreter when there is one, else `python`, else `python3` (Debian/Ubuntu ship only
+# python3; `make: python: No such file or directory` was a newcomer's first error).
+PYTHON ?= $(if $(VIRTUAL_ENV),$(VIRTUAL_ENV)/bin/python,$(if $(shell command -v python 2>/dev/null),python,python3))
 
 setup:
-	bash scripts/setup.sh
+	PYTHON=$(PYTHON) bash scripts/setup.sh
 
 # Texture spot the cow with tiny randomly initialised models on the CPU (no weights, a few minutes).
 demo:

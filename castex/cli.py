@@ -450,15 +450,38 @@ def config_show(
     typer.echo(resolve_config(preset, **overrides_from_strings(overrides)).to_yaml(), nl=False)
 
 
-def main() -> None:  # pragma: no cover - console entry
-    import gc
+def main() -> None:  # pragma: no cover - console entry (`castex` and `python -m castex.cli`)
+    """Run the CLI, then leave without the interpreter's finalization.
+
+    Why: by the time the command returns, castex has written and flushed everything (outputs are
+    written atomically; the embedded Prefect server is stopped by its ``atexit`` handler, which runs
+    here). What finalization would still do is garbage-collect the torch/trimesh/Prefect heaps —
+    measured 4 s after a Ctrl-C on a loaded 2-core machine — and let nanobind (OpenImageIO's
+    bindings) print ``nanobind: leaked N instances`` for every OpenImageIO object still alive in a
+    reference cycle, ~40 lines a newcomer reads as a crash. Running the ``atexit`` handlers and
+    flushing logging and the standard streams, then ``os._exit``, skips both.
+    """
+    import atexit
+    import logging
 
     try:
         app()
-    finally:
-        # the interpreter's final garbage collection of torch/trimesh/Prefect heaps takes seconds on a
-        # loaded machine (measured 4 s after a Ctrl-C): nothing is left to finalize, so skip it
-        gc.freeze()
+        code = 0
+    except SystemExit as exc:  # click/typer always ends this way in standalone mode
+        code = exc.code
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # SystemExit("message"): print it like the interpreter would
+        print(code, file=sys.stderr)
+        code = 1
+    atexit._run_exitfuncs()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (e.g. `castex … | head`)
+            pass
+    os._exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover

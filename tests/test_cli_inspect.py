@@ -67,3 +67,21 @@ def test_console_script(spot_obj):
 def test_warnings_are_empty_for_clean_assets(name, spot_obj, bob_obj):
     r = _inspect_json({"spot": spot_obj, "bob": bob_obj}[name])
     assert r["warnings"] == [] and r["degenerate_faces"] == 0 and r["duplicate_faces"] == 0
+
+
+def test_entry_point_exits_without_nanobind_leak_lines():
+    """`python -m castex.cli` (what `make demo` runs) leaves through castex.cli.main: after OpenImageIO has read
+    spot's texture, stderr holds no `nanobind: leaked` report (43 lines before the fix), and exit codes survive."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    ok = subprocess.run([sys.executable, "-m", "castex.cli", "inspect", "examples/spot/spot.obj"], cwd=repo,
+                        capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    assert "spot_texture.png" in ok.stdout or "texture" in ok.stdout
+    assert "nanobind" not in ok.stderr and "leaked" not in ok.stderr, ok.stderr[:500]
+    bad = subprocess.run([sys.executable, "-m", "castex.cli", "inspect", "no_such_mesh.obj"], cwd=repo,
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: no_such_mesh.obj"), (bad.returncode, bad.stderr)
