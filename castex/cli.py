@@ -69,6 +69,11 @@ def _build_config(preset: str, overrides: List[str], flags: Optional[dict] = Non
 
 _VERBOSE = [False]  # set by the global --verbose flag
 
+# The presets shipped in castex/presets (what castex.config.available_presets lists), read here without
+# importing castex.config: pydantic costs ~1 s of the CLI's start on a loaded machine, before any refusal.
+PRESET_HELP = ", ".join(sorted(p.stem for p in (Path(__file__).parent / "presets").glob("*.yaml"))) + ", or a YAML file"
+TEXTURE_SIZE_HELP = "texture map size in texels, 16–8192 (any size; powers of two such as 1024, 2048, 4096 mip best)"
+
 
 ENVMAP_HELP = ("training light, HDR/EXR (default: the preset's, builtin:mud_road_puresky for paper; "
                "kloofendal_28d_misty_puresky_2k.hdr reproduces the paper exactly)")
@@ -240,8 +245,8 @@ def texture(
     mesh: Path = typer.Argument(..., help="mesh file (OBJ, GLB/glTF, PLY)"),
     prompt: str = typer.Argument(..., help="text prompt, e.g. 'a cow'"),
     out: Path = typer.Option(..., "-o", "--out", help="run folder"),
-    preset: str = typer.Option("paper", "--preset", help="paper, xl, m, m+l, smoke, or a YAML file"),
-    texture_size: Optional[int] = typer.Option(None, "--texture-size", help="texture map size (1024, 2048, 4096)"),
+    preset: str = typer.Option("paper", "--preset", help=PRESET_HELP),
+    texture_size: Optional[int] = typer.Option(None, "--texture-size", help=TEXTURE_SIZE_HELP),
     seed: Optional[int] = typer.Option(None, "--seed"),
     uv: Optional[str] = typer.Option(None, "--uv", help="keep, auto or xatlas"),
     merge_materials: bool = typer.Option(False, "--merge-materials", help=MERGE_HELP),
@@ -266,7 +271,7 @@ def texture(
 def batch(
     manifest: Path = typer.Argument(..., help="CSV/JSON/YAML manifest: mesh, prompt, optional overrides"),
     out: Path = typer.Option(..., "-o", "--out", help="library run folder"),
-    preset: str = typer.Option("paper", "--preset"),
+    preset: str = typer.Option("paper", "--preset", help=PRESET_HELP),
     concurrency: int = typer.Option(1, "--concurrency", help="assets processed at once"),
     runner: str = typer.Option("threads", "--runner", help="threads or dask"),
     address: Optional[str] = typer.Option(None, "--dask-address", help="scheduler address of an existing Dask cluster"),
@@ -305,7 +310,7 @@ def refine(
     diffuse: Optional[Path] = typer.Option(None, "--diffuse", help="a bare diffuse/albedo map on the mesh's UVs "
                                            "(sRGB PNG/JPEG/TIFF, linear EXR) instead of the asset's own maps"),
     out: Path = typer.Option(..., "-o", "--out"),
-    preset: str = typer.Option("paper", "--preset"),
+    preset: str = typer.Option("paper", "--preset", help=PRESET_HELP),
     train: Optional[str] = typer.Option(None, "--train", help="maps to optimize, comma-separated: albedo, roughness, "
                                         "metallic, normal (the others stay exactly as imported)"),
     freeze_diffuse: bool = typer.Option(False, "--freeze-diffuse", help="keep kd fixed, optimize roughness/metallic/normal"),
@@ -415,7 +420,7 @@ def eval_prepare_cmd(
 @app.command()
 @friendly_errors
 def doctor(
-    preset: str = typer.Option("paper", "--preset", help="the preset to check for (weights, GPU memory, disk)"),
+    preset: str = typer.Option("paper", "--preset", help="the preset to check for (weights, GPU memory, disk): " + PRESET_HELP),
     out: Path = typer.Option(Path("runs"), "-o", "--out", help="where runs will be written (disk space)"),
     evaluation: bool = typer.Option(False, "--eval", help="also check Mitsuba (tests) and Blender (castex eval)"),
     as_json: bool = typer.Option(False, "--json", help="print the checks as JSON"),
@@ -441,7 +446,7 @@ app.add_typer(config_app, name="config")
 @config_app.command("show")
 @friendly_errors
 def config_show(
-    preset: str = typer.Option("paper", "--preset", help="paper, xl, m, m+l, smoke, bake, or a YAML file"),
+    preset: str = typer.Option("paper", "--preset", help=PRESET_HELP),
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. stage_1.steps=7"),
 ) -> None:
     """Print the resolved configuration as YAML: exactly what a run's config.yaml would hold."""

@@ -165,7 +165,7 @@ def check_rasterizer(ctx: Context) -> list[Line]:
         return [Line("rasterizer", "fail", exc.what, exc.hint or "")]
     if chosen == "torch" and ctx.cfg.render.rasterizer == "auto":
         return [Line("rasterizer", "warn", f"{chosen} on {device} (the slow reference)",
-                     "pip install embreex (CPU) or nvdiffrast (CUDA)")]
+                     "pip install embreex (CPU) or castex's cuda extra for nvdiffrast (CUDA): pip install -e '.[cuda]'")]
     return [Line("rasterizer", "ok", f"{chosen} on {device}")]
 
 

@@ -29,3 +29,25 @@ def test_config_show_applies_set_and_round_trips(tmp_path):
 def test_config_show_rejects_a_bad_key():
     proc = castex_cli("config", "show", "--set", "stage_1.stepz=7")
     assert proc.returncode == 2 and "stage_1.stepz" in proc.stderr and proc.stdout == ""
+
+
+def test_every_preset_flag_lists_every_shipped_preset():
+    """`--preset` help named 5 of 11 presets; it is now built from castex/presets (castex.config.available_presets)."""
+    import typer.main
+
+    from castex.cli import app
+    from castex.config import available_presets
+
+    names = available_presets()
+    assert {"paper", "smoke", "sd+x4", "bake"} <= set(names)
+    command = typer.main.get_command(app)
+    seen = 0
+    for path in (["texture"], ["batch"], ["refine"], ["doctor"], ["config", "show"]):
+        cmd = command
+        for part in path:
+            cmd = cmd.commands[part]
+        (option,) = [p for p in cmd.params if "--preset" in getattr(p, "opts", [])]
+        listed = option.help.split(": ")[-1].removesuffix(", or a YAML file").split(", ")
+        assert listed == names, (path, option.help)
+        seen += 1
+    assert seen == 5

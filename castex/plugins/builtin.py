@@ -46,7 +46,7 @@ register("guidance", "gmm", lazy("castex.guidance.gmm", "make_gmm_guidance"),
 register("rasterizer", "embree", lazy("castex.render.backend_embree", "EmbreeRasterizer"),
          description="Intel Embree ray casting on the CPU (pip embreex)")
 register("rasterizer", "nvdiffrast", lazy("castex.render.backend_nvdiffrast", "NvdiffrastRasterizer"),
-         description="nvdiffrast on CUDA (optional: pip install nvdiffrast)")
+         description='nvdiffrast on CUDA (optional: pip install -e ".[cuda]")')
 register("rasterizer", "torch", lazy("castex.render.backend_torch", "TorchRasterizer"),
          description="brute-force torch reference (any device, slow: tests and tiny meshes)")
 

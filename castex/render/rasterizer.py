@@ -56,7 +56,7 @@ def select_backend(name: str, device: torch.device | str, available: Callable[[s
         raise ConfigError(f"rasterizer 'nvdiffrast' needs a CUDA device, not {dev}",
                           hint="use render.rasterizer=auto or embree on CPU")
     if not available(name):
-        hint = {"nvdiffrast": "pip install nvdiffrast (needs CUDA and a compiler), or use render.rasterizer=auto",
+        hint = {"nvdiffrast": 'pip install -e ".[cuda]" (needs CUDA and a compiler), or use render.rasterizer=auto',
                 "embree": "pip install embreex, or use render.rasterizer=torch (slow reference)"}.get(
             name, "see `castex plugins` for installed rasterizers")
         raise ConfigError(f"rasterizer {name!r} is not available here", hint=hint)
