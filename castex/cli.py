@@ -392,6 +392,10 @@ def eval_cmd(
                                              "eval.resolution": resolution, "eval.protocol": protocol,
                                              "eval.blender_executable": str(blender_executable) if blender_executable else None}).eval
     check_protocol_hdri(get_protocol(cfg.protocol), cfg.hdri)  # refuse in a second, before torch or Blender load
+    if reference is not None:  # FID/KID are computed only against a reference: their packages, before any render
+        from .eval import require_eval_packages
+
+        require_eval_packages(cfg.feature_extractor)
     from .eval.library import evaluate_runs
 
     out = out or Path("castex-eval")

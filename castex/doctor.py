@@ -324,6 +324,16 @@ def check_mitsuba(ctx: Context) -> list[Line]:
     return [Line("mitsuba", "ok", f"llvm_ad_rgb with {lib}")]
 
 
+def check_eval_packages(ctx: Context) -> list[Line]:
+    """FID/KID's Python packages for the configured feature extractor (found, not imported)."""
+    from .eval import EVAL_INSTALL, missing_eval_packages
+
+    missing = missing_eval_packages(ctx.cfg.eval.feature_extractor)
+    if missing:
+        return [Line("eval packages", "fail", f"missing: {', '.join(m.replace('_', '-') for m in missing)}", EVAL_INSTALL)]
+    return [Line("eval packages", "ok", f"torchmetrics, torch-fidelity ({ctx.cfg.eval.feature_extractor} features)")]
+
+
 def check_blender(ctx: Context) -> list[Line]:
     from .errors import CastexError
     from .eval.blender import find_blender_python
@@ -349,7 +359,7 @@ def check_prefect(ctx: Context) -> list[Line]:
 
 CHECKS: list[Check] = [check_python, check_torch, check_cuda, check_rasterizer, check_weights, check_licences,
                        check_disk, check_prefect]
-EVAL_CHECKS: list[Check] = [check_mitsuba, check_blender]
+EVAL_CHECKS: list[Check] = [check_eval_packages, check_mitsuba, check_blender]
 
 
 def run_checks(cfg: CastexConfig, out: Path, *, evaluation: bool = False, materials: int = 1) -> list[Line]:

@@ -183,3 +183,33 @@ def test_cli_doctor_json(tmp_path):
     assert cuda[0]["hint"] and doc["ok"] is False
     assert {"python", "torch", "cuda", "rasterizer", "disk"} <= {c["check"] for c in doc["checks"]}
     assert seconds < 20, f"doctor took {seconds:.1f} s"
+
+
+def test_missing_eval_packages_fail_doctor_and_eval_before_any_render(monkeypatch, tmp_path):
+    """`doctor --eval` said ok without torchmetrics and `castex eval` died after rendering with a bare
+    ModuleNotFoundError: both now name the missing package and the install command, eval before rendering."""
+    import importlib.util
+
+    from typer.testing import CliRunner
+
+    import castex.eval as ev
+    from castex import doctor as doc
+    from castex.cli import app
+    from castex.config import load_config
+
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "torchmetrics" else real_find_spec(name, *a))
+    assert ev.missing_eval_packages("random") == ["torchmetrics"]
+    (line,) = [ln for ln in doc.run_checks(load_config("smoke"), tmp_path, evaluation=True) if ln.check == "eval packages"]
+    assert line.verdict == "fail" and "torchmetrics" in line.detail and line.hint == ev.EVAL_INSTALL
+
+    run, ref, out = tmp_path / "run", tmp_path / "ref", tmp_path / "eval-out"
+    run.mkdir()
+    ref.mkdir()
+    result = CliRunner().invoke(app, ["eval", str(run), "--reference", str(ref), "-o", str(out)])
+    assert result.exit_code == 2, result.output
+    assert "torchmetrics" in result.output and "pip install" in result.output
+    assert not out.exists()  # refused before any render was written
+    monkeypatch.setattr(importlib.util, "find_spec", real_find_spec)
+    assert ev.missing_eval_packages("inception") == []  # this machine has both (scripts/setup.sh)

@@ -13,3 +13,29 @@
 The per-asset stage is :mod:`castex.stages.evaluate`. Nothing here imports torch or
 Blender at package import time.
 """
+
+
+# The Python packages FID/KID need (import name, what to install). torch-fidelity goes in with --no-deps: its
+# torchvision requirement would pull PyPI's CUDA torchvision, which cannot load against a CPU torch.
+EVAL_INSTALL = 'pip install "torchmetrics>=1.4" && pip install --no-deps "torch-fidelity==0.4.0"'
+
+
+def missing_eval_packages(feature_extractor: str = "inception") -> list[str]:
+    """The import names of the evaluation packages that are not installed, without importing any of them.
+
+    torchmetrics computes FID/KID for every extractor; ``inception`` also needs torch-fidelity's InceptionV3.
+    """
+    import importlib.util
+
+    needed = ["torchmetrics"] + (["torch_fidelity"] if feature_extractor == "inception" else [])
+    return [name for name in needed if importlib.util.find_spec(name) is None]
+
+
+def require_eval_packages(feature_extractor: str = "inception") -> None:
+    """Raise a one-line :class:`~castex.errors.ModelError` naming the install command if a package is missing."""
+    from ..errors import ModelError
+
+    missing = missing_eval_packages(feature_extractor)
+    if missing:
+        raise ModelError(f"FID/KID need {' and '.join(m.replace('_', '-') for m in missing)}, not installed here",
+                         hint=f"install them with: {EVAL_INSTALL} (scripts/setup.sh does it)")

@@ -44,6 +44,7 @@ import torch
 
 from ..device import resolve_device
 from ..errors import InputError, ModelError
+from . import require_eval_packages
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
 INCEPTION_FILE = "weights-inception-2015-12-05-6726825d.pth"
@@ -239,9 +240,7 @@ def build_extractor(name: str = "inception", weights: str | Path | None = None,
         return RandomCNN(0), RANDOM_EXTRACTOR
     if name != "inception":
         raise InputError(f"unknown feature extractor {name!r}", hint=f"use one of {', '.join(EXTRACTORS)}")
-    if importlib.util.find_spec("torch_fidelity") is None:
-        raise ModelError("InceptionV3 features need the torch-fidelity package, which is not installed",
-                         hint="pip install torch-fidelity (scripts/setup.sh installs it)")
+    require_eval_packages("inception")
     _, _, NoTrainInceptionV3 = _import_torchmetrics_image()
     path = find_inception_weights(weights)
     try:
