@@ -21,6 +21,7 @@ from typing import Callable, List, Optional
 import typer
 
 from . import __version__
+from .data import VIEW_LIGHT_SCALE
 from .errors import CastexError, ConfigError, one_line
 
 app = typer.Typer(
@@ -164,7 +165,7 @@ def render(
     envmap: Optional[Path] = typer.Option(None, "--envmap", help="HDR/EXR environment map (default: built-in studio light)"),
     views: str = typer.Option("eval", "--views", help="'eval' for the 20 evaluation views, or a number of random views"),
     resolution: int = typer.Option(512, "--resolution", help="image size in pixels"),
-    scale: float = typer.Option(1.0, "--scale", help="environment light intensity"),
+    scale: float = typer.Option(VIEW_LIGHT_SCALE, "--scale", help="environment light intensity (the export previews' too)"),
     background: tuple[float, float, float] = typer.Option((1.0, 1.0, 1.0), "--background", help="linear RGB background"),
     supersample: int = typer.Option(2, "--supersample", help="antialiasing: samples per pixel side"),
     seed: int = typer.Option(0, "--seed", help="seed for --views N"),

@@ -46,3 +46,32 @@ def test_render_errors(spot_obj, tmp_path):
     assert res.exit_code == 2 and "textures" in res.output
     res = CliRunner().invoke(app, ["render", str(spot_obj), "-o", str(tmp_path), "--envmap", str(tmp_path / "x.hdr")])
     assert res.exit_code == 2 and "not found" in res.output
+
+
+def test_export_previews_are_lit_like_castex_render(spot_obj, tmp_path):
+    """One light for looking at results (castex.data.VIEW_LIGHT_SCALE): the contact sheet's first cell equals
+    `castex render`'s first evaluation view of the same mesh and maps (they were lit ×2 and ×1 before)."""
+    import numpy as np
+
+    from castex.config import ExportConfig
+    from castex.export.previews import write_previews
+    from castex.images import read_image
+    from castex.materials import strip_mesh
+    from castex.mesh import MeshData
+    from castex.render.preview import maps_from_material
+    from cli_helpers import castex_cli
+
+    out = tmp_path / "renders"
+    proc = castex_cli("render", str(spot_obj), "-o", str(out), "--resolution", "64", "--supersample", "2")
+    assert proc.returncode == 0, proc.stderr
+    view0 = read_image(out / "view_000.png")[..., :3].astype(np.float64)
+    (uv_npz,) = [p for p in (out / ".castex-render").rglob("*.npz") if p.parent.name == "mesh" and "uv" in p.name]
+    mesh = MeshData.load(uv_npz)
+    written = write_previews(strip_mesh(mesh), maps_from_material(mesh),
+                             ExportConfig(preview_resolution=64, preview_supersample=2, turntable=False,
+                                          preview_device="cpu"), tmp_path / "previews")
+    cell0 = read_image(written["contact_sheet"])[2:66, 2:66, :3].astype(np.float64)
+    covered = (view0 < 250).any(axis=-1)
+    assert covered.mean() > 0.05, covered.mean()  # spot is in view, not a blank white tile
+    diff = np.abs(cell0 - view0)
+    assert diff.max() <= 1.0, (diff.mean(), diff.max())  # measured: identical (0.0); ×2 light differs by tens of levels

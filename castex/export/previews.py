@@ -6,7 +6,7 @@
   ``turntable_elevation_deg`` (same camera distance and field of view as the
   evaluation views), looping, ``turntable_fps`` frames per second (imageio).
 
-Lighting: the built-in studio light at the training scale (``RenderConfig().envmap_scale``).
+Lighting: the built-in studio light at :data:`castex.data.VIEW_LIGHT_SCALE`, as ``castex render`` lights by default.
 Images are encoded like every castex preview (:func:`castex.render.encoding.to_uint8`).
 """
 
@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ..config import ExportConfig, RenderConfig
+from ..data import VIEW_LIGHT_SCALE
 from ..device import resolve_device
 from ..io import atomic_path
 from ..mesh import MeshData
@@ -77,7 +78,7 @@ def write_previews(mesh: MeshData, maps: PBRMaps, cfg: ExportConfig, out_dir: Pa
     out_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.preview_device)
     rcfg = RenderConfig(device=str(device), supersample=cfg.preview_supersample)
-    renderer = Renderer(mesh, EnvLight.default(scale=rcfg.envmap_scale), rcfg, device)
+    renderer = Renderer(mesh, EnvLight.default(scale=VIEW_LIGHT_SCALE), rcfg, device)
     res = int(cfg.preview_resolution)
     written: dict[str, Path] = {}
     if cfg.contact_sheet:
