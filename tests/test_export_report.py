@@ -317,3 +317,16 @@ def test_library_index_lists_every_asset_with_status(preview_run, tmp_path):
     (inner / "report.html").write_text("<html></html>")
     page = write_library_index(lib, [{"name": "spot", "status": "ok", "run_dir": "spot"}]).read_text()
     assert 'href="spot/report.html"' in page
+
+
+def test_viewer_opens_on_the_protocols_first_view(preview_run):
+    """The 3D viewer's start orbit is the evaluation protocol's first view (Blender azimuth 45° = castex 135°,
+    elevation 0°), not model-viewer's default from +Z (the back of the protocol's objects)."""
+    views = json.loads((Path(__file__).resolve().parents[1] / "castex/data/castex_eval_20_viewpoints.json").read_text())
+    first = views["views"][0]
+    html = preview_run["report"].read_text()
+    (orbit,) = re.findall(r'camera-orbit="([^"]+)"', html)
+    theta, phi, radius = orbit.split()
+    assert float(theta.removesuffix("deg")) == pytest.approx((first["azimuth_deg"] + 90.0) % 360.0, abs=0.01)
+    assert float(phi.removesuffix("deg")) == pytest.approx(90.0 - first["elevation_deg"], abs=0.01)
+    assert radius == "auto"

@@ -257,6 +257,7 @@ def report_context(run_dir: Path) -> dict[str, Any]:
         "castex_version": __version__,
         "created": manifest.get("created"),
         "glb": None, "glb_bytes": None, "obj": outputs.get("obj"), "viewer_js": None, "glb_js": None,
+        "camera_orbit": front_view_orbit(),
         "maps": _map_rows(run_dir, export, outputs),
         "contact_sheet": outputs.get("contact_sheet"), "turntable": outputs.get("turntable"),
         "stages": _stage_rows(stages),
@@ -289,6 +290,22 @@ def report_context(run_dir: Path) -> dict[str, Any]:
         ctx.update(glb=glb_rel, glb_bytes=_human_bytes(glb.stat().st_size), viewer_js=f"{ASSET_DIR}/{VIEWER_JS}",
                    glb_js=f"{ASSET_DIR}/asset.glb.js")
     return ctx
+
+
+def front_view_orbit() -> str:
+    """model-viewer's ``camera-orbit`` of the evaluation protocol's first view (its "front", DESIGN §4).
+
+    model-viewer places the camera at r·(sin φ sin θ, cos φ, sin φ cos θ) around +Y, so θ = atan2(x, z) and
+    φ = acos(y / r) of that view's eye (castex's frame, +Y up, as the GLB); the default θ = 0 looked at the
+    mesh from +Z, which for the protocol's objects is their back.
+    """
+    import math
+
+    from ..camera import eval_cameras
+
+    x, y, z = (float(v) for v in eval_cameras(2.0).eye[0])
+    r = math.sqrt(x * x + y * y + z * z)
+    return f"{math.degrees(math.atan2(x, z)):.2f}deg {math.degrees(math.acos(y / r)):.2f}deg auto"
 
 
 def write_report(run_dir: Path) -> Path:
