@@ -226,10 +226,13 @@ def render(
     maps = maps.to(dev)
     bg = torch.tensor(background, dtype=torch.float32)
     written = []
-    with torch.no_grad():
+    from .log import progress_bar
+
+    with torch.no_grad(), progress_bar(len(cams), "render", unit="view") as bar:
         for i in range(len(cams)):
             out_i = renderer.render(maps, cams[i], resolution, background=bg)
             written.append(write_png(out / f"view_{i:03d}.png", out_i.rgb[0]))
+            bar.update(1)
     write_json_atomic(out / "views.json", {
         "mesh": str(mesh), "textures": str(textures) if textures else "mesh material",
         "envmap": str(envmap) if envmap else "builtin:studio", "resolution": resolution,

@@ -25,6 +25,13 @@ def configure_logging(verbose: bool = False) -> None:
             logging.getLogger(name).setLevel(logging.WARNING)
 
 
+def progress_bar(total: int, desc: str, *, unit: str = "step", initial: int = 0, enabled: bool = True):
+    """castex's one progress-bar style (tqdm on stderr): ``desc`` names the work, e.g. ``stage_1`` or ``render``."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, disable=not enabled, dynamic_ncols=True)
+
+
 def _duration(seconds: float) -> str:
     seconds = int(round(seconds))
     return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"

@@ -237,7 +237,7 @@ def optimize_textures(
     another key are never resumed from. ``condition_maps`` (stage II) are rendered
     with the same views as the condition images and never receive gradients.
     """
-    from tqdm.auto import tqdm
+    from .log import progress_bar
 
     device = renderer.device
     ckpt_dir = stage_dir / "checkpoints"
@@ -284,7 +284,7 @@ def optimize_textures(
     fixed_views = preview_views(cfg.preview_views, render_cfg).to(device)
     preview_res = max(cfg.resolution, 128)
     t0 = time.perf_counter()
-    bar = tqdm(total=cfg.steps, initial=start, desc=stage_name, disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(cfg.steps, stage_name, initial=start, enabled=progress)
     progress_log = ProgressLog(log, stage_name, cfg.steps, start)  # every 10 % / 30 s, for the Prefect UI
 
     def save_checkpoint(done: int) -> Path:

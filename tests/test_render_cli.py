@@ -64,6 +64,7 @@ def test_export_previews_are_lit_like_castex_render(spot_obj, tmp_path):
     out = tmp_path / "renders"
     proc = castex_cli("render", str(spot_obj), "-o", str(out), "--resolution", "64", "--supersample", "2")
     assert proc.returncode == 0, proc.stderr
+    assert "render" in proc.stderr and "20/20" in proc.stderr  # castex render shows its progress (it was silent)
     view0 = read_image(out / "view_000.png")[..., :3].astype(np.float64)
     (uv_npz,) = [p for p in (out / ".castex-render").rglob("*.npz") if p.parent.name == "mesh" and "uv" in p.name]
     mesh = MeshData.load(uv_npz)

@@ -245,6 +245,9 @@ def _quiet():
 
     diffusers.logging.set_verbosity_error()
     transformers.logging.set_verbosity_error()
+    # their "Loading weights"/"Loading pipeline components" bars: castex's own bars say what is happening
+    diffusers.logging.disable_progress_bar()
+    transformers.logging.disable_progress_bar()
 
 
 @serialized
