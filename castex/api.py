@@ -191,8 +191,8 @@ def texture(mesh: str | Path, prompt: str, out: str | Path, preset: str | Path =
     from .validate import validate_texture_job
 
     cfg = resolve_config(preset, **overrides)
-    check_device(cfg)
-    prompt = validate_texture_job(mesh, prompt, out, cfg)  # before Prefect starts; writes nothing on failure
+    prompt = validate_texture_job(mesh, prompt, out, cfg)  # before torch and Prefect load; writes nothing on failure
+    check_device(cfg)  # the one check that needs torch, last
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.texture_asset(
         str(mesh), prompt, str(out), cfg.model_dump(mode="json"), resume=resume))
     return RunResult.from_run(result["out"])
@@ -242,8 +242,8 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
     from .validate import validate_refine_job
 
     cfg = resolve_config(preset, **{**overrides, **fixed})
+    prompt = validate_refine_job(mesh, prompt, diffuse, out, cfg)  # before torch is imported
     check_device(cfg)
-    prompt = validate_refine_job(mesh, prompt, diffuse, out, cfg)
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.refine_texture(
         str(mesh), prompt, None if diffuse is None else str(diffuse), str(out), cfg.model_dump(mode="json"),
         resume=resume))
@@ -263,8 +263,8 @@ def batch(manifest: str | Path, out: str | Path, preset: str | Path = "paper", *
     from .validate import validate_batch_job
 
     cfg = resolve_config(preset, **overrides)  # validate the preset and overrides before starting anything
-    check_device(cfg)
     validate_batch_job(manifest, out, str(preset), override_strings(overrides), concurrency, runner, allow_outside)
+    check_device(cfg)  # needs torch: after every check that does not
     summary = guarded_run(out, lambda: _flows(out, verbose).library.texture_library(
         str(manifest), str(out), preset=str(preset), overrides=override_strings(overrides), concurrency=concurrency,
         runner=runner, address=address, resume=resume, allow_outside=allow_outside))

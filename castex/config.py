@@ -11,7 +11,7 @@ stage II and what follows, not stage I.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -22,7 +22,17 @@ PRESET_DIR = Path(__file__).parent / "presets"
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    # allow_inf_nan=False: every float setting is finite (a NaN cfg_scale or 1e309 would poison the optimization)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+
+
+# --- bounds against hostile or mistyped values (issue #27): each stays far above any real run, below what
+# would exhaust memory or take for ever; docs/configuration.md lists them
+MAX_VIEWS_PER_STEP = 256  # renders per optimization step (the paper: 8; 256 at 256² is ~1 GB of activations per map)
+MAX_RENDER_SIZE = 4096  # pixels on a side of any render (stage resolutions, previews, stage-I downsample render)
+MAX_STEPS = 1_000_000
+MAX_CFG_SCALE = 1000.0  # classifier-free guidance weight (the paper: 15 / 10; DreamFusion: 100)
+MAX_EXPORT_SIZE = 16384  # texels on a side of a resampled export (the image pixel budget is 16384²)
 
 
 class MeshConfig(_Section):
@@ -88,7 +98,7 @@ class RenderConfig(_Section):
     stage_1_mode: Literal["downsample", "direct"] = Field(
         "downsample", description="stage I: render stage_1_render_size² and resize bilinear+antialias to 64² (public "
                                   "code), or render 64²·supersample directly with an LOD bias matching its mip level")
-    stage_1_render_size: int = Field(512, ge=8, description="downsample mode: the stage-I render size (public code: 512)")
+    stage_1_render_size: int = Field(512, ge=8, le=MAX_RENDER_SIZE, description="downsample mode: the stage-I render size (public code: 512)")
     lod_bias: float | None = Field(
         None, description="texture LOD bias of direct stage-I renders; None = −log2(stage_1_render_size / "
                           "(resolution·supersample)), the same mip level as the downsample path")
@@ -115,15 +125,15 @@ class GuidanceConfig(_Section):
         return {True: "object", False: "none"}.get(value, value) if isinstance(value, bool) else value
 
     name: str = Field("deepfloyd-if", description="guidance plugin: deepfloyd-if, stable-diffusion, sd-x4-upscaler, tiny, reference, gmm")
-    model_id: str = "DeepFloyd/IF-I-XL-v1.0"
+    model_id: str = Field("DeepFloyd/IF-I-XL-v1.0", json_schema_extra={"cli_only": True})  # names code-bearing files
     model_path: str | None = Field(None, description="local folder laid out like the Hugging Face repository",
                                      json_schema_extra={"cli_only": True})
-    text_encoder_id: str = "DeepFloyd/IF-I-XL-v1.0"
+    text_encoder_id: str = Field("DeepFloyd/IF-I-XL-v1.0", json_schema_extra={"cli_only": True})
     dtype: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
     cpu_offload: bool = False
     vae_slicing: bool = Field(False, description="latent models: VAE-encode one view at a time (lower peak memory)")
     vae_tiling: bool = Field(False, description="latent models: VAE-encode large renders in overlapping tiles")
-    cfg_scale: float = 15.0
+    cfg_scale: float = Field(15.0, ge=0, le=MAX_CFG_SCALE)
     weighting: Literal["castex", "sds", "uniform"] = "castex"
     t_max: tuple[float, float] = Field((0.98, 0.50), description="upper end of the t window at progress 0 and 1 (fraction of T)")
     t_min: tuple[float, float] = Field((0.30, 0.20), description="lower end of the t window at progress 0 and 1 (fraction of T)")
@@ -153,9 +163,9 @@ class OptimConfig(_Section):
 
     impl: str = Field("castex", description="optimization stage implementation: castex or a `stage.stage_1|stage_2.<name>` plugin (docs/plugins.md)")
     enabled: bool = True
-    steps: int = Field(500, ge=1)
-    views_per_step: int = Field(8, ge=1)
-    resolution: int = Field(64, ge=8)
+    steps: int = Field(500, ge=1, le=MAX_STEPS)
+    views_per_step: int = Field(8, ge=1, le=MAX_VIEWS_PER_STEP)
+    resolution: int = Field(64, ge=8, le=MAX_RENDER_SIZE)
     lr: float = Field(0.01, gt=0)
     lr_step: int = Field(100, ge=1)
     lr_gamma: float = Field(0.9, gt=0, le=1)
@@ -166,7 +176,7 @@ class OptimConfig(_Section):
         default_factory=lambda: ["kd", "roughness", "metallic", "normal"],
         description="maps the optimizer updates; the others stay at their initial values",
     )
-    preview_views: int = Field(4, ge=1, description="fixed views rendered into previews/")
+    preview_views: int = Field(4, ge=1, le=MAX_VIEWS_PER_STEP, description="fixed views rendered into previews/")
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
 
 
@@ -177,9 +187,9 @@ class Stage1Config(OptimConfig):
 class Stage2Config(OptimConfig):
     """Stage II: IF super-resolution at 256x256, conditioned on renders of frozen stage-I maps."""
 
-    steps: int = Field(1000, ge=1)
-    resolution: int = Field(256, ge=8)
-    condition_resolution: int = Field(64, ge=8)
+    steps: int = Field(1000, ge=1, le=MAX_STEPS)
+    resolution: int = Field(256, ge=8, le=MAX_RENDER_SIZE)
+    condition_resolution: int = Field(64, ge=8, le=MAX_RENDER_SIZE)
     noise_level: float = Field(0.5, ge=0, le=1, description="condition noise level as a fraction of T")
     guidance: GuidanceConfig = Field(
         default_factory=lambda: GuidanceConfig(
@@ -223,9 +233,9 @@ class ExportConfig(_Section):
     gutter_texels: int | None = Field(None, ge=0, description="UV gutter dilation; default scales with texture size")
     contact_sheet: bool = True
     turntable: bool = True
-    turntable_frames: int = Field(36, ge=1)
-    preview_resolution: int = Field(256, ge=32)
-    size: int | Literal["1k", "2k", "4k"] | None = Field(
+    turntable_frames: int = Field(36, ge=1, le=3600)
+    preview_resolution: int = Field(256, ge=32, le=MAX_RENDER_SIZE)
+    size: Annotated[int, Field(ge=16, le=MAX_EXPORT_SIZE)] | Literal["1k", "2k", "4k"] | None = Field(
         None, description="resample the maps to this size before export (1k, 2k, 4k or texels); None keeps theirs")
     turntable_elevation_deg: float = Field(20.0, ge=-89, le=89, description="camera elevation of the turntable")
     turntable_fps: int = Field(12, ge=1, le=60)
@@ -330,6 +340,48 @@ def _deep_update(base: dict, update: dict) -> dict:
     return base
 
 
+MAX_YAML_BYTES = 1 << 20  # a preset, a config.yaml, one --set value or one manifest row's overrides
+MAX_YAML_DEPTH = 64
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses aliases (``*name``) and nesting deeper than :data:`MAX_YAML_DEPTH`.
+
+    An alias re-uses a node without copying it, so a 500-byte document of nested
+    aliases (a "billion laughs" bomb) expands to gigabytes once walked; castex's
+    configs never need them. Hand-written because PyYAML has no such option.
+    """
+
+    _depth = 0
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.events.AliasEvent):
+            raise yaml.composer.ComposerError(None, None, "YAML aliases (*name) are not accepted by castex; "
+                                              "write the value out", self.peek_event().start_mark)
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise yaml.composer.ComposerError(None, None, f"nested deeper than {MAX_YAML_DEPTH} levels",
+                                                  self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def load_yaml(text: str, *, max_bytes: int = MAX_YAML_BYTES) -> Any:
+    """``yaml.safe_load`` for text from outside castex: no aliases, bounded depth and size.
+
+    Raises ``yaml.YAMLError`` (as ``yaml.safe_load`` does) so callers keep one error path.
+    """
+    if len(text) > max_bytes:
+        raise yaml.YAMLError(f"the YAML text is {len(text)} characters, over castex's limit of {max_bytes}")
+    from .io import _json_depth
+
+    if ("[" in text or "{" in text) and _json_depth(text.encode("utf-8", "surrogatepass")) > MAX_YAML_DEPTH:
+        raise yaml.YAMLError(f"nested deeper than {MAX_YAML_DEPTH} levels")  # before PyYAML's slow scanner sees it
+    return yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
+
+
 def parse_override(text: str) -> tuple[list[str], Any]:
     """``"stage_1.steps=20"`` -> (["stage_1", "steps"], 20). Values are parsed as YAML."""
     if "=" not in text:
@@ -339,10 +391,15 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not keys:
         raise ConfigError(f"override {text!r} has an empty key")
     try:
-        return keys, yaml.safe_load(raw)
+        return keys, load_yaml(raw)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"value {raw!r} is not valid YAML ({getattr(exc, 'problem', None) or exc})", setting=".".join(keys),
+        shown = raw if len(raw) <= 80 else raw[:77] + "..."
+        raise ConfigError(f"value {shown!r} is not valid YAML ({getattr(exc, 'problem', None) or exc})", setting=".".join(keys),
                           hint="quote strings, write lists as [a, b], e.g. --set stage_1.train_maps=[kd]") from None
+
+
+def _flat(exc: Exception) -> str:
+    return " ".join(str(exc).split())
 
 
 def _nest(keys: list[str], value: Any) -> dict:
@@ -369,10 +426,14 @@ def load_config(
             f"unknown preset {str(preset)!r}",
             hint=f"available presets: {', '.join(available_presets())}, or a path to a YAML file",
         )
+    from .io import read_regular
+
     try:
-        data = yaml.safe_load(preset_path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"preset is not valid YAML: {exc}", path=preset_path) from exc
+        data = load_yaml(read_regular(preset_path, what="preset", max_bytes=MAX_YAML_BYTES).decode("utf-8")) or {}
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"preset is not valid YAML: {_flat(exc)}", path=preset_path) from None
+    if not isinstance(data, dict):
+        raise ConfigError("preset is not a mapping of settings", path=preset_path, hint="e.g. stage_1: {steps: 100}")
     data.setdefault("preset", preset_path.stem)
     if isinstance(overrides, dict):
         _deep_update(data, overrides)
@@ -402,6 +463,8 @@ def config_from_yaml(path: str | Path) -> CastexConfig:
     """Reload a resolved ``config.yaml`` written next to an output."""
     path = Path(path)
     try:
-        return CastexConfig.model_validate(yaml.safe_load(path.read_text()))
-    except (ValidationError, yaml.YAMLError) as exc:
+        from .io import read_regular
+
+        return CastexConfig.model_validate(load_yaml(read_regular(path, what="config").decode("utf-8")))
+    except (ValidationError, yaml.YAMLError, UnicodeDecodeError) as exc:
         raise ConfigError(f"not a valid castex config: {exc}", path=path) from exc

@@ -58,6 +58,12 @@ class StageError(CastexError):
     exit_code = 1
 
 
+class DiskFull(CastexError):
+    """ENOSPC/EDQUOT while writing an output: not retried (it would fail the same way), exit 1."""
+
+    exit_code = 1
+
+
 class RunLocked(CastexError):
     """Another live castex process holds the run folder's lock (castex.lock)."""
 
@@ -93,7 +99,7 @@ def one_line(exc: BaseException) -> str:
     return "error: " + _printable(line)
 
 
-USER_ERROR_NAMES = ("CastexError", "InputError", "ConfigError", "ModelError", "StageError", "RunLocked",
+USER_ERROR_NAMES = ("CastexError", "InputError", "ConfigError", "ModelError", "StageError", "DiskFull", "RunLocked",
                     "Interrupted", "KeyboardInterrupt")
 # what Prefect logs when Ctrl-C stops a run (castex prints its own line)
 PREFECT_INTERRUPT_MESSAGES = ("aborted by an interrupt signal", "Execution was interrupted")

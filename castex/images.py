@@ -80,9 +80,12 @@ _MAGIC = ((b"\x89PNG", ".png"), (b"\xff\xd8\xff", ".jpg"), (b"\x76\x2f\x31\x01",
 def _as_file(source: Path | bytes, name: Path | str) -> Iterator[Path]:
     """A path OpenImageIO can open: the file itself, or the bytes in a private temporary folder."""
     if not _is_bytes(source):
+        from .io import check_regular
+
         source = Path(source)
-        if not source.is_file():
+        if not source.exists():
             raise InputError("image not found", path=name, hint="check the path")
+        check_regular(source, what="image")  # a FIFO would block OpenImageIO's open for ever
         yield source
         return
     with tempfile.TemporaryDirectory(prefix="castex-image-") as tmp:
@@ -113,9 +116,28 @@ def _open(source: Path | bytes, name: Path | str):
                              hint="the file is probably truncated; re-export it" if cut
                              else "re-export it as PNG, JPEG, TIFF or EXR")
         try:
+            _check_png_claim(inp, path, name)
             yield inp
         finally:
             inp.close()
+
+
+# deflate's best case is ~1032:1 (RFC 1951: a 258-byte match per 2-bit code), so a PNG's compressed data
+# cannot be smaller than its decoded scanlines / 1032: a 100-byte file claiming 16384² is a bomb or truncated
+PNG_MAX_RATIO = 1032
+
+
+def _check_png_claim(inp, path: Path, name: Path | str) -> None:
+    if inp.format_name() != "png":
+        return
+    spec = inp.spec()
+    depth = 2 if str(spec.format) in ("uint16", "int16") else 1
+    raw = spec.height * (spec.width * spec.nchannels * depth + 1)  # +1: the filter byte of each row
+    size = path.stat().st_size
+    if size * PNG_MAX_RATIO < raw:
+        raise ImageTooLarge(f"PNG header claims {spec.width}×{spec.height} pixels, but the file holds only {size} bytes "
+                            f"(at least {raw // PNG_MAX_RATIO} needed): refused before decoding", path=name,
+                            hint="the file is truncated or a decompression bomb; re-export it")
 
 
 def _one_line(message: str) -> str:

@@ -8,14 +8,18 @@ SIGKILL leaves either the old file, the new file, or nothing.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+
+from .errors import InputError
 
 
 @contextlib.contextmanager
@@ -27,8 +31,12 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     temporary is removed and ``path`` is untouched.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # mkstemp: O_CREAT|O_EXCL, so a planted name is never opened; os.replace swaps a planted symlink itself
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    except OSError as exc:
+        raise _disk_error(exc, path) from None
     os.close(fd)
     tmp = Path(tmp_name)
     os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual permissions
@@ -37,9 +45,25 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
+            raise _disk_error(exc, path) from None
         raise
+
+
+DISK_FULL_ERRNOS = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
+
+
+def _disk_error(exc: OSError, path: Path) -> Exception:
+    """A full disk or quota → :class:`~castex.errors.DiskFull` (one line, exit 1, never retried); others unchanged."""
+    from .errors import DiskFull
+
+    if exc.errno not in DISK_FULL_ERRNOS:
+        return exc
+    what = "no space left on the device" if exc.errno == errno.ENOSPC else "the disk quota is exceeded"
+    return DiskFull(f"cannot be written: {what}", path=path,
+                    hint="free space (or raise the quota) and run the same command again to resume")
 
 
 def _read_umask() -> int:
@@ -78,7 +102,140 @@ def write_json_atomic(path: str | Path, obj: Any) -> Path:
 
 
 def read_json(path: str | Path) -> Any:
-    return json.loads(Path(path).read_text(encoding="utf-8"))
+    """A JSON file castex (or someone) left in a run folder → its value.
+
+    Raises what ``json.loads(Path.read_text())`` raised (``OSError``, ``ValueError``), so callers keep
+    their ``except``; a FIFO/device instead of the file, or nesting deeper than :data:`MAX_JSON_DEPTH`,
+    raises :class:`NotRegularJSON` — an :class:`~castex.errors.InputError` that is also a ``ValueError``.
+    """
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        raise NotRegularJSON(f"is {_kind(mode)}, not a regular file", path=path,
+                             hint="remove it; castex writes only regular files here")
+    os.set_blocking(fd, True)
+    with os.fdopen(fd, "rb") as f:
+        raw = f.read()
+    try:
+        return loads_json(raw.decode("utf-8"), path)
+    except NotRegularJSON:
+        raise
+    except Exception as exc:  # InputError from the depth limit
+        raise NotRegularJSON(getattr(exc, "what", str(exc)), path=path, hint=getattr(exc, "hint", None)) from None
+
+
+class NotRegularJSON(InputError, ValueError):
+    """A JSON file castex reads back is not a regular file or is nested too deep."""
+
+
+# --------------------------------------------------------------------------- hostile input
+# Every file castex (or a library it calls) reads is opened here first: a FIFO, a device or a socket
+# would block or stream for ever in open()/read(), so it is refused on the opened descriptor (fstat).
+MAX_JSON_DEPTH = 512  # documents nested deeper are refused (Python's json recursion would fail near 1000)
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def open_regular(path: str | Path, *, what: str = "file", referrer: str | Path | None = None) -> int:
+    """``os.open`` a file for reading → its descriptor, refused unless it is a regular file.
+
+    Opened ``O_NONBLOCK`` (opening a FIFO with no writer would otherwise block for
+    ever), then checked with ``fstat`` on the descriptor itself, so a file swapped
+    for a FIFO after a ``stat`` is still caught. Raises
+    :class:`~castex.errors.InputError` naming ``referrer`` (the file that named
+    ``path``) or ``path``.
+    """
+    from .errors import InputError
+
+    path = Path(path)
+    subject = referrer if referrer is not None else path
+    label = f"{what} {str(path)!r}: " if referrer is not None else ""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+    except FileNotFoundError:
+        raise InputError(f"{label}not found", path=subject, hint="check the path") from None
+    except IsADirectoryError:
+        raise InputError(f"{label}is a folder, not a file", path=subject, hint="pass a file") from None
+    except OSError as exc:
+        raise InputError(f"{label}cannot be read ({exc.strerror})", path=subject,
+                         hint="check the file and its permissions") from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        raise InputError(f"{label}is {_kind(mode)}, not a regular file", path=subject,
+                         hint="castex reads only regular files; copy the data into a file")
+    os.set_blocking(fd, True)
+    return fd
+
+
+def check_regular(path: str | Path, *, what: str = "file", referrer: str | Path | None = None) -> Path:
+    """:func:`open_regular`, then close: ``path`` is (now) a readable regular file → ``path``."""
+    os.close(open_regular(path, what=what, referrer=referrer))
+    return Path(path)
+
+
+def check_regular_if_present(path: str | Path, *, what: str = "file", referrer: str | Path | None = None) -> None:
+    """Like :func:`check_regular`, but a missing file passes (the caller warns about it): for optional files
+    handed to a library that opens them itself (trimesh opens an OBJ's ``mtllib`` and a glTF's image URIs)."""
+    if os.path.exists(path):
+        check_regular(path, what=what, referrer=referrer)
+
+
+def read_regular(path: str | Path, *, what: str = "file", max_bytes: int | None = None,
+                 referrer: str | Path | None = None) -> bytes:
+    """The bytes of a regular file (:func:`open_regular`), refused above ``max_bytes``."""
+    from .errors import InputError
+
+    fd = open_regular(path, what=what, referrer=referrer)
+    with os.fdopen(fd, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if max_bytes is not None and size > max_bytes:
+            raise InputError(f"is {size} bytes, over castex's limit of {max_bytes} bytes for a {what}", path=path,
+                             hint="split or shrink the file")
+        return f.read()
+
+
+def loads_json(text: str | bytes, path: str | Path | None = None, *, max_depth: int = MAX_JSON_DEPTH) -> Any:
+    """``json.loads`` with a nesting limit: deeper documents raise :class:`~castex.errors.InputError`.
+
+    The depth is counted with a C-speed scan (brackets outside strings) before parsing,
+    so a 100 000-deep document is refused in milliseconds rather than as a RecursionError.
+    """
+    from .errors import InputError
+
+    raw = text.encode("utf-8") if isinstance(text, str) else bytes(text)
+    if _json_depth(raw) > max_depth:
+        raise InputError(f"JSON nested deeper than {max_depth} levels", path=path,
+                         hint="castex reads JSON documents nested at most that deep; the file is corrupt or hostile")
+    try:
+        return json.loads(raw)
+    except RecursionError:  # pragma: no cover - the scan above catches it first
+        raise InputError(f"JSON nested deeper than {max_depth} levels", path=path, hint="fix the file") from None
+
+
+_JSON_STRING = None
+
+
+def _json_depth(raw: bytes) -> int:
+    """Deepest bracket nesting of a JSON text (strings skipped); numpy cumulative sum, no Python loop per byte."""
+    import re
+
+    global _JSON_STRING
+    if b"[" not in raw and b"{" not in raw:
+        return 0
+    if _JSON_STRING is None:
+        _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.S)
+    stripped = _JSON_STRING.sub(b'""', raw)
+    arr = np.frombuffer(stripped, dtype=np.uint8)
+    step = (np.isin(arr, (0x5B, 0x7B)).astype(np.int32) - np.isin(arr, (0x5D, 0x7D)).astype(np.int32))
+    return int(np.cumsum(step).max(initial=0))
 
 
 def save_npz_atomic(path: str | Path, **arrays: np.ndarray) -> Path:

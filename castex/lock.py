@@ -34,7 +34,9 @@ def _pid_alive(pid: int) -> bool:
 
 def _owner(path: Path) -> int | None:
     try:
-        return int(path.read_text().split()[0])
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+        with os.fdopen(fd, "rb") as f:
+            return int(f.read(64).split()[0])
     except (OSError, ValueError, IndexError):
         return None
 
@@ -50,7 +52,7 @@ class RunLock:
     def acquire(self) -> "RunLock":
         self.run_dir.mkdir(parents=True, exist_ok=True)
         while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = self._open()
             try:
                 if fcntl is not None:
                     try:
@@ -77,6 +79,33 @@ class RunLock:
                 if self._fd is None:
                     os.close(fd)
                 raise
+
+    def _open(self) -> int:
+        """Open (or create) the lock file itself, never what a planted symlink or FIFO there points at.
+
+        ``O_NOFOLLOW`` refuses a symlink as the last component, ``O_NONBLOCK`` keeps a
+        planted FIFO from blocking, and ``fstat`` refuses anything but a regular file —
+        before ``ftruncate`` could empty someone else's file.
+        """
+        import stat
+
+        from .errors import InputError
+
+        flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+        try:
+            fd = os.open(self.path, flags, 0o644)
+        except OSError as exc:
+            if self.path.is_symlink():
+                raise InputError("is a symlink castex did not create; refusing to write through it", path=self.path,
+                                 hint="remove it (castex writes only plain files in its run folders)") from None
+            raise InputError(f"cannot be opened ({exc.strerror})", path=self.path,
+                             hint="remove it, or choose another -o") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise InputError("is not a regular file; refusing to write to it", path=self.path,
+                             hint="remove it, or choose another -o")
+        os.set_blocking(fd, True)
+        return fd
 
     def _busy(self, pid: int | None) -> RunLocked:
         who = f"pid {pid}" if pid else "pid unknown"

@@ -135,8 +135,13 @@ def parse_overrides(value: Any, where: str, manifest: Path) -> list[str]:
 
 
 # --------------------------------------------------------------------------- reading
+MAX_MANIFEST_BYTES = 64 << 20  # 64 MiB: ~500 000 rows of a typical CSV
+
+
 def _decode(path: Path) -> str:
-    data = path.read_bytes()
+    from .io import read_regular
+
+    data = read_regular(path, what="manifest", max_bytes=MAX_MANIFEST_BYTES)  # a FIFO is refused, not read for ever
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -145,7 +150,7 @@ def _decode(path: Path) -> str:
 
 
 def _csv_rows(text: str, path: Path) -> list[dict[str, Any]]:
-    reader = csv.reader(io.StringIO(text))
+    reader = csv.reader(io.StringIO(text), strict=True)  # strict: an unterminated quote is an error, not one huge field
     try:
         header = next(reader, None)
         if header is None:
@@ -169,7 +174,8 @@ def _csv_rows(text: str, path: Path) -> list[dict[str, Any]]:
             rows.append(dict(zip(header, values)))
         return rows
     except csv.Error as exc:
-        raise InputError(f"line {reader.line_num}: not valid CSV ({exc})", path=path) from None
+        raise InputError(f"line {reader.line_num}: not valid CSV ({exc})", path=path,
+                         hint="close every quoted field with a second \" (a quote inside a field is written \"\")") from None
 
 
 def read_manifest(path: str | Path, *, allow_outside: bool = False) -> list[dict[str, Any]]:
@@ -181,13 +187,14 @@ def read_manifest(path: str | Path, *, allow_outside: bool = False) -> list[dict
     """
     import yaml
 
-    from .io import resolve_inside
+    from .config import load_yaml
+    from .io import loads_json, resolve_inside
     from .validate import validate_prompt
 
     path = Path(path)
     if path.is_dir():
         raise InputError("is a folder, not a manifest", path=path, hint="pass a .csv, .json or .yaml file")
-    if not path.is_file():
+    if not path.exists():
         raise InputError("manifest not found", path=path, hint="check the path")
     path = path.resolve()
     suffix = path.suffix.lower()
@@ -201,9 +208,9 @@ def read_manifest(path: str | Path, *, allow_outside: bool = False) -> list[dict
         if suffix == ".csv":
             rows = _csv_rows(text, path)
         elif suffix == ".json":
-            rows = json.loads(text) if text.strip() else []
+            rows = loads_json(text, path) if text.strip() else []
         else:
-            rows = yaml.safe_load(text) or []
+            rows = load_yaml(text, max_bytes=MAX_MANIFEST_BYTES) or []
     except json.JSONDecodeError as exc:
         raise InputError(f"line {exc.lineno}: not valid JSON ({exc.msg})", path=path) from None
     except yaml.YAMLError as exc:

@@ -168,6 +168,23 @@ class OptimizationResult:
     history: list[dict]
 
 
+def _checkpoint_mismatch(ckpt: "Checkpoint", params: dict[str, torch.Tensor], generator: torch.Generator) -> str:
+    """Why ``ckpt`` cannot be restored into these maps and this generator ("" when it can): shapes and dtypes
+    of every map ``[H, W, C]`` and of the RNG state, and a usable step count."""
+    problems = []
+    for n, p in params.items():
+        t = ckpt.maps.get(n)
+        if t is None or tuple(t.shape) != tuple(p.shape) or not t.is_floating_point():
+            got = "missing" if t is None else f"{tuple(t.shape)} {t.dtype}"
+            problems.append(f"map {n} is {got}, the stage's is {tuple(p.shape)}")
+    rng = generator.get_state()
+    if tuple(ckpt.generator.shape) != tuple(rng.shape) or ckpt.generator.dtype != rng.dtype:
+        problems.append(f"RNG state is {tuple(ckpt.generator.shape)} {ckpt.generator.dtype}")
+    if ckpt.step < 0:
+        problems.append(f"step {ckpt.step} is negative")
+    return "; ".join(problems)
+
+
 def guidance_gbuffer(renderer, views: ViewBatch, resolution: int, stage_1: bool = False):
     """The one visibility pass of a step's views, at the size and supersampling the guidance render uses
     (shared by the current maps' render and stage II's frozen-condition render)."""
@@ -258,13 +275,21 @@ def optimize_textures(
     start, bad_steps, history, resumed_from = 0, 0, [], None
     if resume:
         ckpt = Checkpoint.latest(ckpt_dir, run_key)
+        if ckpt is not None and (mismatch := _checkpoint_mismatch(ckpt, params, generator)):
+            # a forged or foreign checkpoint (its record may be intact): ignored, never copied half-way
+            log.warning("%s: ignoring checkpoint at step %d: %s; the stage recomputes from step 0",
+                        stage_name, ckpt.step, mismatch)
+            ckpt = None
         if ckpt is not None:
             try:
                 optimizer.load_state_dict(ckpt.optimizer)
-            except ValueError as exc:  # e.g. plain-Adam state from an older castex
+            except (ValueError, KeyError, TypeError, RuntimeError) as exc:  # e.g. plain-Adam state from an older castex
                 log.warning("%s: checkpoint at step %d has incompatible optimizer state (%s); starting over",
                             stage_name, ckpt.step, exc)
                 ckpt = None
+                # load_state_dict may have replaced part of the state before refusing: start from fresh objects
+                optimizer = make_texture_optimizer([params[n] for n in trainable], cfg.lr)
+                scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
         if ckpt is not None:
             with torch.no_grad():
                 for n in MAP_NAMES:

@@ -17,18 +17,25 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from .errors import ConfigError, InputError
+from .io import check_regular
 
 ALLOWED_PROMPT_CONTROL = "\t\n\r"
+# the T5 (DeepFloyd IF, castex.guidance.prompts.IF_MAX_LENGTH) and CLIP (Stable Diffusion) encoders read 77 tokens
+# and drop the rest; 16 384 characters is far beyond that and keeps a run's parameters small (Prefect's API)
+ENCODER_MAX_TOKENS = 77
+MAX_PROMPT_CHARS = 16384
 
 
 # --------------------------------------------------------------------------- single values
 def validate_prompt(prompt: Any, setting: str = "prompt") -> str:
     """A usable prompt → the prompt with surrounding whitespace removed.
 
-    Any length and any printable Unicode (emoji, RTL scripts, combining marks) is
-    fine; refused: non-text, text that is not valid UTF-8 (an undecodable command
-    line argument arrives as lone surrogates), control characters other than
-    tab/newline, and empty or whitespace-only prompts.
+    Up to :data:`MAX_PROMPT_CHARS` characters of any printable Unicode (emoji, RTL
+    scripts, combining marks); refused: non-text, text that is not valid UTF-8 (an
+    undecodable command line argument arrives as lone surrogates), control
+    characters other than tab/newline, empty, whitespace-only or
+    invisible-only (zero-width, ``Cf``) prompts, and longer prompts (the encoders
+    read only their first :data:`ENCODER_MAX_TOKENS` tokens).
     """
     if not isinstance(prompt, str):
         raise InputError(f"must be text, not {type(prompt).__name__}", setting=setting, hint='e.g. "a wooden chair"')
@@ -37,6 +44,10 @@ def validate_prompt(prompt: Any, setting: str = "prompt") -> str:
     except UnicodeEncodeError as exc:
         raise InputError(f"is not valid UTF-8 text (character {exc.start + 1})", setting=setting,
                          hint="pass the prompt as UTF-8 (check the terminal's or the file's encoding)") from None
+    if len(prompt.strip()) > MAX_PROMPT_CHARS:
+        raise InputError(f"is {len(prompt.strip())} characters long, over castex's limit of {MAX_PROMPT_CHARS}", setting=setting,
+                         hint=f"shorten it: the text encoders read only the first {ENCODER_MAX_TOKENS} tokens "
+                              "(T5 for DeepFloyd IF, CLIP for Stable Diffusion) and ignore the rest")
     for i, char in enumerate(prompt):
         if unicodedata.category(char) == "Cc" and char not in ALLOWED_PROMPT_CONTROL:
             raise InputError(f"contains the control character U+{ord(char):04X} (character {i + 1})", setting=setting,
@@ -44,6 +55,9 @@ def validate_prompt(prompt: Any, setting: str = "prompt") -> str:
     text = prompt.strip()
     if not text:
         raise InputError("is empty", setting=setting, hint='give a description, e.g. "a wooden chair"')
+    if not any(not c.isspace() and unicodedata.category(c) != "Cf" for c in text):
+        raise InputError("holds only invisible characters (zero-width spaces, joiners, marks of direction)",
+                         setting=setting, hint='give a description, e.g. "a wooden chair"')
     return text
 
 
@@ -82,6 +96,8 @@ def validate_output_dir(out: str | Path, inputs: Iterable[str | Path | None] = (
         raise InputError(f"cannot be written ({existing} is not writable)", path=out,
                          hint="choose a folder you can write to")
     real_out = out.resolve()
+    if existing == out:
+        _refuse_symlinks_below(out)
     for item in inputs:
         if item is None:
             continue
@@ -99,14 +115,43 @@ def validate_output_dir(out: str | Path, inputs: Iterable[str | Path | None] = (
     return out
 
 
+def _refuse_symlinks_below(out: Path) -> None:
+    """Refuse an existing ``-o`` that holds a symlink anywhere below it.
+
+    castex writes only below ``-o`` and never through a symlink it did not create
+    (it creates none): a planted ``RUN/textures -> /elsewhere`` or
+    ``RUN/.castex.lock -> ~/.bashrc`` would otherwise redirect its writes. The walk
+    does not follow links (``os.walk`` default), so a link loop cannot stall it.
+    """
+    for top, dirs, files in os.walk(out):
+        for name in dirs + files:
+            path = Path(top) / name
+            if path.is_symlink():
+                raise InputError(f"holds the symlink {path} -> {os.readlink(path)}; castex never writes through a "
+                                 "symlink it did not create", path=out,
+                                 hint="remove the symlink, or choose a new -o folder")
+
+
+def _mesh_inputs(mesh: str | Path) -> list[Path]:
+    """The mesh and the files it names (MTL, maps, glTF buffers/images): -o must hold none of them."""
+    from .mesh.load import referenced_files
+
+    path = Path(mesh)
+    if not path.is_file():
+        return [path]
+    return [path, *referenced_files(path)]
+
+
 def _existing_file(value: str | Path | None, setting: str) -> Path | None:
     if value in (None, ""):
         return None
     path = Path(value).expanduser()
     if not path.is_file():
+        if path.exists() and not path.is_dir():  # a FIFO, device or socket: opening it could block for ever
+            check_regular(path, what=setting, referrer=path)
         raise InputError(f"file {str(value)!r} not found" if not path.is_dir() else f"{str(value)!r} is a folder, not a file",
                          setting=setting, hint="check the path")
-    return path
+    return check_regular(path, what=setting, referrer=path)
 
 
 def _envmap_file(value: str | Path | None, setting: str) -> Path | None:
@@ -116,12 +161,64 @@ def _envmap_file(value: str | Path | None, setting: str) -> Path | None:
     return _existing_file(value, setting)
 
 
+ENVMAP_FINITE_CHECK_PIXELS = 8192 * 4096  # decode and check finiteness up to this size (~0.4 GB float32)
+MAX_NONFINITE_FRACTION = 0.01
+
+
+def check_envmap(path: Path, setting: str) -> None:
+    """An HDR/EXR light file is an image within the pixel budget, 2:1 lat-long, and (up to 8192×4096)
+    at most 1 % non-finite pixels — checked here without torch, before any stage (the stage would
+    otherwise zero the NaNs and the optimization would fail far from the cause)."""
+    from .images import check_image, read_image
+
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key in _ENVMAPS_CHECKED:  # a batch validates the same light once per row
+        return
+    width, height = check_image(path)
+    if abs(width - 2 * height) > 1:
+        raise InputError(f"environment map is {width}×{height}, not a 2:1 lat-long image", path=path,
+                         hint=f"convert it to equirectangular (2:1) first, or fix {setting}")
+    if width * height > ENVMAP_FINITE_CHECK_PIXELS:
+        return
+    import numpy as np
+
+    pixels = read_image(path)
+    if pixels.dtype.kind == "f":
+        bad = float((~np.isfinite(pixels)).any(axis=-1).mean())
+        if bad > MAX_NONFINITE_FRACTION:
+            raise InputError(f"environment map has {bad:.0%} NaN/inf pixels", path=path,
+                             hint="re-export the HDR/EXR with finite values (castex zeroes at most 1 % of them)")
+    _ENVMAPS_CHECKED.add(key)
+
+
+_ENVMAPS_CHECKED: set[tuple[str, int, int]] = set()
+
+
+def check_mesh_settings(data, mesh: str | Path, cfg) -> None:
+    """What a stage would refuse later about this mesh and these settings, refused now (before Prefect):
+    ``mesh.max_faces`` (the preprocess stage) and ``--uv keep`` without usable UVs (the unwrap stage)."""
+    import numpy as np
+
+    limit = cfg.mesh.max_faces
+    faces = int(len(data.faces))
+    if faces > limit and (cfg.mesh.decimate_to is None or cfg.mesh.decimate_to > limit):
+        raise InputError(f"has {faces} faces, more than mesh.max_faces={limit}", path=mesh,
+                         hint=f"decimate it: --set mesh.decimate_to={limit} (or raise --set mesh.max_faces=N)")
+    if cfg.unwrap.mode == "keep" and (data.uvs is None or not np.isfinite(data.uvs).all()):
+        raise InputError("--uv keep: the mesh has no usable UVs (" + ("none in the file" if data.uvs is None
+                         else "NaN/inf UV coordinates") + ")", path=mesh,
+                         hint="use --uv auto (unwrap with xatlas) or give the mesh UVs")
+
+
 def validate_config(cfg) -> None:
     """Cross-field checks pydantic's per-field ranges do not cover, and the files settings name."""
     if not (cfg.stage_1.enabled or cfg.stage_2.enabled):
         raise ConfigError("both stage_1 and stage_2 are disabled: nothing to optimize", setting="stage_1.enabled",
                           hint="enable at least one: --set stage_1.enabled=true")
-    _envmap_file(cfg.render.envmap, "render.envmap")
+    envmap = _envmap_file(cfg.render.envmap, "render.envmap")
+    if envmap is not None:
+        check_envmap(envmap, "render.envmap")
     if cfg.eval.enabled:
         _existing_file(cfg.eval.blender_python, "eval.blender_python")
         _existing_file(cfg.eval.hdri, "eval.hdri")
@@ -149,8 +246,9 @@ def validate_texture_job(mesh: str | Path, prompt: str, out: str | Path, cfg) ->
     """``castex texture``: → the cleaned prompt; raises a :class:`CastexError` on the first problem."""
     prompt = validate_prompt(prompt)
     validate_config(cfg)
-    validate_output_dir(out, [mesh, _envmap_file(cfg.render.envmap, "render.envmap")])
-    validate_mesh(mesh)
+    validate_output_dir(out, [*_mesh_inputs(mesh), _envmap_file(cfg.render.envmap, "render.envmap")])
+    data = validate_mesh(mesh)
+    check_mesh_settings(data, mesh, cfg)
     return prompt
 
 
@@ -162,10 +260,11 @@ def validate_refine_job(mesh: str | Path, prompt: str, diffuse: str | Path | Non
     prompt = validate_prompt(prompt)
     validate_config(cfg)
     diffuse_path = _existing_file(diffuse, "--diffuse") if diffuse is not None else None
-    validate_output_dir(out, [mesh, diffuse_path, _envmap_file(cfg.render.envmap, "render.envmap")])
+    validate_output_dir(out, [*_mesh_inputs(mesh), diffuse_path, _envmap_file(cfg.render.envmap, "render.envmap")])
     if diffuse_path is not None:
         check_image(diffuse_path)
     data = validate_mesh(mesh)
+    check_mesh_settings(data, mesh, cfg)
     if diffuse_path is None:
         from .stages.import_asset import check_asset
 
@@ -216,11 +315,17 @@ def validate_render_job(mesh: str | Path, out: str | Path, textures: str | Path 
 
     if textures is not None and not Path(textures).exists():
         raise InputError("--textures not found", path=textures, hint="pass a folder of maps or a maps.pt")
-    _envmap_file(envmap, "--envmap")
-    validate_output_dir(out, [])
+    textures_path = Path(textures) if textures is not None else None
+    if textures_path is not None and textures_path.is_file():
+        check_regular(textures_path, what="--textures")
+    envmap_path = _envmap_file(envmap, "--envmap")
+    if envmap_path is not None:
+        check_envmap(envmap_path, "--envmap")
+    validate_output_dir(out, [*_mesh_inputs(mesh), textures_path, envmap_path])
     check_mesh_file(Path(mesh))
 
 
 def validate_export_job(source: str | Path, out: str | Path) -> None:
-    """``castex export``: ``-o`` can be created (the source is checked by :func:`castex.export.reexport.reexport`)."""
-    validate_output_dir(out, [])
+    """``castex export``: ``-o`` can be created and is neither the run being exported nor holds it
+    (the source itself is checked by :func:`castex.export.reexport.reexport`)."""
+    validate_output_dir(out, [source])

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io import resolve_inside
+from ..io import check_regular_if_present, loads_json, resolve_inside
 from .data import MeshData
 
 log = logging.getLogger(__name__)
@@ -459,9 +459,9 @@ def _gltf_json(path: Path) -> dict[str, Any]:
             length, kind = struct.unpack_from("<II", raw, 12)
             if kind != 0x4E4F534A:  # "JSON"
                 return {}
-            doc = json.loads(raw[20:20 + length])
+            doc = loads_json(raw[20:20 + length], path)
         else:
-            doc = json.loads(raw)
+            doc = loads_json(raw, path)
     except (OSError, ValueError, struct.error):
         return {}
     return doc if isinstance(doc, dict) else {}
@@ -568,10 +568,14 @@ def check_mesh_file(path: str | Path) -> list[str]:
     path = Path(path)
     ext = _check_path(path)
     if ext == ".obj":
-        return _check_obj(path)
-    if ext == ".ply":
-        return _check_ply(path)
-    return _check_gltf(path, binary=ext == ".glb")
+        warn_list = _check_obj(path)
+    elif ext == ".ply":
+        warn_list = _check_ply(path)
+    else:
+        warn_list = _check_gltf(path, binary=ext == ".glb")
+    for ref in referenced_files(path):  # trimesh opens these itself: a FIFO there would block it for ever
+        check_regular_if_present(ref, what="referenced file", referrer=path)
+    return warn_list
 
 
 def _check_obj(path: Path) -> list[str]:
@@ -582,6 +586,12 @@ def _check_obj(path: Path) -> list[str]:
     n_v = n_f = 0
     max_ref, max_line = 0, 0
     mtl_names: list[str] = []
+    if b"\t" in data:  # trimesh splits OBJ statements on spaces: a tab-separated v/f line would be dropped silently
+        for line_no, line in enumerate(data.split(b"\n"), start=1):
+            if b"\t" in line and line.split(None, 1)[:1] in ([b"v"], [b"vt"], [b"vn"], [b"f"], [b"l"]):
+                raise InputError(f"could not read the file as OBJ: line {line_no} separates its values with tabs, "
+                                 "which the OBJ reader would drop", path=path,
+                                 hint="replace the tabs with spaces (e.g. sed -i 's/\\t/ /g' FILE) or re-export it")
     for line_no, line in enumerate(data.split(b"\n"), start=1):
         if line.startswith(b"v "):
             n_v += 1
@@ -723,7 +733,7 @@ def _check_gltf(path: Path, binary: bool) -> list[str]:
         else:
             raw = f.read()
     try:
-        doc = json.loads(raw)
+        doc = loads_json(raw, path)  # depth-limited: a 100 000-deep JSON chunk is bad input, not a RecursionError
         if not isinstance(doc, dict):
             raise ValueError("the top level is not an object")
     except (ValueError, UnicodeDecodeError) as exc:
