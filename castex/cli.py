@@ -50,7 +50,11 @@ def friendly_errors(fn: Callable) -> Callable:
         except KeyboardInterrupt:
             code, line = 130, "error: interrupted; run the same command again to resume from the last checkpoint"
         except Exception as exc:  # a bug or an environment failure: still one line (the traceback with --debug)
-            code, line = 1, one_line(exc)
+            from .io import DISK_FULL_ERRNOS, _disk_error
+
+            if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:  # a write outside castex.io
+                exc = _disk_error(exc, Path(exc.filename or "-o"))
+            code, line = getattr(exc, "exit_code", 1), one_line(exc)
         if _debug():
             traceback.print_exc()
         typer.secho(line, fg=typer.colors.RED, err=True)
@@ -352,7 +356,7 @@ def export_cmd(
     from .export.reexport import parse_formats, reexport
     from .validate import validate_export_job
 
-    validate_export_job(source, out)
+    validate_export_job(source, out, size)
     overrides = {"bit_depth": bit_depth, "profile": export_profile, "exr": exr, "size": size,
                  "gutter_texels": gutter}
     if previews is not None:

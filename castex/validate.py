@@ -197,7 +197,8 @@ _ENVMAPS_CHECKED: set[tuple[str, int, int]] = set()
 
 def check_mesh_settings(data, mesh: str | Path, cfg) -> None:
     """What a stage would refuse later about this mesh and these settings, refused now (before Prefect):
-    ``mesh.max_faces`` (the preprocess stage) and ``--uv keep`` without usable UVs (the unwrap stage)."""
+    ``mesh.max_faces`` (the preprocess stage), ``export.names`` templates that give a name Blender would
+    cut or a file name with odd characters (the export stage) and ``--uv keep`` without usable UVs (unwrap)."""
     import numpy as np
 
     limit = cfg.mesh.max_faces
@@ -205,6 +206,12 @@ def check_mesh_settings(data, mesh: str | Path, cfg) -> None:
     if faces > limit and (cfg.mesh.decimate_to is None or cfg.mesh.decimate_to > limit):
         raise InputError(f"has {faces} faces, more than mesh.max_faces={limit}", path=mesh,
                          hint=f"decimate it: --set mesh.decimate_to={limit} (or raise --set mesh.max_faces=N)")
+    from .names import AssetNames
+
+    # the export's names (templates × this id × these slots), which the export stage would refuse after the run
+    slots = list(data.meta.get("material_names") or []) if data.num_materials > 1 and not cfg.unwrap.merge_materials \
+        else [None]
+    AssetNames.build(Path(mesh).stem, slots or [None], cfg.export.names.model_dump())
     if cfg.unwrap.mode == "keep" and (data.uvs is None or not np.isfinite(data.uvs).all()):
         raise InputError("--uv keep: the mesh has no usable UVs (" + ("none in the file" if data.uvs is None
                          else "NaN/inf UV coordinates") + ")", path=mesh,
@@ -325,7 +332,15 @@ def validate_render_job(mesh: str | Path, out: str | Path, textures: str | Path 
     check_mesh_file(Path(mesh))
 
 
-def validate_export_job(source: str | Path, out: str | Path) -> None:
-    """``castex export``: ``-o`` can be created and is neither the run being exported nor holds it
-    (the source itself is checked by :func:`castex.export.reexport.reexport`)."""
+def validate_export_job(source: str | Path, out: str | Path, size: str | int | None = None) -> None:
+    """``castex export``: ``--size`` within bounds, ``-o`` can be created and is neither the run being
+    exported nor holds it (the source itself is checked by :func:`castex.export.reexport.reexport`)."""
+    if size is not None:
+        from .config import MAX_EXPORT_SIZE
+
+        text = str(size).strip().lower()
+        if text not in ("1k", "2k", "4k") and not (text.isdigit() and 16 <= int(text) <= MAX_EXPORT_SIZE):
+            raise ConfigError(f"{size!r} is not 1k, 2k, 4k or a number of texels from 16 to {MAX_EXPORT_SIZE}",
+                              setting="--size", hint=f"the maps are resampled to at most {MAX_EXPORT_SIZE}² "
+                                                     "(the image pixel budget), e.g. --size 4k")
     validate_output_dir(out, [source])

@@ -33,7 +33,9 @@ from prefect.states import Failed
 
 from castex import manifest as castex_manifest
 from castex.config import load_config
-from castex.errors import CastexError
+from castex import interrupt
+from castex.errors import CastexError, Interrupted
+from castex.export.manifest import mark_status
 from castex.io import write_json_atomic
 
 from . import runs
@@ -64,11 +66,16 @@ def texture_one_asset(asset: dict, preset: str, overrides: list[str], library_di
     runs.ensure_castex_logs()
     out = Path(library_dir) / asset["id"]
     started = time.perf_counter()
+    if interrupt.requested():  # Ctrl-C came before this asset started: leave it for the rerun
+        return _interrupted_row(asset, out, "not started: stopped by a signal")
     try:
         cfg = load_config(preset, list(overrides) + asset["overrides"])
         texture_asset(asset["mesh"], asset["prompt"], str(out), cfg.model_dump(mode="json"), resume=resume,
                       asset_id=asset["id"])
         status, error = "ok", ""
+    except Interrupted as exc:  # stopped at a safe point: resumable, not failed
+        status, error = "interrupted", str(exc)
+        mark_status(out, "interrupted", interrupted=str(exc))
     except CastexError as exc:
         status, error = "failed", str(exc)
     except Exception as exc:  # a crash in one asset must not take the library down
@@ -79,6 +86,36 @@ def texture_one_asset(asset: dict, preset: str, overrides: list[str], library_di
     return {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": status,
             "seconds": round(time.perf_counter() - started, 2), "output": str(out), "error": error,
             "worker": runs.worker_identity(), "report": str(report) if status == "ok" and report.is_file() else ""}
+
+
+def _interrupted_row(asset: dict, out: Path, error: str) -> dict:
+    return {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": "interrupted",
+            "seconds": 0.0, "output": str(out), "error": error, "worker": runs.worker_identity(), "report": ""}
+
+
+def _collect(futures: list, assets: list[dict], library_dir: Path) -> tuple[list[dict], bool]:
+    """Every asset's row → (rows, interrupted). On Ctrl-C (the second SIGINT, or the 2 s grace of the first,
+    raises KeyboardInterrupt here) finished assets keep their rows and the rest are ``interrupted``, so
+    ``library.json``/``index.html`` still list what finished."""
+    rows: list[dict] = []
+    try:
+        for f in futures:
+            rows.append(f.result())
+        return rows, False
+    except KeyboardInterrupt:
+        for f, asset in list(zip(futures, assets))[len(rows):]:
+            row = None
+            try:
+                if f.state.is_completed():
+                    row = f.result(timeout=1)
+            except BaseException:  # noqa: BLE001 - a row is what matters here
+                row = None
+            if row is None:
+                out = library_dir / asset["id"]
+                row = _interrupted_row(asset, out, "stopped by a signal; run the same command again to resume")
+                mark_status(out, "interrupted", interrupted="stopped by a signal")
+            rows.append(row)
+        return rows, True
 
 
 # --- Dask: one worker per GPU --------------------------------------------------------------
@@ -163,7 +200,11 @@ def _library_flow(manifest: str, out: str, preset: str = "paper", overrides: lis
     library_dir = Path(out).resolve()
     library_dir.mkdir(parents=True, exist_ok=True)
     futures = [texture_one_asset.submit(a, preset, list(overrides or []), str(library_dir), resume) for a in assets]
-    rows = [f.result() for f in futures]
+    rows, stopped = _collect(futures, assets, library_dir)
+    if stopped:
+        write_json_atomic(library_dir / "library.json", {"manifest": str(Path(manifest).resolve()), "assets": rows})
+        write_library_index(library_dir, rows)
+        raise Interrupted("stopped by a signal", path=library_dir, hint="run the same command again to resume")
     create_table_artifact(
         key=runs.artifact_key(Path(manifest).stem, "library"),
         table=[{"id": r["id"], "status": r["status"], "seconds": r["seconds"], "worker": r["worker"],

@@ -48,7 +48,8 @@ def _retry_unless_user_error(task_, task_run, state) -> bool:
     except (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError):
         return False
     except OSError as exc:
-        return exc.errno not in (errno.ENAMETOOLONG, errno.ELOOP, errno.EINVAL, errno.EROFS)
+        return exc.errno not in (errno.ENAMETOOLONG, errno.ELOOP, errno.EINVAL, errno.EROFS, errno.ENOSPC,
+                                 getattr(errno, "EDQUOT", errno.ENOSPC))  # a full disk stays full
     except torch.OutOfMemoryError:
         return True
     except Exception:
