@@ -111,6 +111,10 @@ def _open(source: Path | bytes, name: Path | str):
                 raise ImageTooLarge(f"image {detail[detail.index('header claims'):]}: refused before decoding, "
                                     f"like any image over the decoding budget of {max_image_pixels()} pixels",
                                     path=name, hint="the file is corrupt or a decompression bomb; re-export it")
+            if any(w in detail for w in ("claimed to be", "may not exceed", "exceeds the")):  # OpenImageIO's own limits
+                raise ImageTooLarge(f"image header claims more pixels than OpenImageIO will decode ({detail}): refused "
+                                    f"before decoding (castex's decoding budget: {max_image_pixels()} pixels)",
+                                    path=name, hint="the file is corrupt or a decompression bomb; re-export it smaller")
             cut = any(w in detail.lower() for w in ("end of file", "truncated", "premature"))
             raise InputError(f"is not a readable image ({detail})", path=name,
                              hint="the file is probably truncated; re-export it" if cut

@@ -32,6 +32,10 @@ import torch  # noqa: F401  imported once here: the < 3 s bound times castex's c
 import trimesh  # noqa: F401
 from typer.testing import CliRunner
 
+import castex.api  # noqa: F401,E402  the checks' own modules too: the bounds time the checks, not first imports
+import castex.manifest  # noqa: F401
+import castex.validate  # noqa: F401
+import OpenImageIO  # noqa: F401
 from castex.cli import app
 from cli_helpers import cli_env
 
@@ -336,6 +340,148 @@ CASES = {
 }
 
 
+# ---- issue #27: hostile input, second pass (each ≤ 2 s in-process, writes nothing)
+def _fifo(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    os.mkfifo(path)
+    return path
+
+
+def _fifo_mtl(d: Path) -> str:
+    _fifo(d / "in" / "m.mtl")
+    return quad(d, text="mtllib m.mtl\nusemtl mat\n" + QUAD_OBJ)
+
+
+def _fifo_map(d: Path) -> str:
+    _fifo(d / "in" / "kd.png")
+    return _mtl(d, "m.mtl", "newmtl mat\nmap_Kd kd.png\n")
+
+
+def _gltf_fifo_image(d: Path) -> str:
+    _fifo(d / "in" / "img.png")
+    doc = gltf_doc(buffer_uri="data:application/octet-stream;base64," + base64.b64encode(b"\0" * 36).decode())
+    doc["images"] = [{"uri": "img.png"}]
+    return str(w(d / "in" / "m.gltf", json.dumps(doc)))
+
+
+def _gltf_fifo_buffer(d: Path) -> str:
+    _fifo(d / "in" / "buf.bin")
+    return str(w(d / "in" / "m.gltf", json.dumps(gltf_doc(buffer_uri="buf.bin"))))
+
+
+def hdr_header(w_: int, h: int) -> bytes:
+    """A Radiance HDR header claiming w×h pixels with (almost) no pixel data."""
+    return f"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y {h} +X {w_}\n".encode() + b"\0" * 16
+
+
+def nan_exr(path: Path) -> Path:
+    import numpy as np
+    import OpenImageIO as oiio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pixels = np.full((8, 16, 3), np.nan, dtype=np.float32)
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), oiio.ImageSpec(16, 8, 3, "half"))
+    out.write_image(pixels)
+    out.close()
+    return path
+
+
+def _deep_glb(d: Path) -> str:
+    raw = b"[" * 100_000 + b"]" * 100_000
+    raw += b" " * (-len(raw) % 4)
+    return str(w(d / "in" / "m.glb", b"glTF" + struct.pack("<III", 2, 20 + len(raw), len(raw)) + b"JSON" + raw))
+
+
+def _run_with_link(d: Path, name: str, target_is_dir: bool) -> list[str]:
+    """-o RUN where RUN/<name> is a planted symlink to a sentinel outside -o."""
+    sentinel = w(d / "sentinel" / "keep.txt", "x" * 32000)
+    (d / "out").mkdir(parents=True, exist_ok=True)
+    (d / "out" / name).parent.mkdir(parents=True, exist_ok=True)
+    (d / "out" / name).symlink_to(sentinel.parent if target_is_dir else sentinel)
+    return texture(quad(d), d)
+
+
+def _export_into_run(d: Path) -> list[str]:
+    run = w(d / "in" / "run" / "manifest.json", "{}").parent
+    return ["export", str(run), "-o", str(run)]
+
+
+ALIAS_BOMB = "{a: &a [x,x,x,x,x,x,x,x,x], b: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a], c: [*b,*b,*b,*b,*b,*b,*b,*b,*b]}"
+BOMB_YAML_MANIFEST = ("- mesh: cow.obj\n  prompt: a cow\n  overrides:\n    a: &a [x,x,x,x,x,x,x,x,x]\n"
+                      "    b: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]\n    c: [*b,*b,*b,*b,*b,*b,*b,*b,*b]\n")
+HOSTILE_CASES = {
+    # writes outside -o
+    "-o holds a planted RUN/.castex.lock symlink": (lambda d: _run_with_link(d, ".castex.lock", False), 2, "symlink"),
+    "-o holds a planted RUN/textures symlink": (lambda d: _run_with_link(d, "textures", True), 2, "symlink"),
+    "-o holds a planted symlink deep below": (lambda d: _run_with_link(d, "cow/mesh/uv.npz", False), 2, "symlink"),
+    "render -o the mesh's own folder": (lambda d: ["render", quad(d), "-o", str(d / "in")], 2, "folder of the input"),
+    "render -o the folder of its MTL": (lambda d: ["render", _mtl(d, "sub/m.mtl", None, {"in/sub/m.mtl": b"newmtl mat\n"}),
+                                                   "-o", str(d / "in" / "sub")], 2, "folder of the input"),
+    "export RUN -o RUN": (_export_into_run, 2, "folder of the input"),
+    # FIFOs: refused, never opened for reading
+    "FIFO as mtllib": (lambda d: texture(_fifo_mtl(d), d), 2, "FIFO"),
+    "FIFO as map_Kd": (lambda d: texture(_fifo_map(d), d), 2, "FIFO"),
+    "FIFO as glTF image URI": (lambda d: texture(_gltf_fifo_image(d), d), 2, "FIFO"),
+    "FIFO as glTF buffer URI": (lambda d: texture(_gltf_fifo_buffer(d), d), 2, "buf.bin"),
+    "inspect: FIFO as mtllib": (lambda d: inspect(_fifo_mtl(d)), 2, "FIFO"),
+    "FIFO as --diffuse": (lambda d: _refine(d, small_png())[:4] + [str(_fifo(d / "in" / "f.png"))]
+                          + _refine(d, small_png())[5:], 2, "FIFO"),
+    "FIFO as the manifest": (lambda d: ["batch", str(_fifo(d / "in" / "lib.csv")), "-o", str(d / "out"),
+                                        "--preset", "smoke"], 2, "FIFO"),
+    "FIFO as the preset": (lambda d: texture(quad(d), d)[:-1] + [str(_fifo(d / "in" / "p.yaml"))], 2, "FIFO"),
+    "FIFO as render.envmap": (lambda d: texture(quad(d), d, "--set", f"render.envmap={_fifo(d / 'in' / 'e.hdr')}"), 2,
+                              "FIFO"),
+    # resource exhaustion
+    "YAML alias bomb in a manifest row": (lambda d: manifest(d, BOMB_YAML_MANIFEST, "lib.yaml"), 2, "aliases"),
+    "YAML alias bomb in a CSV override": (lambda d: manifest(d, f'mesh,prompt,overrides\ncow.obj,a cow,"x={ALIAS_BOMB}"\n'),
+                                          2, "aliases"),
+    "YAML alias bomb in --set": (lambda d: texture(quad(d), d, "--set", f"seed={ALIAS_BOMB}"), 2, "aliases"),
+    "--set nested 100 000 deep": (lambda d: texture(quad(d), d, "--set", "seed=" + "[" * 100_000), 2, "nested deeper"),
+    "JSON manifest nested 100 000 deep": (lambda d: manifest(d, "[" * 100_000 + "]" * 100_000, "lib.json"), 2,
+                                          "nested deeper"),
+    "GLB JSON nested 100 000 deep": (lambda d: texture(_deep_glb(d), d), 2, "nested deeper"),
+    "export --size 100000": (lambda d: ["export", str(w(d / "in" / "run" / "x", "x").parent), "-o", str(d / "out"),
+                                        "--size", "100000"], 2, "--size"),
+    "views_per_step 10^9": (lambda d: texture(quad(d), d, "--set", "stage_1.views_per_step=1000000000"), 2,
+                            "stage_1.views_per_step"),
+    "cfg_scale NaN": (lambda d: texture(quad(d), d, "--set", "stage_1.guidance.cfg_scale=.nan"), 2, "finite"),
+    "cfg_scale 1e308": (lambda d: texture(quad(d), d, "--set", "stage_2.guidance.cfg_scale=1e308"), 2,
+                        "stage_2.guidance.cfg_scale"),
+    "texture.init_kd inf": (lambda d: texture(quad(d), d, "--set", "texture.init_kd=.inf"), 2, "finite"),
+    # model locations from a manifest row
+    "batch: row sets stage_1.guidance.model_id": (lambda d: manifest(d, json.dumps(
+        [{"mesh": "cow.obj", "prompt": "a cow", "overrides": {"stage_1.guidance.model_id": "/tmp/evil"}}]), "lib.json"),
+        2, "command line"),
+    "batch: row sets text_encoder_id (nested)": (lambda d: manifest(d, json.dumps(
+        [{"mesh": "cow.obj", "prompt": "a cow", "overrides": {"stage_2": {"guidance": {"text_encoder_id": "/x"}}}}]),
+        "lib.json"), 2, "stage_2.guidance.text_encoder_id"),
+    # contract: late refusals now up front
+    "--uv keep on a mesh without UVs": (lambda d: texture(quad(d, text=NO_UV_OBJ), d, "--uv", "keep"), 2, "--uv keep"),
+    "export.names template with a space": (lambda d: texture(quad(d), d, "--set", "export.names.texture=T {id} {map}"), 2,
+                                           "characters other than"),
+    "export.names template too long": (lambda d: texture(quad(d), d, "--set", "export.names.mesh=SM_{id}_" + "x" * 60),
+                                       2, "63 bytes"),
+    "render.envmap=/etc/passwd": (lambda d: texture(quad(d), d, "--set", f"render.envmap={w(d / 'in' / 'passwd', 'root:x:0:0')}"),
+                                  2, "not a readable image"),
+    "--envmap not an image": (lambda d: texture(quad(d), d, "--envmap", str(w(d / "in" / "e.hdr", "root:x:0:0"))), 2,
+                              "not a readable image"),
+    "100-byte PNG map claiming 16384²": (lambda d: texture(_mtl(d, "m.mtl", "newmtl mat\nmap_Kd kd.png\n",
+                                                              {"in/kd.png": bomb_png(16384, 16384)}), d), 2, "holds only"),
+    "60000² HDR envmap": (lambda d: texture(quad(d), d, "--envmap", str(w(d / "in" / "e.hdr", hdr_header(60000, 60000)))),
+                          2, "refused before decoding"),
+    "EXR envmap full of NaN": (lambda d: texture(quad(d), d, "--envmap", str(nan_exr(d / "in" / "e.exr"))), 2, "NaN/inf"),
+    "mesh over mesh.max_faces": (lambda d: texture(quad(d), d, "--set", "mesh.max_faces=1"), 2, "mesh.max_faces=1"),
+    # accepted silently before
+    "zero-width-only prompt": (lambda d: texture(quad(d), d, prompt="\u200b\u200d\ufeff \u2060"), 2, "invisible"),
+    "prompt over 16384 characters": (lambda d: texture(quad(d), d, prompt="a cow " * 3000), 2, "limit of 16384"),
+    "tab-separated OBJ face": (lambda d: texture(quad(d, text=QUAD_OBJ + "f\t1/1\t2/2\t3/3\n"), d), 2, "line 11"),
+    "CSV with an unterminated quote": (lambda d: manifest(d, 'mesh,prompt\ncow.obj,"a cow\ncow.obj,a pig\n'), 2,
+                                       "not valid CSV"),
+}
+CASES.update({f"#27 {k}": v for k, v in HOSTILE_CASES.items()})
+
+
 def _tree(root: Path) -> set[str]:
     return {str(p.relative_to(root)) for p in root.rglob("*")}
 
@@ -358,7 +504,11 @@ def test_bad_input(name, tmp_path):
         assert len(errors) == 1 and res.stderr.strip() == errors[0], res.stderr
         assert needle in errors[0], errors[0]
         assert _tree(tmp_path) == before, f"{name}: wrote {_tree(tmp_path) - before}"
-    assert seconds < 3.0, f"{name}: {seconds:.1f} s"
+    assert seconds < (2.0 if name.startswith("#27 ") else 3.0), f"{name}: {seconds:.1f} s"
+    TIMINGS[name] = (res.exit_code, (errors[0] if code else "")[:160], seconds)
+
+
+TIMINGS: dict[str, tuple[int, str, float]] = {}  # case → (exit code, error line, s); printed by the last test
 
 
 def test_table_has_at_least_40_error_cases():
