@@ -271,7 +271,6 @@ def validate_refine_job(mesh: str | Path, prompt: str, diffuse: str | Path | Non
     if diffuse_path is not None:
         check_image(diffuse_path)
     data = validate_mesh(mesh)
-    check_mesh_settings(data, mesh, cfg)
     if diffuse_path is None:
         from .stages.import_asset import check_asset
 
@@ -283,6 +282,7 @@ def validate_refine_job(mesh: str | Path, prompt: str, diffuse: str | Path | Non
         # one diffuse map cannot be one texture set per material (castex.materials)
         raise InputError(f"has {data.num_materials} materials, but --diffuse is one map", path=mesh,
                          hint="pass --merge-materials to lay the one map onto all faces' UVs")
+    check_mesh_settings(data, mesh, cfg)  # after refine's own UV messages, which say more
     return prompt
 
 

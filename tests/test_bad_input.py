@@ -572,6 +572,140 @@ def test_lock_is_exclusive_and_stale_locks_are_taken_over(tmp_path):
     assert not (out / ".castex.lock").exists()
 
 
+def _hash_tree(root: Path) -> dict[str, str]:
+    import hashlib
+
+    return {str(p.relative_to(root)): (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir")
+            for p in sorted(root.rglob("*"))}
+
+
+PLANTED = [(".castex.lock", "file"), ("textures", "dir"), ("manifest.json", "file"), ("mesh", "dir"),
+           ("cow", "dir"), ("cow/textures", "dir"), (".castex-render", "dir"), ("report.html", "file")]
+
+
+@pytest.mark.parametrize("link,kind", PLANTED)
+def test_planted_symlinks_change_no_byte_outside_o(link, kind, tmp_path):
+    """Each symlink planted in -o (pointing at a sentinel tree outside it): every command that writes into -o
+    refuses (exit 2, one line, ≤ 2 s) and the sentinel tree is byte-identical; the lock itself never opens a
+    planted link (O_NOFOLLOW), whatever the validation did."""
+    from castex.errors import InputError
+    from castex.lock import RunLock
+
+    sentinel = tmp_path / "sentinel"
+    w(sentinel / "keep.txt", "x" * 32000)
+    w(sentinel / "sub" / "albedo.png", small_png())
+    d = tmp_path / "case"
+    mesh = quad(d, "cow.obj")
+    run = d / "out"
+    (run / link).parent.mkdir(parents=True, exist_ok=True)
+    (run / link).symlink_to(sentinel / "keep.txt" if kind == "file" else sentinel / "sub")
+    w(d / "in" / "lib.csv", "mesh,prompt\ncow.obj,a cow\n")
+    w(d / "src" / "manifest.json", "{}")
+    before = _hash_tree(sentinel)
+    commands = [texture(mesh, d), ["refine", mesh, "a cow", "--diffuse", str(w(d / "in" / "d.png", small_png())),
+                                   "-o", str(run), "--preset", "smoke"],
+                ["batch", str(d / "in" / "lib.csv"), "-o", str(run), "--preset", "smoke"],
+                ["render", mesh, "-o", str(run)], ["export", str(d / "src"), "-o", str(run)]]
+    for args in commands:
+        started = time.perf_counter()
+        res = runner.invoke(app, args)
+        seconds = time.perf_counter() - started
+        assert res.exit_code == 2, f"{args[0]}: {res.output}"
+        assert res.stderr.count("\n") == 1 and "symlink" in res.stderr, res.stderr
+        assert seconds < 2.0, f"{args[0]}: {seconds:.1f} s"
+    if link == ".castex.lock":
+        with pytest.raises(InputError, match="symlink castex did not create"):
+            RunLock(run).acquire()
+    assert _hash_tree(sentinel) == before
+
+
+def test_lock_refuses_a_fifo_without_blocking(tmp_path):
+    from castex.errors import InputError
+    from castex.lock import RunLock
+
+    _fifo(tmp_path / "run" / ".castex.lock")
+    started = time.perf_counter()
+    with pytest.raises(InputError, match="not a regular file"):
+        RunLock(tmp_path / "run").acquire()
+    assert time.perf_counter() - started < 2.0
+
+
+def test_full_disk_is_one_line_exit_1_and_leaves_no_temporary(tmp_path, monkeypatch, capsys):
+    import errno
+
+    import typer
+
+    from castex.cli import friendly_errors
+    from castex.errors import DiskFull
+    from castex.io import write_bytes_atomic
+
+    def full(self, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    with pytest.raises(DiskFull, match="no space left on the device") as caught:
+        write_bytes_atomic(tmp_path / "albedo.png", b"x")
+    monkeypatch.undo()
+    assert caught.value.exit_code == 1 and list(tmp_path.iterdir()) == []
+
+    @friendly_errors
+    def command():  # a write outside castex.io (a library's own file): still one line, exit 1
+        raise OSError(errno.EDQUOT, "Disk quota exceeded", str(tmp_path / "x.db"))
+
+    with pytest.raises(typer.Exit) as code:
+        command()
+    err = capsys.readouterr().err
+    assert code.value.exit_code == 1 and err.count("\n") == 1
+    assert err.startswith(f"error: {tmp_path / 'x.db'}: cannot be written: the disk quota is exceeded; free space"), err
+
+
+CLI_CASES = {  # the installed CLI in a fresh interpreter: exit code, and torch never imported before the refusal
+    "empty prompt": lambda d: texture(quad(d), d, prompt=""),
+    "zero-width prompt": lambda d: texture(quad(d), d, prompt="\u200b"),
+    "cfg_scale NaN": lambda d: texture(quad(d), d, "--set", "stage_1.guidance.cfg_scale=.nan"),
+    "--uv keep without UVs": lambda d: texture(quad(d, text=NO_UV_OBJ), d, "--uv", "keep"),
+    "FIFO mtllib": lambda d: texture(_fifo_mtl(d), d),
+    "NaN EXR envmap": lambda d: texture(quad(d), d, "--envmap", str(nan_exr(d / "in" / "e.exr"))),
+    "batch: YAML alias bomb": lambda d: manifest(d, BOMB_YAML_MANIFEST, "lib.yaml"),
+    "refine: 16384² PNG claim": lambda d: _refine(d, bomb_png(16384, 16384)),
+}
+PROBE = ("import sys, time; t = time.perf_counter(); from castex.cli import app\n"
+         "try:\n    app(sys.argv[1:])\nexcept SystemExit as e:\n"
+         "    print('PROBE', e.code, 'torch' in sys.modules, round(time.perf_counter() - t, 3), file=sys.stderr)")
+
+
+@pytest.mark.parametrize("name", list(CLI_CASES))
+def test_cli_refusals_import_no_torch(name, tmp_path):
+    d = tmp_path / "case"
+    args = CLI_CASES[name](d)
+    started = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", PROBE, *args], capture_output=True, text=True, timeout=120,
+                          env={**cli_env(), "PYTHONPATH": os.pathsep.join(sys.path)})
+    wall = time.perf_counter() - started
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("error:"), proc.stderr
+    _, code, torch_loaded, in_app = lines[1].split()
+    assert code == "2" and torch_loaded == "False", lines
+    assert "nanobind" not in proc.stderr and "libpng" not in proc.stderr
+    TIMINGS[f"CLI {name}"] = (int(code), lines[0][:160], wall)
+    print(f"{name}: {wall:.2f} s wall ({in_app} s from `import castex.cli` to exit)")
+
+
+def test_fifo_in_a_batch_asset_fails_fast(tmp_path):
+    """A batch validates its manifest, not mesh contents; the asset's load stage (castex.mesh.load, what
+    texture_one_asset runs first) refuses a FIFO mtllib / glTF image in well under 2 s instead of blocking."""
+    from castex.errors import InputError
+    from castex.mesh.load import load_mesh
+
+    for build in (_fifo_mtl, _gltf_fifo_image, _fifo_map):
+        d = tmp_path / build.__name__
+        mesh = build(d)
+        started = time.perf_counter()
+        with pytest.raises(InputError, match="FIFO"):
+            load_mesh(mesh)
+        assert time.perf_counter() - started < 2.0
+
+
 def test_retry_only_transient_errors():
 
     from castex.errors import InputError
@@ -587,9 +721,11 @@ def test_retry_only_transient_errors():
     retry = {type(e).__name__ + (f"/{e.errno}" if isinstance(e, OSError) else ""): _retry_unless_user_error(None, None, State(e))
              for e in (InputError("x"), ValueError("x"), KeyError("x"), FileNotFoundError(2, "x"),
                        OSError(36, "File name too long"), OSError(5, "I/O error"), ConnectionError(104, "reset"),
+                       OSError(28, "No space left on device"), OSError(122, "Disk quota exceeded"),
                        torch.OutOfMemoryError("CUDA out of memory"))}
     assert retry == {"InputError": False, "ValueError": False, "KeyError": False, "FileNotFoundError/2": False,
-                     "OSError/36": False, "OSError/5": True, "ConnectionError/104": True, "OutOfMemoryError": True}
+                     "OSError/36": False, "OSError/5": True, "ConnectionError/104": True, "OutOfMemoryError": True,
+                     "OSError/28": False, "OSError/122": False}
 
 
 # --------------------------------------------------------------------------- the real pipeline

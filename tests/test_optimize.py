@@ -171,3 +171,24 @@ def test_nan_steps_are_skipped_and_k_in_a_row_stop_the_stage(setup, tmp_path, ca
     assert "non-finite" in caplog.text
     with pytest.raises(StageError, match="3 consecutive steps"):
         _run(setup, tmp_path / "stop", cfg, guidance=NaNEvery(inner, {5, 6, 7}))
+
+
+def test_checkpoint_with_wrong_shapes_is_ignored_and_the_stage_recomputes(setup, tmp_path, caplog):
+    """Issue #27: an intact checkpoint record (right run key, matching hash) whose tensors have other shapes —
+    forged, or left by other maps — is ignored with a warning; the run equals one that never saw it."""
+    renderer, target_fn = setup
+    cfg = _cfg(steps=8)
+    fresh = lambda: make_reference_guidance(cfg.guidance, 1, "cpu", target_fn=target_fn, resolution=32)  # noqa: E731
+    with pytest.raises(Interrupt):  # a 16² run leaves its step-4 checkpoint under the same run key
+        optimize_textures(renderer=renderer, guidance=StopAt(fresh(), 6), embeddings=None,
+                          init_maps=PBRMaps.constant(16), cfg=cfg, render_cfg=RENDER, stage_dir=tmp_path / "b",
+                          seed=7, run_key="k", progress=False)
+    assert Checkpoint.latest(tmp_path / "b" / "checkpoints", "k").maps["kd"].shape[0] == 16
+    straight = _run(setup, tmp_path / "a", cfg, guidance=fresh())
+    with caplog.at_level("WARNING", logger="castex"):
+        resumed = _run(setup, tmp_path / "b", cfg, guidance=fresh())
+    assert resumed.resumed_from is None
+    assert any("ignoring checkpoint at step 4" in r.getMessage() and "map kd is (16, 16, 3)" in r.getMessage()
+               for r in caplog.records), [r.getMessage() for r in caplog.records]
+    for name, t in straight.maps.tensors().items():
+        assert torch.equal(t, getattr(resumed.maps, name)), name
