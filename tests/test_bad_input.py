@@ -508,7 +508,17 @@ def test_bad_input(name, tmp_path):
     TIMINGS[name] = (res.exit_code, (errors[0] if code else "")[:160], seconds)
 
 
-TIMINGS: dict[str, tuple[int, str, float]] = {}  # case → (exit code, error line, s); printed by the last test
+TIMINGS: dict[str, tuple[int, str, float]] = {}  # case → (exit code, error line, s)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _timings_table():
+    """With ``CASTEX_TIMINGS_OUT=FILE``: the measured table (case | exit | message | s) as Markdown."""
+    yield
+    target = os.environ.get("CASTEX_TIMINGS_OUT")
+    if target and TIMINGS:
+        rows = [f"| {k} | {c} | `{m.replace('|', '/')}` | {t:.2f} |" for k, (c, m, t) in TIMINGS.items()]
+        Path(target).write_text("| case | exit | message | s |\n|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
 def test_table_has_at_least_40_error_cases():
