@@ -108,21 +108,16 @@ def read_json(path: str | Path) -> Any:
     their ``except``; a FIFO/device instead of the file, or nesting deeper than :data:`MAX_JSON_DEPTH`,
     raises :class:`NotRegularJSON` — an :class:`~castex.errors.InputError` that is also a ``ValueError``.
     """
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
-    mode = os.fstat(fd).st_mode
-    if not stat.S_ISREG(mode):
-        os.close(fd)
+    fd, mode = _regular_fd(path)
+    if fd is None:
         raise NotRegularJSON(f"is {_kind(mode)}, not a regular file", path=path,
                              hint="remove it; castex writes only regular files here")
-    os.set_blocking(fd, True)
     with os.fdopen(fd, "rb") as f:
         raw = f.read()
     try:
         return loads_json(raw.decode("utf-8"), path)
-    except NotRegularJSON:
-        raise
-    except Exception as exc:  # InputError from the depth limit
-        raise NotRegularJSON(getattr(exc, "what", str(exc)), path=path, hint=getattr(exc, "hint", None)) from None
+    except InputError as exc:  # the depth limit
+        raise NotRegularJSON(exc.what, path=path, hint=exc.hint) from None
 
 
 class NotRegularJSON(InputError, ValueError):
@@ -158,7 +153,7 @@ def open_regular(path: str | Path, *, what: str = "file", referrer: str | Path |
     subject = referrer if referrer is not None else path
     label = f"{what} {str(path)!r}: " if referrer is not None else ""
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+        fd, mode = _regular_fd(path)
     except FileNotFoundError:
         raise InputError(f"{label}not found", path=subject, hint="check the path") from None
     except IsADirectoryError:
@@ -166,13 +161,22 @@ def open_regular(path: str | Path, *, what: str = "file", referrer: str | Path |
     except OSError as exc:
         raise InputError(f"{label}cannot be read ({exc.strerror})", path=subject,
                          hint="check the file and its permissions") from None
+    if fd is None:
+        raise InputError(f"{label}is {_kind(mode)}, not a regular file", path=subject,
+                         hint="castex reads only regular files; copy the data into a file")
+    return fd
+
+
+def _regular_fd(path: str | Path) -> tuple[int | None, int]:
+    """``os.open`` for reading (``O_NONBLOCK``: a FIFO without writer cannot block it), ``fstat`` the
+    descriptor → ``(fd, mode)``, blocking again; ``fd`` None (closed) unless a regular file. Open errors raise."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
     mode = os.fstat(fd).st_mode
     if not stat.S_ISREG(mode):
         os.close(fd)
-        raise InputError(f"{label}is {_kind(mode)}, not a regular file", path=subject,
-                         hint="castex reads only regular files; copy the data into a file")
+        return None, mode
     os.set_blocking(fd, True)
-    return fd
+    return fd, mode
 
 
 def check_regular(path: str | Path, *, what: str = "file", referrer: str | Path | None = None) -> Path:
