@@ -457,12 +457,23 @@ def config_show(
 def main() -> None:  # pragma: no cover - console entry
     import gc
 
+    code = 0
     try:
         app()
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        raise
     finally:
-        # the interpreter's final garbage collection of torch/trimesh/Prefect heaps takes seconds on a
-        # loaded machine (measured 4 s after a Ctrl-C): nothing is left to finalize, so skip it
-        gc.freeze()
+        if code and "prefect" not in sys.modules:
+            # refused before any work: nothing to finalize, so exit now — a frozen heap would make
+            # OpenImageIO's bindings print "nanobind: leaked ..." lines after the one error line
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+        if not (code and "OpenImageIO" in sys.modules):
+            # the interpreter's final garbage collection of torch/trimesh/Prefect heaps takes seconds on a
+            # loaded machine (measured 4 s after a Ctrl-C): nothing is left to finalize, so skip it
+            gc.freeze()
 
 
 if __name__ == "__main__":  # pragma: no cover

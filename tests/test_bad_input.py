@@ -701,6 +701,15 @@ def test_cli_refusals_import_no_torch(name, tmp_path):
     print(f"{name}: {wall:.2f} s wall ({in_app} s from `import castex.cli` to exit)")
 
 
+def test_console_entry_prints_one_line_after_an_image_refusal(tmp_path):
+    """``python -m castex.cli`` (main(): no final GC): OpenImageIO's bindings must not add "nanobind: leaked"
+    lines, nor libpng its own, after the one error line."""
+    from cli_helpers import castex_cli
+
+    proc = castex_cli(*_refine(tmp_path / "case", bomb_png(16384, 16384)), timeout=120)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and proc.stderr.startswith("error:"), proc.stderr
+
+
 def test_fifo_in_a_batch_asset_fails_fast(tmp_path):
     """A batch validates its manifest, not mesh contents; the asset's load stage (castex.mesh.load, what
     texture_one_asset runs first) refuses a FIFO mtllib / glTF image in well under 2 s instead of blocking."""
