@@ -725,6 +725,43 @@ def test_fifo_in_a_batch_asset_fails_fast(tmp_path):
         assert time.perf_counter() - started < 2.0
 
 
+def test_batch_interrupt_lists_finished_assets_and_marks_the_stopped_one(tmp_path, monkeypatch):
+    """Ctrl-C in a batch (issue #27): the asset stopped at its safe point is ``interrupted`` (row and its
+    manifest.json), the rows of finished assets are kept, and the ones never reached are ``interrupted``."""
+    import flows.texture_asset
+    from castex.errors import Interrupted
+    from flows import library, runs
+
+    monkeypatch.setattr(runs, "publish_asset_summary", lambda *a, **k: None)
+    monkeypatch.setattr(runs, "ensure_castex_logs", lambda: None)
+
+    def stopped(mesh, prompt, out, cfg, resume, asset_id):
+        raise Interrupted("stage_1 stopped by SIGINT after step 3 of 10", setting="stage_1")
+
+    monkeypatch.setattr(flows.texture_asset, "texture_asset", stopped)
+    asset = {"id": "cow", "mesh": quad(tmp_path, "cow.obj"), "prompt": "a cow", "overrides": []}
+    row = library.texture_one_asset.fn(asset, "smoke", [], str(tmp_path / "lib"), True)
+    assert row["status"] == "interrupted" and "step 3 of 10" in row["error"]
+    assert json.loads((tmp_path / "lib" / "cow" / "manifest.json").read_text())["status"] == "interrupted"
+
+    class Future:
+        def __init__(self, row=None, raises=None, done=True):
+            self.row, self.raises = row, raises
+            self.state = type("S", (), {"is_completed": lambda _self: done})()
+
+        def result(self, timeout=None):
+            if self.raises:
+                raise self.raises
+            return self.row
+
+    assets = [{"id": n, "mesh": "m.obj", "prompt": "p", "overrides": []} for n in ("a", "b", "c")]
+    ok = {"id": "a", "status": "ok"}
+    rows, stopped_ = library._collect([Future(ok), Future(raises=KeyboardInterrupt()), Future(done=False)], assets,
+                                      tmp_path / "lib")
+    assert stopped_ and [r["status"] for r in rows] == ["ok", "interrupted", "interrupted"]
+    assert json.loads((tmp_path / "lib" / "c" / "manifest.json").read_text())["status"] == "interrupted"
+
+
 def test_retry_only_transient_errors():
 
     from castex.errors import InputError
