@@ -422,6 +422,10 @@ def load_config(
     if preset_path.suffix not in (".yaml", ".yml"):
         preset_path = PRESET_DIR / f"{preset}.yaml"
     if not preset_path.is_file():
+        if preset_path.exists() and not preset_path.is_dir():  # a FIFO or device: say so (never read it)
+            from .io import check_regular
+
+            check_regular(preset_path, what="preset")
         raise ConfigError(
             f"unknown preset {str(preset)!r}",
             hint=f"available presets: {', '.join(available_presets())}, or a path to a YAML file",

@@ -429,7 +429,7 @@ HOSTILE_CASES = {
                           + _refine(d, small_png())[5:], 2, "FIFO"),
     "FIFO as the manifest": (lambda d: ["batch", str(_fifo(d / "in" / "lib.csv")), "-o", str(d / "out"),
                                         "--preset", "smoke"], 2, "FIFO"),
-    "FIFO as the preset": (lambda d: texture(quad(d), d)[:-1] + [str(_fifo(d / "in" / "p.yaml"))], 2, "FIFO"),
+    "FIFO as the preset": (lambda d: texture(quad(d), d)[:-1] + [str(_fifo(d / "in" / "p.yaml"))], 2, "FIFO (named pipe)"),
     "FIFO as render.envmap": (lambda d: texture(quad(d), d, "--set", f"render.envmap={_fifo(d / 'in' / 'e.hdr')}"), 2,
                               "FIFO"),
     # resource exhaustion
