@@ -32,6 +32,10 @@ import torch  # noqa: F401  imported once here: the < 3 s bound times castex's c
 import trimesh  # noqa: F401
 from typer.testing import CliRunner
 
+import castex.api  # noqa: F401,E402  the checks' own modules too: the bounds time the checks, not first imports
+import castex.manifest  # noqa: F401
+import castex.validate  # noqa: F401
+import OpenImageIO  # noqa: F401
 from castex.cli import app
 from cli_helpers import cli_env
 
@@ -336,6 +340,148 @@ CASES = {
 }
 
 
+# ---- issue #27: hostile input, second pass (each ≤ 2 s in-process, writes nothing)
+def _fifo(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    os.mkfifo(path)
+    return path
+
+
+def _fifo_mtl(d: Path) -> str:
+    _fifo(d / "in" / "m.mtl")
+    return quad(d, text="mtllib m.mtl\nusemtl mat\n" + QUAD_OBJ)
+
+
+def _fifo_map(d: Path) -> str:
+    _fifo(d / "in" / "kd.png")
+    return _mtl(d, "m.mtl", "newmtl mat\nmap_Kd kd.png\n")
+
+
+def _gltf_fifo_image(d: Path) -> str:
+    _fifo(d / "in" / "img.png")
+    doc = gltf_doc(buffer_uri="data:application/octet-stream;base64," + base64.b64encode(b"\0" * 36).decode())
+    doc["images"] = [{"uri": "img.png"}]
+    return str(w(d / "in" / "m.gltf", json.dumps(doc)))
+
+
+def _gltf_fifo_buffer(d: Path) -> str:
+    _fifo(d / "in" / "buf.bin")
+    return str(w(d / "in" / "m.gltf", json.dumps(gltf_doc(buffer_uri="buf.bin"))))
+
+
+def hdr_header(w_: int, h: int) -> bytes:
+    """A Radiance HDR header claiming w×h pixels with (almost) no pixel data."""
+    return f"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y {h} +X {w_}\n".encode() + b"\0" * 16
+
+
+def nan_exr(path: Path) -> Path:
+    import numpy as np
+    import OpenImageIO as oiio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pixels = np.full((8, 16, 3), np.nan, dtype=np.float32)
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), oiio.ImageSpec(16, 8, 3, "half"))
+    out.write_image(pixels)
+    out.close()
+    return path
+
+
+def _deep_glb(d: Path) -> str:
+    raw = b"[" * 100_000 + b"]" * 100_000
+    raw += b" " * (-len(raw) % 4)
+    return str(w(d / "in" / "m.glb", b"glTF" + struct.pack("<III", 2, 20 + len(raw), len(raw)) + b"JSON" + raw))
+
+
+def _run_with_link(d: Path, name: str, target_is_dir: bool) -> list[str]:
+    """-o RUN where RUN/<name> is a planted symlink to a sentinel outside -o."""
+    sentinel = w(d / "sentinel" / "keep.txt", "x" * 32000)
+    (d / "out").mkdir(parents=True, exist_ok=True)
+    (d / "out" / name).parent.mkdir(parents=True, exist_ok=True)
+    (d / "out" / name).symlink_to(sentinel.parent if target_is_dir else sentinel)
+    return texture(quad(d), d)
+
+
+def _export_into_run(d: Path) -> list[str]:
+    run = w(d / "in" / "run" / "manifest.json", "{}").parent
+    return ["export", str(run), "-o", str(run)]
+
+
+ALIAS_BOMB = "{a: &a [x,x,x,x,x,x,x,x,x], b: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a], c: [*b,*b,*b,*b,*b,*b,*b,*b,*b]}"
+BOMB_YAML_MANIFEST = ("- mesh: cow.obj\n  prompt: a cow\n  overrides:\n    a: &a [x,x,x,x,x,x,x,x,x]\n"
+                      "    b: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a]\n    c: [*b,*b,*b,*b,*b,*b,*b,*b,*b]\n")
+HOSTILE_CASES = {
+    # writes outside -o
+    "-o holds a planted RUN/.castex.lock symlink": (lambda d: _run_with_link(d, ".castex.lock", False), 2, "symlink"),
+    "-o holds a planted RUN/textures symlink": (lambda d: _run_with_link(d, "textures", True), 2, "symlink"),
+    "-o holds a planted symlink deep below": (lambda d: _run_with_link(d, "cow/mesh/uv.npz", False), 2, "symlink"),
+    "render -o the mesh's own folder": (lambda d: ["render", quad(d), "-o", str(d / "in")], 2, "folder of the input"),
+    "render -o the folder of its MTL": (lambda d: ["render", _mtl(d, "sub/m.mtl", None, {"in/sub/m.mtl": b"newmtl mat\n"}),
+                                                   "-o", str(d / "in" / "sub")], 2, "folder of the input"),
+    "export RUN -o RUN": (_export_into_run, 2, "folder of the input"),
+    # FIFOs: refused, never opened for reading
+    "FIFO as mtllib": (lambda d: texture(_fifo_mtl(d), d), 2, "FIFO"),
+    "FIFO as map_Kd": (lambda d: texture(_fifo_map(d), d), 2, "FIFO"),
+    "FIFO as glTF image URI": (lambda d: texture(_gltf_fifo_image(d), d), 2, "FIFO"),
+    "FIFO as glTF buffer URI": (lambda d: texture(_gltf_fifo_buffer(d), d), 2, "buf.bin"),
+    "inspect: FIFO as mtllib": (lambda d: inspect(_fifo_mtl(d)), 2, "FIFO"),
+    "FIFO as --diffuse": (lambda d: _refine(d, small_png())[:4] + [str(_fifo(d / "in" / "f.png"))]
+                          + _refine(d, small_png())[5:], 2, "FIFO"),
+    "FIFO as the manifest": (lambda d: ["batch", str(_fifo(d / "in" / "lib.csv")), "-o", str(d / "out"),
+                                        "--preset", "smoke"], 2, "FIFO"),
+    "FIFO as the preset": (lambda d: texture(quad(d), d)[:-1] + [str(_fifo(d / "in" / "p.yaml"))], 2, "FIFO (named pipe)"),
+    "FIFO as render.envmap": (lambda d: texture(quad(d), d, "--set", f"render.envmap={_fifo(d / 'in' / 'e.hdr')}"), 2,
+                              "FIFO"),
+    # resource exhaustion
+    "YAML alias bomb in a manifest row": (lambda d: manifest(d, BOMB_YAML_MANIFEST, "lib.yaml"), 2, "aliases"),
+    "YAML alias bomb in a CSV override": (lambda d: manifest(d, f'mesh,prompt,overrides\ncow.obj,a cow,"x={ALIAS_BOMB}"\n'),
+                                          2, "aliases"),
+    "YAML alias bomb in --set": (lambda d: texture(quad(d), d, "--set", f"seed={ALIAS_BOMB}"), 2, "aliases"),
+    "--set nested 100 000 deep": (lambda d: texture(quad(d), d, "--set", "seed=" + "[" * 100_000), 2, "nested deeper"),
+    "JSON manifest nested 100 000 deep": (lambda d: manifest(d, "[" * 100_000 + "]" * 100_000, "lib.json"), 2,
+                                          "nested deeper"),
+    "GLB JSON nested 100 000 deep": (lambda d: texture(_deep_glb(d), d), 2, "nested deeper"),
+    "export --size 100000": (lambda d: ["export", str(w(d / "in" / "run" / "x", "x").parent), "-o", str(d / "out"),
+                                        "--size", "100000"], 2, "--size"),
+    "views_per_step 10^9": (lambda d: texture(quad(d), d, "--set", "stage_1.views_per_step=1000000000"), 2,
+                            "stage_1.views_per_step"),
+    "cfg_scale NaN": (lambda d: texture(quad(d), d, "--set", "stage_1.guidance.cfg_scale=.nan"), 2, "finite"),
+    "cfg_scale 1e308": (lambda d: texture(quad(d), d, "--set", "stage_2.guidance.cfg_scale=1e308"), 2,
+                        "stage_2.guidance.cfg_scale"),
+    "texture.init_kd inf": (lambda d: texture(quad(d), d, "--set", "texture.init_kd=.inf"), 2, "finite"),
+    # model locations from a manifest row
+    "batch: row sets stage_1.guidance.model_id": (lambda d: manifest(d, json.dumps(
+        [{"mesh": "cow.obj", "prompt": "a cow", "overrides": {"stage_1.guidance.model_id": "/tmp/evil"}}]), "lib.json"),
+        2, "command line"),
+    "batch: row sets text_encoder_id (nested)": (lambda d: manifest(d, json.dumps(
+        [{"mesh": "cow.obj", "prompt": "a cow", "overrides": {"stage_2": {"guidance": {"text_encoder_id": "/x"}}}}]),
+        "lib.json"), 2, "stage_2.guidance.text_encoder_id"),
+    # contract: late refusals now up front
+    "--uv keep on a mesh without UVs": (lambda d: texture(quad(d, text=NO_UV_OBJ), d, "--uv", "keep"), 2, "--uv keep"),
+    "export.names template with a space": (lambda d: texture(quad(d), d, "--set", "export.names.texture=T {id} {map}"), 2,
+                                           "characters other than"),
+    "export.names template too long": (lambda d: texture(quad(d), d, "--set", "export.names.mesh=SM_{id}_" + "x" * 60),
+                                       2, "63 bytes"),
+    "render.envmap=/etc/passwd": (lambda d: texture(quad(d), d, "--set", f"render.envmap={w(d / 'in' / 'passwd', 'root:x:0:0')}"),
+                                  2, "not a readable image"),
+    "--envmap not an image": (lambda d: texture(quad(d), d, "--envmap", str(w(d / "in" / "e.hdr", "root:x:0:0"))), 2,
+                              "not a readable image"),
+    "100-byte PNG map claiming 16384²": (lambda d: texture(_mtl(d, "m.mtl", "newmtl mat\nmap_Kd kd.png\n",
+                                                              {"in/kd.png": bomb_png(16384, 16384)}), d), 2, "holds only"),
+    "60000² HDR envmap": (lambda d: texture(quad(d), d, "--envmap", str(w(d / "in" / "e.hdr", hdr_header(60000, 60000)))),
+                          2, "refused before decoding"),
+    "EXR envmap full of NaN": (lambda d: texture(quad(d), d, "--envmap", str(nan_exr(d / "in" / "e.exr"))), 2, "NaN/inf"),
+    "mesh over mesh.max_faces": (lambda d: texture(quad(d), d, "--set", "mesh.max_faces=1"), 2, "mesh.max_faces=1"),
+    # accepted silently before
+    "zero-width-only prompt": (lambda d: texture(quad(d), d, prompt="\u200b\u200d\ufeff \u2060"), 2, "invisible"),
+    "prompt over 16384 characters": (lambda d: texture(quad(d), d, prompt="a cow " * 3000), 2, "limit of 16384"),
+    "tab-separated OBJ face": (lambda d: texture(quad(d, text=QUAD_OBJ + "f\t1/1\t2/2\t3/3\n"), d), 2, "line 11"),
+    "CSV with an unterminated quote": (lambda d: manifest(d, 'mesh,prompt\ncow.obj,"a cow\ncow.obj,a pig\n'), 2,
+                                       "not valid CSV"),
+}
+CASES.update({f"#27 {k}": v for k, v in HOSTILE_CASES.items()})
+
+
 def _tree(root: Path) -> set[str]:
     return {str(p.relative_to(root)) for p in root.rglob("*")}
 
@@ -358,7 +504,21 @@ def test_bad_input(name, tmp_path):
         assert len(errors) == 1 and res.stderr.strip() == errors[0], res.stderr
         assert needle in errors[0], errors[0]
         assert _tree(tmp_path) == before, f"{name}: wrote {_tree(tmp_path) - before}"
-    assert seconds < 3.0, f"{name}: {seconds:.1f} s"
+    assert seconds < (2.0 if name.startswith("#27 ") else 3.0), f"{name}: {seconds:.1f} s"
+    TIMINGS[name] = (res.exit_code, (errors[0] if code else "")[:160], seconds)
+
+
+TIMINGS: dict[str, tuple[int, str, float]] = {}  # case → (exit code, error line, s)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _timings_table():
+    """With ``CASTEX_TIMINGS_OUT=FILE``: the measured table (case | exit | message | s) as Markdown."""
+    yield
+    target = os.environ.get("CASTEX_TIMINGS_OUT")
+    if target and TIMINGS:
+        rows = [f"| {k} | {c} | `{m.replace('|', '/')}` | {t:.2f} |" for k, (c, m, t) in TIMINGS.items()]
+        Path(target).write_text("| case | exit | message | s |\n|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
 def test_table_has_at_least_40_error_cases():
@@ -422,6 +582,186 @@ def test_lock_is_exclusive_and_stale_locks_are_taken_over(tmp_path):
     assert not (out / ".castex.lock").exists()
 
 
+def _hash_tree(root: Path) -> dict[str, str]:
+    import hashlib
+
+    return {str(p.relative_to(root)): (hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir")
+            for p in sorted(root.rglob("*"))}
+
+
+PLANTED = [(".castex.lock", "file"), ("textures", "dir"), ("manifest.json", "file"), ("mesh", "dir"),
+           ("cow", "dir"), ("cow/textures", "dir"), (".castex-render", "dir"), ("report.html", "file")]
+
+
+@pytest.mark.parametrize("link,kind", PLANTED)
+def test_planted_symlinks_change_no_byte_outside_o(link, kind, tmp_path):
+    """Each symlink planted in -o (pointing at a sentinel tree outside it): every command that writes into -o
+    refuses (exit 2, one line, ≤ 2 s) and the sentinel tree is byte-identical; the lock itself never opens a
+    planted link (O_NOFOLLOW), whatever the validation did."""
+    from castex.errors import InputError
+    from castex.lock import RunLock
+
+    sentinel = tmp_path / "sentinel"
+    w(sentinel / "keep.txt", "x" * 32000)
+    w(sentinel / "sub" / "albedo.png", small_png())
+    d = tmp_path / "case"
+    mesh = quad(d, "cow.obj")
+    run = d / "out"
+    (run / link).parent.mkdir(parents=True, exist_ok=True)
+    (run / link).symlink_to(sentinel / "keep.txt" if kind == "file" else sentinel / "sub")
+    w(d / "in" / "lib.csv", "mesh,prompt\ncow.obj,a cow\n")
+    w(d / "src" / "manifest.json", "{}")
+    before = _hash_tree(sentinel)
+    commands = [texture(mesh, d), ["refine", mesh, "a cow", "--diffuse", str(w(d / "in" / "d.png", small_png())),
+                                   "-o", str(run), "--preset", "smoke"],
+                ["batch", str(d / "in" / "lib.csv"), "-o", str(run), "--preset", "smoke"],
+                ["render", mesh, "-o", str(run)], ["export", str(d / "src"), "-o", str(run)]]
+    for args in commands:
+        started = time.perf_counter()
+        res = runner.invoke(app, args)
+        seconds = time.perf_counter() - started
+        assert res.exit_code == 2, f"{args[0]}: {res.output}"
+        assert res.stderr.count("\n") == 1 and "symlink" in res.stderr, res.stderr
+        assert seconds < 2.0, f"{args[0]}: {seconds:.1f} s"
+    if link == ".castex.lock":
+        with pytest.raises(InputError, match="symlink castex did not create"):
+            RunLock(run).acquire()
+    assert _hash_tree(sentinel) == before
+
+
+def test_lock_refuses_a_fifo_without_blocking(tmp_path):
+    from castex.errors import InputError
+    from castex.lock import RunLock
+
+    _fifo(tmp_path / "run" / ".castex.lock")
+    started = time.perf_counter()
+    with pytest.raises(InputError, match="not a regular file"):
+        RunLock(tmp_path / "run").acquire()
+    assert time.perf_counter() - started < 2.0
+
+
+def test_full_disk_is_one_line_exit_1_and_leaves_no_temporary(tmp_path, monkeypatch, capsys):
+    import errno
+
+    import typer
+
+    from castex.cli import friendly_errors
+    from castex.errors import DiskFull
+    from castex.io import write_bytes_atomic
+
+    def full(self, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    with pytest.raises(DiskFull, match="no space left on the device") as caught:
+        write_bytes_atomic(tmp_path / "albedo.png", b"x")
+    monkeypatch.undo()
+    assert caught.value.exit_code == 1 and list(tmp_path.iterdir()) == []
+
+    @friendly_errors
+    def command():  # a write outside castex.io (a library's own file): still one line, exit 1
+        raise OSError(errno.EDQUOT, "Disk quota exceeded", str(tmp_path / "x.db"))
+
+    with pytest.raises(typer.Exit) as code:
+        command()
+    err = capsys.readouterr().err
+    assert code.value.exit_code == 1 and err.count("\n") == 1
+    assert err.startswith(f"error: {tmp_path / 'x.db'}: cannot be written: the disk quota is exceeded; free space"), err
+
+
+CLI_CASES = {  # the installed CLI in a fresh interpreter: exit code, and torch never imported before the refusal
+    "empty prompt": lambda d: texture(quad(d), d, prompt=""),
+    "zero-width prompt": lambda d: texture(quad(d), d, prompt="\u200b"),
+    "cfg_scale NaN": lambda d: texture(quad(d), d, "--set", "stage_1.guidance.cfg_scale=.nan"),
+    "--uv keep without UVs": lambda d: texture(quad(d, text=NO_UV_OBJ), d, "--uv", "keep"),
+    "FIFO mtllib": lambda d: texture(_fifo_mtl(d), d),
+    "NaN EXR envmap": lambda d: texture(quad(d), d, "--envmap", str(nan_exr(d / "in" / "e.exr"))),
+    "batch: YAML alias bomb": lambda d: manifest(d, BOMB_YAML_MANIFEST, "lib.yaml"),
+    "refine: 16384² PNG claim": lambda d: _refine(d, bomb_png(16384, 16384)),
+}
+PROBE = ("import sys, time; t = time.perf_counter(); from castex.cli import app\n"
+         "try:\n    app(sys.argv[1:])\nexcept SystemExit as e:\n"
+         "    print('PROBE', e.code, 'torch' in sys.modules, round(time.perf_counter() - t, 3), file=sys.stderr)")
+
+
+@pytest.mark.parametrize("name", list(CLI_CASES))
+def test_cli_refusals_import_no_torch(name, tmp_path):
+    d = tmp_path / "case"
+    args = CLI_CASES[name](d)
+    started = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", PROBE, *args], capture_output=True, text=True, timeout=120,
+                          env={**cli_env(), "PYTHONPATH": os.pathsep.join(sys.path)})
+    wall = time.perf_counter() - started
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("error:"), proc.stderr
+    _, code, torch_loaded, in_app = lines[1].split()
+    assert code == "2" and torch_loaded == "False", lines
+    assert "nanobind" not in proc.stderr and "libpng" not in proc.stderr
+    TIMINGS[f"CLI {name}"] = (int(code), lines[0][:160], wall)
+    print(f"{name}: {wall:.2f} s wall ({in_app} s from `import castex.cli` to exit)")
+
+
+def test_console_entry_prints_one_line_after_an_image_refusal(tmp_path):
+    """``python -m castex.cli`` (main(): no final GC): OpenImageIO's bindings must not add "nanobind: leaked"
+    lines, nor libpng its own, after the one error line."""
+    from cli_helpers import castex_cli
+
+    proc = castex_cli(*_refine(tmp_path / "case", bomb_png(16384, 16384)), timeout=120)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and proc.stderr.startswith("error:"), proc.stderr
+
+
+def test_fifo_in_a_batch_asset_fails_fast(tmp_path):
+    """A batch validates its manifest, not mesh contents; the asset's load stage (castex.mesh.load, what
+    texture_one_asset runs first) refuses a FIFO mtllib / glTF image in well under 2 s instead of blocking."""
+    from castex.errors import InputError
+    from castex.mesh.load import load_mesh
+
+    for build in (_fifo_mtl, _gltf_fifo_image, _fifo_map):
+        d = tmp_path / build.__name__
+        mesh = build(d)
+        started = time.perf_counter()
+        with pytest.raises(InputError, match="FIFO"):
+            load_mesh(mesh)
+        assert time.perf_counter() - started < 2.0
+
+
+def test_batch_interrupt_lists_finished_assets_and_marks_the_stopped_one(tmp_path, monkeypatch):
+    """Ctrl-C in a batch (issue #27): the asset stopped at its safe point is ``interrupted`` (row and its
+    manifest.json), the rows of finished assets are kept, and the ones never reached are ``interrupted``."""
+    import flows.texture_asset
+    from castex.errors import Interrupted
+    from flows import library, runs
+
+    monkeypatch.setattr(runs, "publish_asset_summary", lambda *a, **k: None)
+    monkeypatch.setattr(runs, "ensure_castex_logs", lambda: None)
+
+    def stopped(mesh, prompt, out, cfg, resume, asset_id):
+        raise Interrupted("stage_1 stopped by SIGINT after step 3 of 10", setting="stage_1")
+
+    monkeypatch.setattr(flows.texture_asset, "texture_asset", stopped)
+    asset = {"id": "cow", "mesh": quad(tmp_path, "cow.obj"), "prompt": "a cow", "overrides": []}
+    row = library.texture_one_asset.fn(asset, "smoke", [], str(tmp_path / "lib"), True)
+    assert row["status"] == "interrupted" and "step 3 of 10" in row["error"]
+    assert json.loads((tmp_path / "lib" / "cow" / "manifest.json").read_text())["status"] == "interrupted"
+
+    class Future:
+        def __init__(self, row=None, raises=None, done=True):
+            self.row, self.raises = row, raises
+            self.state = type("S", (), {"is_completed": lambda _self: done})()
+
+        def result(self, timeout=None):
+            if self.raises:
+                raise self.raises
+            return self.row
+
+    assets = [{"id": n, "mesh": "m.obj", "prompt": "p", "overrides": []} for n in ("a", "b", "c")]
+    ok = {"id": "a", "status": "ok"}
+    rows, stopped_ = library._collect([Future(ok), Future(raises=KeyboardInterrupt()), Future(done=False)], assets,
+                                      tmp_path / "lib")
+    assert stopped_ and [r["status"] for r in rows] == ["ok", "interrupted", "interrupted"]
+    assert json.loads((tmp_path / "lib" / "c" / "manifest.json").read_text())["status"] == "interrupted"
+
+
 def test_retry_only_transient_errors():
 
     from castex.errors import InputError
@@ -437,9 +777,11 @@ def test_retry_only_transient_errors():
     retry = {type(e).__name__ + (f"/{e.errno}" if isinstance(e, OSError) else ""): _retry_unless_user_error(None, None, State(e))
              for e in (InputError("x"), ValueError("x"), KeyError("x"), FileNotFoundError(2, "x"),
                        OSError(36, "File name too long"), OSError(5, "I/O error"), ConnectionError(104, "reset"),
+                       OSError(28, "No space left on device"), OSError(122, "Disk quota exceeded"),
                        torch.OutOfMemoryError("CUDA out of memory"))}
     assert retry == {"InputError": False, "ValueError": False, "KeyError": False, "FileNotFoundError/2": False,
-                     "OSError/36": False, "OSError/5": True, "ConnectionError/104": True, "OutOfMemoryError": True}
+                     "OSError/36": False, "OSError/5": True, "ConnectionError/104": True, "OutOfMemoryError": True,
+                     "OSError/28": False, "OSError/122": False}
 
 
 # --------------------------------------------------------------------------- the real pipeline
