@@ -104,3 +104,119 @@ def join_material_maps(sets: list[PBRMaps]) -> PBRMaps:
                                               for s in sets)]
     return PBRMaps(**{n: torch.cat([getattr(s, n) for s in sets], dim=1) for n in MAP_NAMES},
                    encoded={n: torch.cat([s.encoded[n] for s in sets], dim=1) for n in keep})
+
+
+# --------------------------------------------------------------------------- material parameters
+# What a material holds besides its images, read by castex.mesh.load (``meta["material_params"]``, one dict per
+# slot) and written back by the GLB / MTL export. The glTF field names (snake_case); None = "the file does not
+# say" (an MTL without Pr: the map starts from texture.init_*). A *trained* map absorbs its factor (the texture
+# holds texture × factor, the factor becomes 1); an untrained one is written back as it came: its texture (the
+# file's pixels) with its factor, or its factor alone.
+FACTOR_OF = {"kd": "base_color_factor", "roughness": "roughness_factor", "metallic": "metallic_factor"}
+IMAGE_OF = {"kd": "base_color", "roughness": "metallic_roughness", "metallic": "metallic_roughness",
+            "normal": "normal"}
+
+
+def default_params(name: str, declared: bool = True) -> dict:
+    """glTF's default material (spec values) for slot ``name``; ``declared`` False: the file has no material
+    (then the factors are None and the maps start from ``texture.init_*``)."""
+    unknown = None if not declared else 1.0
+    return {"name": name, "declared": declared,
+            "base_color_factor": [1.0, 1.0, 1.0, 1.0] if declared else None,
+            "metallic_factor": unknown, "roughness_factor": unknown, "emissive_factor": [0.0, 0.0, 0.0],
+            "alpha_mode": "OPAQUE", "alpha_cutoff": 0.5, "double_sided": False, "normal_scale": 1.0,
+            "occlusion_strength": 1.0, "texture_transform": None, "textures": []}
+
+
+def texture_transform_matrix(t: dict) -> np.ndarray:
+    """``[3, 3]`` KHR_texture_transform matrix ``T · R · S`` acting on glTF UVs (origin top-left), as the
+    extension's spec defines it; ``t``: ``{"offset": [2], "rotation": rad, "scale": [2]}``."""
+    (ox, oy), r, (sx, sy) = t.get("offset", [0, 0]), float(t.get("rotation", 0.0)), t.get("scale", [1, 1])
+    c, s = np.cos(r), np.sin(r)
+    translation = np.array([[1, 0, ox], [0, 1, oy], [0, 0, 1]], dtype=np.float64)
+    rotation = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]], dtype=np.float64)
+    scale = np.array([[sx, 0, 0], [0, sy, 0], [0, 0, 1]], dtype=np.float64)
+    return translation @ rotation @ scale
+
+
+def apply_uv_transform(uvs: np.ndarray, t: dict, inverse: bool = False) -> np.ndarray:
+    """``[N, 2]`` UVs (castex/OBJ convention, v up) through ``t`` (:func:`texture_transform_matrix`, which acts in
+    glTF's v-down frame), or through its inverse."""
+    m = texture_transform_matrix(t)
+    if inverse:
+        m = np.linalg.inv(m)
+    g = np.stack([uvs[:, 0], 1.0 - uvs[:, 1], np.ones(len(uvs))], axis=1) @ m.T
+    return np.stack([g[:, 0], 1.0 - g[:, 1]], axis=1)
+
+
+def _is_one(factor) -> bool:
+    return factor is None or bool(np.allclose(np.asarray(factor, dtype=np.float64), 1.0, rtol=0, atol=0))
+
+
+def _encode(name: str, value: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """The export encoding of map ``name`` (``[H, W, C]`` float) as integers of ``dtype`` (kd sRGB, others linear)."""
+    from .render.encoding import linear_to_srgb
+
+    v = linear_to_srgb(value.clamp(0.0, 1.0)) if name == "kd" else value.clamp(0.0, 1.0)
+    top = 255.0 if dtype == torch.uint8 else 65535.0
+    return torch.round(v.double() * top).to(torch.int64).clamp(0, int(top)).to(dtype)
+
+
+def apply_factors(maps: PBRMaps, images: dict, params: dict | None) -> tuple[PBRMaps, list[str]]:
+    """Maps of one material (from its images alone, :func:`castex.textures.maps_from_images`) × its factors.
+
+    kd × ``base_color_factor[:3]`` (linear, as glTF multiplies), roughness × ``roughness_factor``, metallic ×
+    ``metallic_factor``. A map with no image takes its factor as a constant. The result's
+    :attr:`PBRMaps.encoded` holds the export encoding of every map that came from the file (its pixels where the
+    factor is 1, the product's 8/16-bit encoding otherwise, the constant's 8-bit one), so an untrained map is
+    still recognized at export (:func:`export_sources`). Returns the maps and the names given by a factor alone.
+    """
+    if not params:
+        return maps, []
+    out = maps.clone()
+    encoded = dict(maps.encoded)
+    constants = []
+    for name, key in FACTOR_OF.items():
+        factor = params.get(key)
+        if factor is None:
+            continue
+        f = torch.tensor(factor[:3] if name == "kd" else [factor], dtype=torch.float32)
+        t = getattr(out, name)
+        if IMAGE_OF[name] in images:
+            if _is_one(f.tolist()):
+                continue
+            t.mul_(f)
+            if name in encoded:  # the product's encoding, at the file's precision
+                encoded[name] = _encode(name, t, encoded[name].dtype)
+        else:
+            t.copy_(f.expand_as(t))
+            encoded[name] = _encode(name, t, torch.uint8)
+            constants.append(name)
+    return PBRMaps(**out.tensors(), encoded=encoded), constants
+
+
+def export_sources(maps: PBRMaps, images: dict, params: dict | None) -> dict[str, str]:
+    """How the export writes each map of one material set ``maps`` (``[S, S, C]``): ``"file"`` (untrained, from
+    the input's image: that image and the input's factor), ``"factor"`` (untrained, the input's factor alone, no
+    texture), ``"none"`` (a flat normal map the input did not have: no normal texture) or ``"map"`` (castex's
+    texture, factor 1). Untrained = its :attr:`PBRMaps.encoded` pixels are exactly what the import made of the
+    input (:func:`apply_factors`) at this size."""
+    from .textures import maps_from_images
+
+    out = {n: "map" for n in MAP_NAMES}
+    if not params or not params.get("declared", True):
+        return out
+    have = {k: v for k, v in images.items() if k in ("base_color", "metallic_roughness", "normal")}
+    if have:
+        ref, _ = maps_from_images(have.get("base_color"), have.get("metallic_roughness"), have.get("normal"),
+                                  size=maps.size)
+    else:
+        ref = PBRMaps.constant(maps.size)
+    ref, _ = apply_factors(ref, have, params)
+    for name in MAP_NAMES:
+        mine, theirs = maps.encoded.get(name), ref.encoded.get(name)
+        if mine is not None and theirs is not None and mine.dtype == theirs.dtype and torch.equal(mine, theirs):
+            out[name] = "file" if IMAGE_OF[name] in have else "factor"
+    if "normal" not in have and bool((maps.normal == torch.tensor([0.0, 0.0, 1.0])).all()):
+        out["normal"] = "none"
+    return out

@@ -147,6 +147,7 @@ def build_glb(
     *,
     face_materials: np.ndarray | None = None,
     metadata: dict[str, Any] | None = None,
+    params: list[dict[str, Any] | None] | None = None,
 ) -> bytes:
     """GLB bytes for ``geometry`` (from :func:`export_geometry`) and one PNG texture set per material slot.
 
@@ -155,12 +156,19 @@ def build_glb(
     convention). ``face_materials`` ``[F]``: each face's slot (None: all slot 0).
     ``names``: :class:`castex.names.AssetNames`. A slot without faces keeps its
     material but gets no primitive (glTF forbids empty index accessors).
+
+    ``params[m]``: the input material's kept parameters (:func:`castex.materials.default_params` fields, the
+    factors already chosen by :func:`glb_materials`): then a slot may lack textures (a factor alone, no normal
+    map), ``emissive`` / ``occlusion`` images may be given, and the flags (``doubleSided``, ``alphaMode``,
+    ``alphaCutoff``), ``emissiveFactor`` and ``KHR_texture_transform`` (UVs written through its inverse) are
+    written. None: castex's own material (all three textures, factors 1, single-sided).
     """
     from .profiles import gltf_profile
 
+    params = list(params or [None] * len(materials))
     for m, textures in enumerate(materials):
         missing = [s for s in TEXTURE_SLOTS if s not in textures]
-        if missing:
+        if missing and params[m] is None:
             raise ValueError(f"material {m}: missing textures for GLB slots: {missing}")
     pos = geometry["positions"].astype(np.float32)
     nrm = geometry["normals"].astype(np.float32)
@@ -174,6 +182,18 @@ def build_glb(
     slot_of = np.zeros(len(faces), dtype=np.int64) if face_materials is None else np.asarray(face_materials)
     if len(slot_of) != len(faces) or (len(slot_of) and int(slot_of.max()) >= len(materials)):
         raise ValueError(f"face_materials must be [F={len(faces)}] slots < {len(materials)}")
+    if any(p and p.get("texture_transform") for p in params):  # the file's UVs: the inverse of the transform
+        from ..materials import apply_uv_transform, vertex_materials
+
+        file_uv = geometry["uvs"].astype(np.float64).copy()
+        owner = vertex_materials(faces, slot_of, len(file_uv))
+        for m, p in enumerate(params):
+            if p and p.get("texture_transform"):
+                sel = owner == m
+                file_uv[sel] = apply_uv_transform(file_uv[sel], p["texture_transform"], inverse=True)
+        uv = file_uv
+        uv[:, 1] = 1.0 - uv[:, 1]
+        uv = uv.astype(np.float32)
 
     buf = _Buffer()
     accessors: list[dict[str, Any]] = []
@@ -205,8 +225,18 @@ def build_glb(
     image_names = {f.key: f.name for f in gltf_profile().files}  # the GLB's images always follow glTF's packing
     slot_image = {"base_color": image_names["albedo"], "metallic_roughness": image_names["orm"],
                   "normal": image_names["normal"]}
+    slot_image.update({"emissive": "Emissive", "occlusion": "Occlusion"})
     images, gltf_materials = [], []
+    used_extensions: set[str] = set()
     for m, textures in enumerate(materials):
+        if params[m] is not None:
+            material, slot_images = _kept_material(params[m], textures, len(images), names.material(m))
+            for slot in slot_images:
+                images.append({"name": names.texture(m, slot_image[slot]), "mimeType": "image/png",
+                               "bufferView": buf.add(textures[slot])})
+            used_extensions |= set(material.pop("_extensions", ()))
+            gltf_materials.append(material)
+            continue
         first = len(images)
         for slot in TEXTURE_SLOTS:
             images.append({"name": names.texture(m, slot_image[slot]), "mimeType": "image/png",
@@ -242,7 +272,55 @@ def build_glb(
         "bufferViews": buf.views,
         "buffers": [{"byteLength": len(buf.data)}],
     }
+    if not images:  # glTF forbids empty arrays
+        for key in ("samplers", "images", "textures"):
+            del doc[key]
+    if used_extensions:
+        doc["extensionsUsed"] = sorted(used_extensions)
     return pack_glb(doc, bytes(buf.data))
+
+
+def _kept_material(p: dict[str, Any], textures: dict[str, bytes], first: int, name: str
+                   ) -> tuple[dict[str, Any], list[str]]:
+    """glTF material JSON for kept params ``p`` with the images ``textures`` has; returns it and the slots whose
+    images it references, in order (image ``first + i``, texture ``first + i``)."""
+    order = [s for s in ("base_color", "metallic_roughness", "normal", "emissive", "occlusion") if s in textures]
+    index = {s: first + i for i, s in enumerate(order)}
+    transform = p.get("texture_transform")
+    ext = ({"KHR_texture_transform": {k: v for k, v in (("offset", transform["offset"]),
+                                                         ("rotation", transform["rotation"]),
+                                                         ("scale", transform["scale"]))}} if transform else None)
+
+    def ref(slot: str, **extra) -> dict[str, Any]:
+        r: dict[str, Any] = {"index": index[slot], **extra}
+        if ext:
+            r["extensions"] = json.loads(json.dumps(ext))
+        return r
+
+    pbr: dict[str, Any] = {"baseColorFactor": [float(x) for x in p["base_color_factor"]],
+                           "metallicFactor": float(p["metallic_factor"]),
+                           "roughnessFactor": float(p["roughness_factor"])}
+    if "base_color" in index:
+        pbr["baseColorTexture"] = ref("base_color")
+    if "metallic_roughness" in index:
+        pbr["metallicRoughnessTexture"] = ref("metallic_roughness")
+    material: dict[str, Any] = {"name": name, "pbrMetallicRoughness": pbr}
+    if "normal" in index:
+        material["normalTexture"] = ref("normal", scale=float(p.get("normal_scale", 1.0)))
+    if "occlusion" in index:
+        material["occlusionTexture"] = ref("occlusion", strength=float(p.get("occlusion_strength", 1.0)))
+    if "emissive" in index:
+        material["emissiveTexture"] = ref("emissive")
+    if any(float(x) for x in p.get("emissive_factor", [0, 0, 0])):
+        material["emissiveFactor"] = [float(x) for x in p["emissive_factor"]]
+    if p.get("alpha_mode", "OPAQUE") != "OPAQUE":
+        material["alphaMode"] = p["alpha_mode"]
+        if p["alpha_mode"] == "MASK":
+            material["alphaCutoff"] = float(p.get("alpha_cutoff", 0.5))
+    material["doubleSided"] = bool(p.get("double_sided", False))
+    if ext and index:
+        material["_extensions"] = ["KHR_texture_transform"]
+    return material, order
 
 
 def pack_glb(doc: dict[str, Any], binary: bytes) -> bytes:
@@ -291,6 +369,77 @@ def glb_textures(ctx) -> list[dict[str, bytes]]:
     return out
 
 
+def input_material(mesh: MeshData, m: int) -> tuple[dict[str, Any] | None, dict[str, np.ndarray]]:
+    """Slot ``m``'s input material: its params (``meta["material_params"]``, None when the mesh has none) and its
+    images — only where the export's UVs are the input's (``unwrap`` kept them), else ``{}``."""
+    all_params = mesh.meta.get("material_params") or []
+    if m >= len(all_params) or not all_params[m]:
+        return None, {}
+    unwrap = mesh.meta.get("unwrap") or {}
+    per = unwrap.get("materials") or []
+    source = per[m]["uv_source"] if m < len(per) else unwrap.get("uv_source", "input")
+    p = dict(all_params[m])
+    if source != "input":
+        p["texture_transform"] = None  # the UVs are castex's own
+        return p, {}
+    return p, dict(mesh.texture_sets()[m]) if m < len(mesh.texture_sets()) else {}
+
+
+def glb_materials(ctx) -> tuple[list[dict[str, bytes]], list[dict[str, Any] | None]]:
+    """Per slot: the PNG images and the material params :func:`build_glb` writes.
+
+    Without input params: castex's three textures (:func:`glb_textures`). With them
+    (:func:`castex.materials.export_sources`): an untrained map goes out as it came in — the input's image and
+    factor, or its factor alone; a trained one as castex's texture with factor 1 (it absorbed the factor); the
+    base colour keeps the input image's alpha channel; emissive and occlusion images are the input's.
+    """
+    from ..materials import export_sources
+    from .profiles import channel_sources, file_pixels, gltf_profile
+
+    base = glb_textures(ctx)
+    gltf = {f.key: f for f in gltf_profile().files}
+    textures_out, params_out = [], []
+    for m, (maps, textures) in enumerate(zip(ctx.sets, base)):
+        p, images = input_material(ctx.mesh, m)
+        if p is None:
+            textures_out.append(textures)
+            params_out.append(None)
+            continue
+        src = export_sources(maps, images, p)
+        kept: dict[str, bytes] = {}
+        bcf = list(p.get("base_color_factor") or [1.0, 1.0, 1.0, 1.0])
+        if src["kd"] == "file":
+            kept["base_color"] = png_bytes(images["base_color"], color=True)
+        elif src["kd"] == "factor":
+            pass
+        else:
+            bcf[:3] = [1.0, 1.0, 1.0]
+            alpha = images.get("base_color")
+            if alpha is not None and alpha.shape[2] == 4 and tuple(alpha.shape[:2]) == maps.size:
+                rgb = file_pixels(gltf["albedo"], channel_sources(maps, "opengl"), maps, "opengl", 8)
+                a = alpha[..., 3:4] if alpha.dtype == np.uint8 else np.rint(alpha[..., 3:4] / 257.0).astype(np.uint8)
+                kept["base_color"] = png_bytes(np.concatenate([rgb, a], axis=2), color=True)
+            else:
+                kept["base_color"] = textures["base_color"]
+        rough, metal = p.get("roughness_factor"), p.get("metallic_factor")
+        if src["roughness"] == src["metallic"] == "file":
+            kept["metallic_roughness"] = png_bytes(images["metallic_roughness"])
+        elif not src["roughness"] == src["metallic"] == "factor":
+            kept["metallic_roughness"], rough, metal = textures["metallic_roughness"], 1.0, 1.0
+        if src["normal"] != "none":
+            kept["normal"] = textures["normal"]
+        for slot in ("emissive", "occlusion"):
+            if slot in images:
+                kept[slot] = png_bytes(images[slot], color=slot == "emissive")
+        p.update(base_color_factor=bcf, roughness_factor=1.0 if rough is None else rough,
+                 metallic_factor=1.0 if metal is None else metal)
+        if src["normal"] != "file":
+            p["normal_scale"] = 1.0
+        textures_out.append(kept)
+        params_out.append(p)
+    return textures_out, params_out
+
+
 def png_bytes(pixels: np.ndarray, *, color: bool = False) -> bytes:
     """Encode ``[H, W, C]`` uint8/uint16 as PNG bytes (same writer as the map files)."""
     import tempfile
@@ -305,6 +454,7 @@ def png_bytes(pixels: np.ndarray, *, color: bool = False) -> bytes:
 def export_glb(ctx) -> dict[str, Path]:
     """Exporter ``glb``: ``asset.glb``, one primitive + material per slot, embedded 8-bit textures, ``asset.extras``."""
     path = Path(ctx.out_dir) / "asset.glb"
-    data = build_glb(ctx.geometry, glb_textures(ctx), ctx.names,
-                     face_materials=ctx.mesh.face_materials, metadata=ctx.metadata)
+    textures, params = glb_materials(ctx)
+    data = build_glb(ctx.geometry, textures, ctx.names,
+                     face_materials=ctx.mesh.face_materials, metadata=ctx.metadata, params=params)
     return {"glb": write_bytes_atomic(path, data)}

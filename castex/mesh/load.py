@@ -110,6 +110,8 @@ def load_mesh(path: str | Path) -> MeshData:
             for slot, image in _gltf_declared_textures(path).items():
                 if slot not in loaded_slots:
                     warn_list.append(f"{slot} texture {image!r} is declared but could not be loaded; continuing without it")
+    meta["material_params"] = _material_params(path, ext, names, warn_list)
+    uvs = _apply_texture_transforms(mesh.uvs, mesh.faces, meta["material_ranges"], names, meta["material_params"])
     face_materials = None
     if len(names) > 1:
         face_materials = np.concatenate([np.full(len(p["faces"]), names.index(p["material"]), dtype=np.int64)
@@ -125,7 +127,7 @@ def load_mesh(path: str | Path) -> MeshData:
     for w in warn_list:
         log.warning("%s: %s", path, w)
     return MeshData(
-        positions=mesh.positions, faces=mesh.faces, uvs=mesh.uvs, normals=mesh.normals,
+        positions=mesh.positions, faces=mesh.faces, uvs=uvs, normals=mesh.normals,
         textures=sets[0] if single else {}, meta=meta, face_materials=face_materials,
         material_textures=[] if single else sets,
     )
@@ -397,10 +399,181 @@ def _gltf_material_textures(path: Path) -> dict[str, dict[str, np.ndarray]]:
         slots = {}
         for slot, ref in (("base_color", pbr.get("baseColorTexture")),
                           ("metallic_roughness", pbr.get("metallicRoughnessTexture")),
-                          ("normal", mat.get("normalTexture"))):
+                          ("normal", mat.get("normalTexture")), ("emissive", mat.get("emissiveTexture")),
+                          ("occlusion", mat.get("occlusionTexture"))):
             if isinstance(ref, dict) and (img := image(ref)) is not None:
                 slots[slot] = img
         out[name] = slots
+    return out
+
+
+# --------------------------------------------------------------------------- material parameters
+# What castex keeps of a material besides its images (castex.materials.MaterialParams documents the fields).
+_GLTF_KEPT_EXTENSIONS = ("KHR_texture_transform",)
+
+
+def _material_params(path: Path, ext: str, names: list[str], warn_list: list[str]) -> list[dict[str, Any]]:
+    """One :func:`castex.materials.default_params`-shaped dict per slot ``names[m]``: the file's factors, flags,
+    texture transform and the features castex ignores (all of them named in ONE warning appended to ``warn_list``)."""
+    from ..materials import default_params
+
+    if ext in (".gltf", ".glb"):
+        params, ignored = _gltf_material_params(path, names)
+    elif ext == ".obj":
+        params, ignored = _obj_material_params(path, names)
+    else:
+        params, ignored = [default_params(n, declared=False) for n in names], []
+    if ignored:
+        warn_list.append("material features castex cannot represent: " + "; ".join(ignored))
+    return params
+
+
+def _number(value, default: float) -> float:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value) \
+        else default
+
+
+def _numbers(value, default: list[float]) -> list[float]:
+    if isinstance(value, list) and len(value) == len(default):
+        return [_number(v, d) for v, d in zip(value, default)]
+    return list(default)
+
+
+def _gltf_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, Any]], list[str]]:
+    """glTF materials → params per slot (matched by unique name, or the only material), + what is ignored."""
+    from ..materials import default_params
+
+    doc = _gltf_json(path)
+    materials = [m for m in doc.get("materials", []) or [] if isinstance(m, dict)]
+    file_names = [str(m.get("name") or "") for m in materials]
+    ignored: list[str] = []
+    out = []
+    for name in names:
+        if file_names.count(name) == 1:
+            mat = materials[file_names.index(name)]
+        elif len(materials) == 1:
+            mat = materials[0]
+        else:  # no material (glTF's default material) or an ambiguous name
+            out.append(default_params(name, declared=bool(materials)))
+            continue
+        p = default_params(name)
+        pbr = mat.get("pbrMetallicRoughness", {}) or {}
+        p["base_color_factor"] = _numbers(pbr.get("baseColorFactor"), p["base_color_factor"])
+        p["metallic_factor"] = _number(pbr.get("metallicFactor"), 1.0)
+        p["roughness_factor"] = _number(pbr.get("roughnessFactor"), 1.0)
+        p["emissive_factor"] = _numbers(mat.get("emissiveFactor"), p["emissive_factor"])
+        if mat.get("alphaMode") in ("OPAQUE", "MASK", "BLEND"):
+            p["alpha_mode"] = mat["alphaMode"]
+        p["alpha_cutoff"] = _number(mat.get("alphaCutoff"), 0.5)
+        p["double_sided"] = mat.get("doubleSided") is True
+        refs = {"base_color": pbr.get("baseColorTexture"), "metallic_roughness": pbr.get("metallicRoughnessTexture"),
+                "normal": mat.get("normalTexture"), "emissive": mat.get("emissiveTexture"),
+                "occlusion": mat.get("occlusionTexture")}
+        refs = {k: r for k, r in refs.items() if isinstance(r, dict)}
+        p["textures"] = sorted(refs)
+        if "normal" in refs:
+            p["normal_scale"] = _number(refs["normal"].get("scale"), 1.0)
+        if "occlusion" in refs:
+            p["occlusion_strength"] = _number(refs["occlusion"].get("strength"), 1.0)
+        sets = {k: int(_number(r.get("texCoord"), 0)) for k, r in refs.items()}
+        if any(sets.values()):
+            ignored.append(f"material {name!r}: texCoord {sorted(set(sets.values()))} (castex reads TEXCOORD_0 only; "
+                           "TEXCOORD_0 is used)")
+        transforms = {k: (r.get("extensions") or {}).get("KHR_texture_transform") for k, r in refs.items()}
+        transforms = {k: t for k, t in transforms.items() if isinstance(t, dict)}
+        if transforms:
+            first = transforms.get("base_color", next(iter(transforms.values())))
+            t = {"offset": _numbers(first.get("offset"), [0.0, 0.0]), "rotation": _number(first.get("rotation"), 0.0),
+                 "scale": _numbers(first.get("scale"), [1.0, 1.0])}
+            if len(transforms) < len(refs) or any(x != first for x in transforms.values()):
+                ignored.append(f"material {name!r}: KHR_texture_transform differs between its textures (the "
+                               f"{next(k for k, x in transforms.items() if x is first)} texture's is used for all)")
+            if "texCoord" in first:
+                ignored.append(f"material {name!r}: KHR_texture_transform texCoord override")
+            p["texture_transform"] = t
+        for ext_name in sorted((mat.get("extensions") or {})):
+            ignored.append(f"material {name!r}: {ext_name} ignored")
+        out.append(p)
+    attributes = {a for mesh in doc.get("meshes", []) or [] if isinstance(mesh, dict)
+                  for prim in mesh.get("primitives", []) or [] if isinstance(prim, dict)
+                  for a in (prim.get("attributes") or {})}
+    for a in sorted(attributes):
+        if a.startswith("COLOR_"):
+            ignored.append(f"{a} vertex colours ignored")
+        elif a.startswith("TEXCOORD_") and a != "TEXCOORD_0":
+            ignored.append(f"{a} UV set dropped (castex keeps TEXCOORD_0)")
+    return out, ignored
+
+
+def _obj_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, Any]], list[str]]:
+    """MTL ``Kd`` / ``Ks`` / ``Pr`` / ``Pm`` / ``d`` (``Tr`` = 1 - d) constants → params per slot."""
+    from ..materials import default_params
+
+    found: dict[str, dict[str, Any]] = {}
+    ignored: list[str] = []
+    root = path.parent
+    for mtl_name in _mtllib_names(path):
+        mtl_path = resolve_inside(root, mtl_name, referrer=path, what="material library")
+        if not mtl_path.is_file():
+            continue
+        current = None
+        for line in mtl_path.read_text(encoding="utf-8", errors="replace").splitlines():
+            tokens = line.strip().split()
+            if not tokens or tokens[0].startswith("#"):
+                continue
+            key = tokens[0].lower()
+            if key == "newmtl":
+                current = found.setdefault(" ".join(tokens[1:]), {})
+            elif current is not None and key in ("kd", "ks", "pr", "pm", "d", "tr", "ke") and len(tokens) > 1:
+                values = [float(t) for t in tokens[1:4] if _is_number(t)]
+                if values:
+                    current[key] = values
+            elif current is not None and key in ("map_ke", "map_d", "map_ks", "pc", "ps", "map_ps", "aniso"):
+                ignored.append(f"MTL {tokens[0]} ignored")
+    out = []
+    for name in names:
+        mtl = found.get(name)
+        if mtl is None:
+            out.append(default_params(name, declared=False))
+            continue
+        p = default_params(name)
+        kd = mtl.get("kd")
+        if kd is not None:
+            p["base_color_factor"][:3] = (kd * 3)[:3] if len(kd) == 1 else kd[:3]
+        alpha = mtl["d"][0] if "d" in mtl else (1.0 - mtl["tr"][0] if "tr" in mtl else 1.0)
+        p["base_color_factor"][3] = float(np.clip(alpha, 0.0, 1.0))
+        if p["base_color_factor"][3] < 1.0:
+            p["alpha_mode"] = "BLEND"
+        if "pr" in mtl:
+            p["roughness_factor"] = float(np.clip(mtl["pr"][0], 0.0, 1.0))
+        if "pm" in mtl:
+            p["metallic_factor"] = float(np.clip(mtl["pm"][0], 0.0, 1.0))
+        if "ks" in mtl:
+            ks = mtl["ks"]
+            p["specular"] = (ks * 3)[:3] if len(ks) == 1 else ks[:3]
+        if "ke" in mtl:
+            ke = mtl["ke"]
+            p["emissive_factor"] = (ke * 3)[:3] if len(ke) == 1 else ke[:3]
+        p["mtl_keys"] = sorted(mtl)
+        out.append(p)
+    return out, sorted(set(ignored))
+
+
+def _apply_texture_transforms(uvs: np.ndarray | None, faces: np.ndarray, ranges: list[dict[str, Any]],
+                              names: list[str], params: list[dict[str, Any]]) -> np.ndarray | None:
+    """UVs ``[V, 2]`` (OBJ convention) with each material's ``KHR_texture_transform`` applied to its vertices, so
+    castex trains on the UVs the textures are sampled at; the GLB export writes the inverse back with the
+    extension (:func:`castex.materials.texture_transform_matrix`)."""
+    from ..materials import apply_uv_transform
+
+    if uvs is None or not any(p.get("texture_transform") for p in params):
+        return uvs
+    out = uvs.copy()
+    for r in ranges:
+        t = params[names.index(r["material"])].get("texture_transform") if r["material"] in names else None
+        if t:
+            idx = np.unique(faces[r["start"]:r["start"] + r["count"]].reshape(-1))
+            out[idx] = apply_uv_transform(uvs[idx], t)
     return out
 
 
@@ -518,7 +691,8 @@ def _gltf_declared_textures(path: Path) -> dict[str, str]:
         pbr = mat.get("pbrMetallicRoughness", {})
         for slot, ref in (("base_color", pbr.get("baseColorTexture")),
                           ("metallic_roughness", pbr.get("metallicRoughnessTexture")),
-                          ("normal", mat.get("normalTexture"))):
+                          ("normal", mat.get("normalTexture")), ("emissive", mat.get("emissiveTexture")),
+                          ("occlusion", mat.get("occlusionTexture"))):
             if ref is not None:
                 out.setdefault(slot, name(ref))
     return out

@@ -29,6 +29,7 @@ from pathlib import Path
 from ..config import CastexConfig
 from ..errors import InputError
 from ..io import write_json_atomic
+from ..materials import apply_factors
 from ..mesh import MeshData
 from ..textures import MAP_NAMES, PBRMaps, maps_from_images
 
@@ -47,7 +48,8 @@ def check_asset(mesh: MeshData, source: str | Path, merge_materials: bool = Fals
         raise InputError(f"has {len(names)} materials ({', '.join(map(str, names))}), each with its own textures and "
                          "UVs: --merge-materials cannot lay them onto one atlas", path=source,
                          hint="drop --merge-materials (refine keeps one texture set per material)")
-    if not any(mesh.texture_sets()):
+    params = mesh.meta.get("material_params") or []
+    if not any(mesh.texture_sets()) and not any(p.get("declared") for p in params):
         raise InputError("has no textures (no base colour, metallic-roughness or normal map was loaded)", path=source,
                          hint="pass --diffuse IMAGE for a bare diffuse map, or `castex texture` to texture it from scratch")
 
@@ -56,7 +58,10 @@ def _own_size(images: dict) -> tuple[int, int]:
     """The size :func:`maps_from_images` would keep: the base colour's, else the largest image's."""
     if images.get("base_color") is not None:
         return tuple(images["base_color"].shape[:2])
-    return max((tuple(im.shape[:2]) for im in images.values()), key=lambda hw: hw[0] * hw[1])
+    return max((tuple(im.shape[:2]) for k, im in images.items() if k in _MAP_IMAGES), key=lambda hw: hw[0] * hw[1])
+
+
+_MAP_IMAGES = ("base_color", "metallic_roughness", "normal")  # emissive / occlusion images travel untouched
 
 
 def asset_maps(mesh: MeshData, cfg: CastexConfig, source: str | Path) -> tuple[PBRMaps, list[str]]:
@@ -66,11 +71,15 @@ def asset_maps(mesh: MeshData, cfg: CastexConfig, source: str | Path) -> tuple[P
     t = cfg.texture
     sets = mesh.texture_sets()
     size = t.size if t.resize_inputs else None
-    if size is None and len(sets) > 1:
+    sets = [{k: v for k, v in images.items() if k in _MAP_IMAGES} for images in sets]
+    if size is None and len(sets) > 1 and any(sets):
         size = max((_own_size(images) for images in sets if images), key=lambda hw: hw[0] * hw[1])
+    if size is None and not any(sets):  # factors only: the maps start at texture.size
+        size = t.size
     built: list[PBRMaps] = []
     missing: list[str] = []
     names = mesh.meta.get("material_names") or [str(m) for m in range(len(sets))]
+    params = mesh.meta.get("material_params") or [None] * len(sets)
     for m, images in enumerate(sets):
         if images:
             maps, lacks = maps_from_images(images.get("base_color"), images.get("metallic_roughness"),
@@ -79,6 +88,11 @@ def asset_maps(mesh: MeshData, cfg: CastexConfig, source: str | Path) -> tuple[P
         else:
             maps, lacks = PBRMaps.constant(size, kd=t.init_kd, roughness=t.init_roughness,
                                            metallic=t.init_metallic), list(MAP_NAMES)
+        # the material's factors: × its textures, or alone where it has none (castex.materials.apply_factors)
+        maps, constants = apply_factors(maps, images, params[m] if m < len(params) else None)
+        declared = m < len(params) and bool((params[m] or {}).get("declared"))
+        # a declared material without a normal map means a flat normal (glTF): nothing is missing
+        lacks = [n for n in lacks if n not in constants and not (declared and n == "normal")]
         built.append(maps)
         missing += lacks if len(sets) == 1 else [f"{n} (material {names[m]})" for n in lacks]
     if len(built) == 1:
@@ -98,12 +112,15 @@ def _write(maps: PBRMaps, missing: list[str], mesh: MeshData, stage_dir: Path, r
                         f"({', '.join(f'{k}: {defaults[k]}' for k in kinds)})")
     for w in warnings:
         log.warning("%s: %s", mesh.meta.get("source"), w)
+    # what the file's materials hold besides images, and what castex cannot represent (one load warning)
+    ignored = [w for w in mesh.meta.get("warnings", []) if w.startswith("material features castex cannot represent")]
     maps_path = maps.save(stage_dir / "maps.pt")
     h, w = maps.size
     write_json_atomic(report, {**extra, "source": mesh.meta.get("source"), "texture_size": [w, h],
                                "source_sizes": mesh.meta.get("texture_sizes", {}),
                                "imported": [n for n in MAP_NAMES if not any(m.split(" ")[0] == n for m in missing)], "defaulted": missing,
-                               "exact_file_pixels": sorted(maps.encoded), "warnings": warnings, "maps": str(maps_path)})
+                               "exact_file_pixels": sorted(maps.encoded), "warnings": warnings + ignored,
+                               "material_params": mesh.meta.get("material_params", []), "maps": str(maps_path)})
     return {"maps": str(maps_path), "report": str(report)}
 
 
