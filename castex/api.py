@@ -226,6 +226,8 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
     ``train``: which maps are optimized (``"roughness,metallic"``; names albedo,
     roughness, metallic, normal); the others stay exactly as imported (the export
     writes them back bit-identical). Default: the preset's ``stage_2.train_maps``.
+    ``"none"``: no training at all — the asset is imported and exported as it came (its factors, flags and
+    images: the identity round trip of issue #21).
     ``freeze_diffuse``: train roughness/metallic/normal; ``diffuse_only``: train kd
     alone (older spellings of ``train``).
     """
@@ -234,7 +236,9 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
     if len(chosen) > 1:
         raise ConfigError(f"{' and '.join(chosen)} exclude each other", hint="choose the trained maps once")
     fixed: dict[str, Any] = {"unwrap.mode": "keep", "stage_2.enabled": True}
-    if train is not None:
+    if isinstance(train, str) and train.strip().lower() == "none":
+        fixed["stage_2.enabled"] = False  # the identity round trip: load → preprocess → unwrap (keep) → export
+    elif train is not None:
         fixed["stage_2.train_maps"] = train_maps(train)
     elif freeze_diffuse or diffuse_only:
         fixed["stage_2.train_maps"] = ["roughness", "metallic", "normal"] if freeze_diffuse else ["kd"]

@@ -307,7 +307,8 @@ def refine(
     out: Path = typer.Option(..., "-o", "--out"),
     preset: str = typer.Option("paper", "--preset"),
     train: Optional[str] = typer.Option(None, "--train", help="maps to optimize, comma-separated: albedo, roughness, "
-                                        "metallic, normal (the others stay exactly as imported)"),
+                                        "metallic, normal (the others stay exactly as imported); none: no training, the asset "
+                                        "is exported as it came (identity round trip)"),
     freeze_diffuse: bool = typer.Option(False, "--freeze-diffuse", help="keep kd fixed, optimize roughness/metallic/normal"),
     diffuse_only: bool = typer.Option(False, "--diffuse-only", help="optimize kd alone"),
     merge_materials: bool = typer.Option(False, "--merge-materials", help=MERGE_HELP),

@@ -38,7 +38,7 @@ def cube(hard: bool = True) -> dict[str, np.ndarray]:
         for sign in (1.0, -1.0):
             n = np.zeros(3)
             n[axis] = sign
-            u, v = np.roll(np.eye(3), 1, axis=0)[axis], np.roll(np.eye(3), 2, axis=0)[axis]
+            u, v = np.roll(np.eye(3), 2, axis=0)[axis], np.roll(np.eye(3), 1, axis=0)[axis]  # u × v = n
             if sign < 0:
                 u = -u
             base = len(pos)

@@ -60,11 +60,16 @@ def obj_text(geometry: dict[str, np.ndarray], mtl_name: str, materials: list[str
     return out.getvalue()
 
 
-def mtl_text(materials: list[tuple[str, dict[str, str]]]) -> str:
-    """MTL text; ``materials``: ``(name, {MTL key: texture path relative to the MTL})`` per slot."""
+def mtl_text(materials: list[tuple]) -> str:
+    """MTL text; ``materials``: ``(name, {MTL key: texture path relative to the MTL})`` per slot, optionally with
+    a third item ``{"Kd": [3], "Ks": [3], "Pr": x, "Pm": x, "d": x}``: the input material's constants (default
+    ``Kd 1 1 1``, ``Ks 0 0 0``, ``Pr 1``, ``Pm 1``, ``d 1``: the maps alone)."""
     lines = [f"# castex {__version__}: PBR materials (map_Pr roughness, map_Pm metallic, norm normal)"]
-    for name, keys in materials:
-        lines += [f"newmtl {name}", "Ka 0 0 0", "Kd 1 1 1", "Ks 0 0 0", "d 1", "illum 2", "Pr 1", "Pm 1"]
+    for name, keys, *rest in materials:
+        c = {"Kd": [1.0, 1.0, 1.0], "Ks": [0.0, 0.0, 0.0], "d": 1.0, "Pr": 1.0, "Pm": 1.0, **(rest[0] if rest else {})}
+        lines += [f"newmtl {name}", "Ka 0 0 0", "Kd {:.6g} {:.6g} {:.6g}".format(*c["Kd"]),
+                  "Ks {:.6g} {:.6g} {:.6g}".format(*c["Ks"]), f"d {c['d']:.6g}", "illum 2", f"Pr {c['Pr']:.6g}",
+                  f"Pm {c['Pm']:.6g}"]
         for key, path in keys.items():
             lines.append(f"{key} {path}")
             if key == "norm":
@@ -79,21 +84,40 @@ def write_obj(obj_path: str | Path, geometry: dict[str, np.ndarray], materials: 
     obj_path = Path(obj_path)
     mtl_path = obj_path.with_suffix(".mtl")
     write_text_atomic(mtl_path, mtl_text(materials))
-    write_text_atomic(obj_path, obj_text(geometry, mtl_path.name, [n for n, _ in materials],
+    write_text_atomic(obj_path, obj_text(geometry, mtl_path.name, [m[0] for m in materials],
                                          object_name=object_name, face_materials=face_materials))
     return {"obj": obj_path, "mtl": mtl_path}
 
 
 def export_obj(ctx) -> dict[str, Path]:
     """Exporter ``obj``: ``asset.obj`` + ``asset.mtl`` referencing the profile's files in ``textures/`` (written if missing)."""
+    from ..materials import export_sources
+    from .glb import input_material
+
     files = ctx.map_files()
     materials = []
-    for slot in range(len(ctx.names.slots)):
+    # an untrained map the input gave as a constant (Kd, Pr, Pm or a glTF factor) stays a constant; the
+    # others reference castex's files (which hold texture × factor), with the constant 1
+    skip = {"map_Kd": "kd", "map_Pr": "roughness", "map_Pm": "metallic", "norm": "normal"}
+    for slot, maps in enumerate(ctx.sets):
+        params, images = input_material(ctx.mesh, slot)
+        src = export_sources(maps, images, params)
+        constants = {}
+        if params is not None:
+            bcf = params.get("base_color_factor") or [1.0, 1.0, 1.0, 1.0]
+            constants = {"d": bcf[3], "Ks": params.get("specular", [0.0, 0.0, 0.0])}
+            if src["kd"] == "factor":
+                constants["Kd"] = bcf[:3]
+            for name, key in (("roughness", "Pr"), ("metallic", "Pm")):
+                if src[name] == "factor":
+                    constants[key] = params[f"{name}_factor"]
         keys = {}
         for key, file_key in ctx.profile.mtl:
+            if src.get(skip.get(key, ""), "map") in ("factor", "none"):
+                continue
             exr = ctx.profile.mtl_data_exr and not ctx.profile.file(file_key).color
             path = files[ctx.names.key(file_key, slot) + ("_exr" if exr else "")]
             keys[key] = path.relative_to(ctx.out_dir).as_posix()
-        materials.append((ctx.names.material(slot), keys))
+        materials.append((ctx.names.material(slot), keys, constants))
     return write_obj(Path(ctx.out_dir) / "asset.obj", ctx.geometry, materials, object_name=ctx.names.node,
                      face_materials=ctx.mesh.face_materials)

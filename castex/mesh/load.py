@@ -112,6 +112,9 @@ def load_mesh(path: str | Path) -> MeshData:
                     warn_list.append(f"{slot} texture {image!r} is declared but could not be loaded; continuing without it")
     meta["material_params"] = _material_params(path, ext, names, warn_list)
     uvs = _apply_texture_transforms(mesh.uvs, mesh.faces, meta["material_ranges"], names, meta["material_params"])
+    if ext == ".obj":  # the MTL's maps, as the glTF reader lists a material's textures
+        for m, params in enumerate(meta["material_params"]):
+            params["textures"] = sorted(sets[m]) if params.get("declared") else []
     face_materials = None
     if len(names) > 1:
         face_materials = np.concatenate([np.full(len(p["faces"]), names.index(p["material"]), dtype=np.int64)

@@ -112,7 +112,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
           config=("stage_2", "render", "seed"), config_files=("stage_2.guidance.reference_mesh",),
           writes=("maps",), impl_field="stage_2.impl", enabled_field="stage_2.enabled", oom_section="stage_2",
           code=("castex.guidance", "castex.render"), weights=_guidance_weights("stage_2")),
-    Stage("export", reads={"uv_mesh": _UV, "maps": ("stage_2.maps", "stage_1.maps")}, params=("prompt", "asset_id"),
+    Stage("export", reads={"uv_mesh": _UV, "maps": ("stage_2.maps", "stage_1.maps", "import_asset.maps")}, params=("prompt", "asset_id"),
           config=("export", "seed", "preset"), impl_field="export.impl", code=("castex.export",),
           plugin_fields=(("export_profile", "export.profile"),)),  # glb: if in formats
     Stage("evaluate", reads={"glb": "export.glb"}, config=tuple(f"eval.{f}" for f in _EVAL_RENDER_FIELDS),

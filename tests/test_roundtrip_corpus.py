@@ -1,0 +1,256 @@
+"""Issue #21 item 5: the identity round trip as the known answer.
+
+Every asset of the corpus (tests/gltf_corpus.py: built here with pygltflib / by hand) goes through
+load → preprocess (merging off) → unwrap (keep) → import_asset → export with nothing trained, and must come
+back the same: vertex count, world-space positions / normals / UVs within 1e-6 (up to vertex order), material
+parameters (factors, flags, texture transform), image pixels; the Khronos validator reports 0 errors and 0
+warnings; Blender 5 imports input and output with the same world-space positions and normals (1e-5).
+
+The checks are split by what they need, so each turns green on its own: ``material`` (this branch),
+``geometry`` (normals/smoothing groups), ``nodes`` (node tree and names, issue #21 items 3–4). A case whose
+check still fails is ``xfail(strict=True)`` with the feature it needs: it turns red the day it passes.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import gltf_corpus
+
+CASES = list(gltf_corpus.CASES)
+GLB_CASES = [c for c in CASES if not c.startswith("obj_")]
+NEEDS = {  # (check, case) -> the feature the case still needs
+    ("material", "second_uv"): "needs TEXCOORD_1 (texCoord 1) read and written back",
+    ("geometry", "second_uv"): "needs TEXCOORD_1 kept in the export",
+    ("material", "vertex_colours"): "needs COLOR_0 read (initial albedo) and written back",
+    ("geometry", "obj_smoothing_kd"): "needs OBJ smoothing groups honoured when the file has no vn",
+    **{("nodes", c): "needs the input's node tree and names in the GLB export" for c in GLB_CASES},
+}
+for _c in CASES:  # preprocess still replaces the file's normals by averaged ones (issue #21 item 1)
+    NEEDS.setdefault(("geometry", _c), "needs the file's normals kept through preprocess")
+MATERIAL_FIELDS = ("base_color_factor", "metallic_factor", "roughness_factor", "emissive_factor", "alpha_mode",
+                   "double_sided", "normal_scale", "occlusion_strength", "textures")
+
+
+def _marked(check: str, cases: list[str]) -> list:
+    return [pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=NEEDS[(check, c)])) if (check, c) in NEEDS
+            else c for c in cases]
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory) -> dict[str, dict]:
+    """Every case built and exported once: ``{case: {"input", "run", "glb", "obj", "imported"}}``."""
+    from castex.config import load_config
+    from castex.stages import export, import_asset, load, preprocess, unwrap
+
+    cfg = load_config("smoke")
+    cfg = cfg.model_copy(update={"mesh": cfg.mesh.model_copy(update={"merge_close_vertices": False})})
+    ecfg = cfg.export.model_copy(update={"contact_sheet": False, "turntable": False})
+    root = tmp_path_factory.mktemp("corpus")
+    out = {}
+    for case, build in gltf_corpus.CASES.items():
+        src = root / "in" / case
+        src.mkdir(parents=True)
+        path = build(src)
+        run = root / "runs" / case
+        mesh = unwrap.run(preprocess.run(load.run(path, run)["mesh"], cfg.mesh, run)["mesh"],
+                          cfg.unwrap.model_copy(update={"mode": "keep"}), cfg.texture.size, run)["mesh"]
+        imported = import_asset.run(mesh, cfg, run)
+        written = export.run(mesh, imported["maps"], ecfg, run / "out", metadata={})
+        out[case] = {"input": path, "run": run, "glb": Path(written["glb"]), "obj": Path(written["obj"]),
+                     "report": json.loads(Path(imported["report"]).read_text())}
+    return out
+
+
+def _loaded(path: Path):
+    from castex.mesh.load import load_mesh
+
+    return load_mesh(path)
+
+
+def _outputs(case: str, entry: dict) -> list[Path]:
+    """The outputs an input must equal: the GLB always; the OBJ too for an OBJ input."""
+    return [entry["glb"], entry["obj"]] if case.startswith("obj_") else [entry["glb"]]
+
+
+def _material(params: dict) -> dict:
+    out = {k: params.get(k) for k in MATERIAL_FIELDS}
+    out["textures"] = sorted(set(out["textures"] or []) - {"normal"} if params.get("declared") else [])
+    if params.get("alpha_mode") == "MASK":
+        out["alpha_cutoff"] = params["alpha_cutoff"]
+    t = params.get("texture_transform")
+    out["texture_transform"] = None if t is None else {k: np.round(np.asarray(v, dtype=np.float64), 6).tolist()
+                                                       for k, v in t.items()}
+    return out
+
+
+@pytest.mark.parametrize("case", _marked("material", CASES))
+def test_identity_keeps_material_parameters_and_pixels(corpus, case):
+    entry = corpus[case]
+    before = _loaded(entry["input"])
+    lost = [w for w in before.meta["warnings"] if "cannot represent" in w]
+    assert lost == [], lost  # castex read everything the input's material holds
+    for path in _outputs(case, entry):
+        after = _loaded(path)
+        ours, theirs = before.meta["material_params"], after.meta["material_params"]
+        assert len(ours) == len(theirs)
+        for a, b in zip(ours, theirs):
+            if path.suffix == ".obj":  # MTL has no flags, transform, emissive map: the factors must match
+                a, b = ({k: _material(x)[k] for k in ("base_color_factor", "metallic_factor", "roughness_factor")}
+                        for x in (a, b))
+                assert a == pytest.approx(b, abs=1e-6), path
+            else:
+                assert _material(b) == _material(a), path
+        for slot, image in before.textures.items():
+            np.testing.assert_array_equal(after.textures[slot], image, err_msg=f"{path}: {slot}")
+        assert sorted(after.textures) == sorted(before.textures), path
+
+
+def _corners(mesh) -> np.ndarray:
+    """``[V, 8]`` positions, normals, UVs of every vertex (world space)."""
+    return np.concatenate([mesh.positions, mesh.normals, mesh.uvs], axis=1)
+
+
+@pytest.mark.parametrize("case", _marked("geometry", CASES))
+def test_identity_keeps_vertices_normals_and_uvs(corpus, case):
+    from scipy.spatial import cKDTree
+
+    entry = corpus[case]
+    before = _loaded(entry["input"])
+    if case == "obj_smoothing_kd":  # `s off` and no vn: every corner's normal is its face's (the cube's sides)
+        expected = gltf_corpus.cube()["normals"]
+    else:
+        expected = before.normals
+    for path in _outputs(case, entry):
+        after = _loaded(path)
+        assert after.num_vertices == before.num_vertices and after.num_faces == before.num_faces, path
+        ref = np.concatenate([before.positions, expected, before.uvs], axis=1)
+        dist, _ = cKDTree(ref).query(_corners(after))
+        assert dist.max() < 1e-6, f"{path}: a vertex is {dist.max():.2e} from the input's"
+
+
+@pytest.mark.parametrize("case", _marked("nodes", GLB_CASES))
+def test_identity_keeps_the_node_tree_and_names(corpus, case):
+    import pygltflib
+
+    a, b = (pygltflib.GLTF2().load(str(p)) for p in (corpus[case]["input"], corpus[case]["glb"]))
+
+    def tree(doc):
+        return [(n.name, [doc.nodes[c].name for c in n.children], None if n.mesh is None else doc.meshes[n.mesh].name,
+                 n.translation, n.rotation, n.scale, n.matrix) for n in doc.nodes]
+
+    assert tree(b) == tree(a)
+    assert [m.name for m in b.materials] == [m.name for m in a.materials]
+
+
+def test_the_corpus_outputs_pass_the_khronos_validator(corpus, gltf_validate):
+    reports = gltf_validate(*[e["glb"] for e in corpus.values()])
+    for case, report in zip(corpus, reports):
+        assert (report["numErrors"], report["numWarnings"]) == (0, 0), (case, report["messages"])
+
+
+def test_what_cannot_be_kept_is_named_once_in_the_report(corpus):
+    """One warning per asset, in import_asset.json too; kept features raise none."""
+    warned = {case: [w for w in e["report"]["warnings"] if "cannot represent" in w] for case, e in corpus.items()}
+    assert warned["vertex_colours"] == ["material features castex cannot represent: COLOR_0 vertex colours ignored"]
+    assert len(warned["second_uv"]) == 1 and "texCoord [1]" in warned["second_uv"][0]
+    assert all(not w for c, w in warned.items() if c not in ("vertex_colours", "second_uv")), warned
+    factors = corpus["factors_only"]["report"]
+    assert factors["defaulted"] == [] and factors["material_params"][0]["metallic_factor"] == 0.0
+
+
+def test_the_factor_only_asset_exports_its_factors_and_no_texture(corpus):
+    """The acceptance asset of item 2 (an Objaverse sneaker's material) as the GLB's JSON says it, read by
+    pygltflib; the map files hold the same constants (±1/255)."""
+    import pygltflib
+
+    from castex.images import read_image
+
+    doc = pygltflib.GLTF2().load(str(corpus["factors_only"]["glb"]))
+    (mat,) = doc.materials
+    pbr = mat.pbrMetallicRoughness
+    assert (pbr.metallicFactor, pbr.roughnessFactor, pbr.baseColorFactor) == (0.0, 0.5, [0.8, 0.3, 0.1, 1.0])
+    assert pbr.baseColorTexture is None and pbr.metallicRoughnessTexture is None and not doc.images
+    textures = corpus["factors_only"]["glb"].parent / "textures"
+    for name, value in (("Metallic", 0.0), ("Roughness", 0.5)):
+        (file,) = textures.glob(f"*_{name}.png")
+        assert np.abs(read_image(file) / 255.0 - value).max() <= 1 / 255 + 1e-9
+
+
+# ----------------------------------------------------------------- Blender: one process for the whole corpus
+BLENDER_SCRIPT = r'''
+import bpy, json, sys
+out = {}
+for path in sys.argv[1:]:
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    if path.endswith(".glb"):
+        bpy.ops.import_scene.gltf(filepath=path)
+    else:
+        bpy.ops.wm.obj_import(filepath=path)
+    dg = bpy.context.evaluated_depsgraph_get()
+    obs = []
+    for ob in bpy.data.objects:
+        entry = {"name": ob.name, "type": ob.type, "parent": ob.parent.name if ob.parent else None}
+        if ob.type == "MESH":
+            me = ob.data
+            mw = ob.matrix_world
+            nm = mw.to_3x3().inverted_safe().transposed()
+            entry["slots"] = [s.material.name if s.material else None for s in ob.material_slots]
+            entry["positions"] = [list(mw @ v.co) for v in me.vertices]
+            entry["corner_normals"] = [list((nm @ n.vector).normalized()) for n in me.corner_normals]
+            entry["corner_positions"] = [list(mw @ me.vertices[l.vertex_index].co) for l in me.loops]
+        obs.append(entry)
+    out[path] = obs
+print("CASTEX_RESULT " + json.dumps(out))
+'''
+
+
+@pytest.fixture(scope="module")
+def blender(corpus, bpy_python, tmp_path_factory) -> dict:
+    from castex.eval.blender import _clean_env  # Blender's Python must not see our NumPy 2
+
+    script = tmp_path_factory.mktemp("blender") / "corpus.py"
+    script.write_text(BLENDER_SCRIPT)
+    files = [p for case, e in corpus.items() for p in [e["input"], *_outputs(case, e)]]
+    proc = subprocess.run([str(bpy_python), str(script), *map(str, files)], capture_output=True, text=True,
+                          timeout=600, env=_clean_env())
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("CASTEX_RESULT ")]
+    assert proc.returncode == 0 and line, f"Blender failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}"
+    return json.loads(line[0].split(" ", 1)[1])
+
+
+def _blender_corners(objects: list[dict]) -> np.ndarray:
+    return np.concatenate([np.concatenate([np.asarray(o["corner_positions"]), np.asarray(o["corner_normals"])], 1)
+                           for o in objects if o["type"] == "MESH"])
+
+
+@pytest.mark.parametrize("case", _marked("geometry", CASES))
+def test_blender_sees_the_same_world_space_positions_and_normals(corpus, blender, case):
+    from scipy.spatial import cKDTree
+
+    entry = corpus[case]
+    before = _blender_corners(blender[str(entry["input"])])
+    if case == "obj_smoothing_kd":  # what the file means (s off: flat), not what any importer guesses
+        geo = gltf_corpus.cube()
+        before = np.concatenate([geo["positions"][geo["faces"]].reshape(-1, 3),
+                                 geo["normals"][geo["faces"]].reshape(-1, 3)], axis=1)
+        before = np.stack([before[:, 0], -before[:, 2], before[:, 1], before[:, 3], -before[:, 5], before[:, 4]], 1)
+    for path in _outputs(case, entry):
+        after = _blender_corners(blender[str(path)])
+        assert len(after) == len(before), path
+        for x, y in ((after, before), (before, after)):
+            dist, _ = cKDTree(y).query(x)
+            assert dist.max() < 1e-5, f"{path}: {dist.max():.2e}"
+
+
+@pytest.mark.parametrize("case", _marked("nodes", GLB_CASES))
+def test_blender_sees_the_same_objects_hierarchy_and_slots(corpus, blender, case):
+    def tree(objects):
+        return sorted((o["name"], o["type"], o["parent"], tuple(o.get("slots", ()))) for o in objects)
+
+    assert tree(blender[str(corpus[case]["glb"])]) == tree(blender[str(corpus[case]["input"])])
