@@ -520,6 +520,8 @@ def _obj_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, A
         if not mtl_path.is_file():
             continue
         current = None
+        for mat, slots in _mtl_maps(mtl_path).items():
+            found.setdefault(mat, {})["maps"] = slots
         for line in mtl_path.read_text(encoding="utf-8", errors="replace").splitlines():
             tokens = line.strip().split()
             if not tokens or tokens[0].startswith("#"):
@@ -539,25 +541,32 @@ def _obj_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, A
         if mtl is None:
             out.append(default_params(name, declared=False))
             continue
+        # MTL constants stand for a map only where the MTL has no map for it (a map_Kd is not multiplied by Kd:
+        # Blender's importer and most exporters, which write `Kd 0.8` beside a map, mean it so); a map with
+        # neither starts from texture.init_* as before
         p = default_params(name)
+        maps = mtl.get("maps", {})
+        p["metallic_factor"] = p["roughness_factor"] = None
         kd = mtl.get("kd")
-        if kd is not None:
-            p["base_color_factor"][:3] = (kd * 3)[:3] if len(kd) == 1 else kd[:3]
-        alpha = mtl["d"][0] if "d" in mtl else (1.0 - mtl["tr"][0] if "tr" in mtl else 1.0)
-        p["base_color_factor"][3] = float(np.clip(alpha, 0.0, 1.0))
-        if p["base_color_factor"][3] < 1.0:
-            p["alpha_mode"] = "BLEND"
-        if "pr" in mtl:
-            p["roughness_factor"] = float(np.clip(mtl["pr"][0], 0.0, 1.0))
-        if "pm" in mtl:
-            p["metallic_factor"] = float(np.clip(mtl["pm"][0], 0.0, 1.0))
+        if kd is not None or "base_color" in maps:
+            rgb = [1.0, 1.0, 1.0] if "base_color" in maps or kd is None else ((kd * 3)[:3] if len(kd) == 1 else kd[:3])
+            alpha = mtl["d"][0] if "d" in mtl else (1.0 - mtl["tr"][0] if "tr" in mtl else 1.0)
+            p["base_color_factor"] = [*map(float, rgb), float(np.clip(alpha, 0.0, 1.0))]
+            if p["base_color_factor"][3] < 1.0:
+                p["alpha_mode"] = "BLEND"
+        else:
+            p["base_color_factor"] = None
+        if "pr" in mtl or "roughness" in maps:
+            p["roughness_factor"] = 1.0 if "roughness" in maps else float(np.clip(mtl["pr"][0], 0.0, 1.0))
+        if "pm" in mtl or "metallic" in maps:
+            p["metallic_factor"] = 1.0 if "metallic" in maps else float(np.clip(mtl["pm"][0], 0.0, 1.0))
         if "ks" in mtl:
             ks = mtl["ks"]
             p["specular"] = (ks * 3)[:3] if len(ks) == 1 else ks[:3]
         if "ke" in mtl:
             ke = mtl["ke"]
             p["emissive_factor"] = (ke * 3)[:3] if len(ke) == 1 else ke[:3]
-        p["mtl_keys"] = sorted(mtl)
+        p["mtl_keys"] = sorted(k for k in mtl if k != "maps")
         out.append(p)
     return out, sorted(set(ignored))
 

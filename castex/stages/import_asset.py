@@ -90,8 +90,9 @@ def asset_maps(mesh: MeshData, cfg: CastexConfig, source: str | Path) -> tuple[P
                                            metallic=t.init_metallic), list(MAP_NAMES)
         # the material's factors: × its textures, or alone where it has none (castex.materials.apply_factors)
         maps, constants = apply_factors(maps, images, params[m] if m < len(params) else None)
-        declared = m < len(params) and bool((params[m] or {}).get("declared"))
-        # a declared material without a normal map means a flat normal (glTF): nothing is missing
+        declared = m < len(params) and bool((params[m] or {}).get("declared")) and \
+            str(mesh.meta.get("format")) in ("glb", "gltf")
+        # a glTF material without a normal map means a flat normal: nothing is missing
         lacks = [n for n in lacks if n not in constants and not (declared and n == "normal")]
         built.append(maps)
         missing += lacks if len(sets) == 1 else [f"{n} (material {names[m]})" for n in lacks]
