@@ -35,6 +35,9 @@ class MeshConfig(_Section):
     merge_threshold: float = Field(1e-6, ge=0, description="merge distance as a fraction of the bounding-box diagonal")
     repair_non_manifold: bool = Field(False, description="repair non-manifold edges and vertices (changes topology)")
     target_extent: float = Field(2.0, gt=0, description="largest bounding-box extent after normalization (DESIGN §5)")
+    smooth_angle_deg: float = Field(30.0, ge=0, le=180, description="a file without normals: edges sharper than this "
+                                    "are hard (split normals), as Blender's Smooth by Angle (30°); OBJ smoothing "
+                                    "groups (`s`) decide instead when the file has them; the file's own normals are kept")
 
 
 class UnwrapConfig(_Section):

@@ -53,7 +53,7 @@ def test_cleaning_keeps_order_and_drops_junk():
     f2 = np.where(f >= 2, f + 1, f)
     faces = np.concatenate([f2, f2[:1], [[0, 0, 1]]])  # + a duplicate face + a null face
     m = MeshData(positions=p2, faces=faces, meta={"source": "t.obj"})
-    out, rep = preprocess_mesh(m, MeshConfig())
+    out, rep = preprocess_mesh(m, MeshConfig(smooth_angle_deg=180))  # no normals: smooth everywhere
     assert out.num_faces == 4 and out.num_vertices == 4
     np.testing.assert_allclose(out.original_positions(), p, atol=1e-12)  # same order, junk vertex gone
     assert rep["steps"]["remove_duplicate_faces"]["faces_removed"] == 1
@@ -74,9 +74,9 @@ def test_merge_close_vertices_without_uvs():
     f2[2, 0] = 4
     m = MeshData(positions=p2, faces=f2)
     assert topology_stats(p2, f2)["boundary_edges"] > 0
-    out, rep = preprocess_mesh(m, MeshConfig(merge_threshold=1e-6))
+    out, rep = preprocess_mesh(m, MeshConfig(merge_threshold=1e-6, smooth_angle_deg=180))
     assert out.num_vertices == 4 and topology_stats(out.positions, out.faces)["watertight"]
-    out2, _ = preprocess_mesh(m, MeshConfig(merge_close_vertices=False))
+    out2, _ = preprocess_mesh(m, MeshConfig(merge_close_vertices=False, smooth_angle_deg=180))
     assert out2.num_vertices == 5
 
 
@@ -88,7 +88,7 @@ def test_merging_with_uvs_never_crosses_seams():
     f2 = f.copy()
     f2[1] = [4, 5, 3]
     m = MeshData(positions=p2, faces=f2, uvs=uv)
-    out, rep = preprocess_mesh(m, MeshConfig())
+    out, rep = preprocess_mesh(m, MeshConfig(smooth_angle_deg=180))
     assert out.num_vertices == 5  # only the exact (position, uv) duplicate merged
     assert rep["steps"]["merge_equal_position_and_uv"]["vertices_removed"] == 1
     np.testing.assert_array_equal(out.uvs, uv[[0, 1, 2, 3, 4]])

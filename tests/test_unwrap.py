@@ -339,9 +339,10 @@ def test_tangents_match_blenders_mikktspace(bpy_python, spot_obj, tmp_path):
     """
     import subprocess
 
-    from castex.mesh.process import weld_by_position
+    from castex.mesh.process import vertex_normals, weld_by_position
 
     m, _ = preprocess_mesh(load_mesh(spot_obj), MeshConfig())
+    m.normals = vertex_normals(m.positions, m.faces)  # Blender's smooth normals (the file's vn are kept otherwise)
     upos, ufaces = weld_by_position(m.positions, m.faces)
     (tmp_path / "tangents.py").write_text(BLENDER_TANGENTS)
     np.savez(tmp_path / "in.npz", positions=upos, faces=ufaces, corner_uv=m.uvs[m.faces].reshape(-1, 2))

@@ -8,7 +8,11 @@ Conventions (DESIGN §5), stated once here:
 - ``uvs`` follow the OBJ / trimesh convention: origin at the bottom-left of the
   image, v up, so texel row ``(1 - v) * H`` (glTF's top-left origin is converted on
   load and on export);
-- attributes are per vertex: a UV seam is two vertices at the same position;
+- attributes are per vertex: a UV seam is two vertices at the same position, and so
+  is a hard edge (two vertices at one position with different normals). ``normals``
+  are the file's own (OBJ ``vn``, glTF ``NORMAL``) wherever the file has them; only a
+  file without normals gets computed ones (preprocess, ``mesh.smooth_angle_deg`` and
+  OBJ smoothing groups ``smooth_groups``);
 - ``tangents`` are ``[V, 4]``: xyz tangent and w = ±1 handedness, bitangent =
   w · cross(normal, tangent), as glTF specifies (MikkTSpace-compatible);
 - materials: ``face_materials`` ``[F]`` gives each face's material slot, an index
@@ -48,8 +52,10 @@ class MeshData:
     in the file: uint8, uint16 or float32, see :func:`castex.images.read_image`;
     base colour sRGB-encoded unless float) of a single-material mesh; face_materials:
     ``[F]`` material slot per face or None (one material); material_textures: one
-    dict like ``textures`` per slot when there are several slots (else empty); meta:
-    free-form provenance.
+    dict like ``textures`` per slot when there are several slots (else empty);
+    smooth_groups: ``[F]`` int64 OBJ smoothing group per face as the file's ``s`` lines
+    give it (0 = ``s off`` / ``s 0``: flat; k = ``s k``), None when the file has no ``s``
+    line (glTF, PLY); it only matters when the file has no normals. meta: free-form provenance.
     """
 
     positions: np.ndarray
@@ -62,6 +68,7 @@ class MeshData:
     meta: dict[str, Any] = field(default_factory=dict)
     face_materials: np.ndarray | None = None
     material_textures: list[dict[str, np.ndarray]] = field(default_factory=list)
+    smooth_groups: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.positions = np.ascontiguousarray(self.positions, dtype=np.float64)
@@ -84,6 +91,10 @@ class MeshData:
                 raise ValueError(f"face_materials must be [F={len(self.faces)}], got {self.face_materials.shape}")
             if len(self.face_materials) and self.face_materials.min() < 0:
                 raise ValueError("face_materials must be non-negative material slot indices")
+        if self.smooth_groups is not None:
+            self.smooth_groups = np.ascontiguousarray(self.smooth_groups, dtype=np.int64).reshape(-1)
+            if len(self.smooth_groups) != len(self.faces):
+                raise ValueError(f"smooth_groups must be [F={len(self.faces)}], got {self.smooth_groups.shape}")
 
     def texture_sets(self) -> list[dict[str, np.ndarray]]:
         """The source images of every material slot (``num_materials`` dicts, slot → ``[H, W, C]`` uint8)."""
@@ -121,7 +132,7 @@ class MeshData:
             "to_original": self.to_original,
             "meta_json": np.frombuffer(_dump_meta(self.meta), dtype=np.uint8),
         }
-        for name in ("uvs", "normals", "tangents", "face_materials"):
+        for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups"):
             if getattr(self, name) is not None:
                 arrays[name] = getattr(self, name)
         for slot, image in self.textures.items():
@@ -139,7 +150,7 @@ class MeshData:
         try:
             with np.load(path, allow_pickle=False) as data:
                 kw: dict[str, Any] = {k: data[k] for k in ("positions", "faces", "to_original")}
-                for name in ("uvs", "normals", "tangents", "face_materials"):
+                for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups"):
                     kw[name] = data[name] if name in data else None
                 kw["textures"] = {k[len("texture_"):]: data[k] for k in data.files if k.startswith("texture_")}
                 count = int(data["material_texture_count"]) if "material_texture_count" in data else 0

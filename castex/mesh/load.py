@@ -68,6 +68,8 @@ def load_mesh(path: str | Path) -> MeshData:
                 path=path, hint="re-export the mesh",
             ) from None
         raise
+    if ext == ".obj" and not file_counts.get("vn"):
+        _attach_smooth_groups(parts, path)
     mesh = _merge_parts(parts, path, warn_list)
 
     meta: dict[str, Any] = {
@@ -79,6 +81,8 @@ def load_mesh(path: str | Path) -> MeshData:
         "uv_faces": mesh.meta.pop("uv_faces"),
         "warnings": warn_list,
     }
+    if mesh.meta.get("uvs_partial"):
+        meta["uvs_partial"] = True
     # distinct materials (several primitives may share one), in the file's order: an OBJ's
     # first `usemtl` of each, a glTF's materials array (trimesh reorders the parts)
     names: list[str] = []
@@ -127,7 +131,7 @@ def load_mesh(path: str | Path) -> MeshData:
     return MeshData(
         positions=mesh.positions, faces=mesh.faces, uvs=mesh.uvs, normals=mesh.normals,
         textures=sets[0] if single else {}, meta=meta, face_materials=face_materials,
-        material_textures=[] if single else sets,
+        material_textures=[] if single else sets, smooth_groups=mesh.smooth_groups,
     )
 
 
@@ -278,6 +282,52 @@ def _scene_parts(scene, path: Path) -> list[dict[str, Any]]:
     return parts
 
 
+def _obj_smooth_groups(path: Path) -> dict[frozenset, int] | None:
+    """An OBJ's smoothing group per triangle: ``{frozenset of the 3 corner positions: group}``, None without ``s`` lines.
+
+    Hand-written because trimesh ignores ``s``. ``s off`` / ``s 0`` is group 0 (flat); the faces
+    before the first ``s`` line are smooth (group 1, what Blender's importer does). Polygons are
+    fan-triangulated as trimesh does, and triangles are matched to trimesh's by their corner
+    positions (parsed with the same ``float``), whatever order trimesh puts the faces in.
+    """
+    verts: list[tuple[float, float, float]] = []
+    out: dict[frozenset, int] = {}
+    group, seen = 1, False
+    with open(path, "rb") as f:
+        for line in f:
+            if line.startswith(b"v "):
+                tok = line.split()
+                verts.append((float(tok[1]), float(tok[2]), float(tok[3])))
+            elif line.startswith(b"s ") or line.strip() == b"s":
+                seen = True
+                arg = line[1:].strip().lower()
+                group = 0 if arg in (b"", b"off", b"0") else (int(arg) if arg.isdigit() else 1)
+            elif line.startswith(b"f "):
+                idx = []
+                for corner in line.split()[1:]:
+                    i = int(corner.split(b"/")[0])
+                    idx.append(i - 1 if i > 0 else len(verts) + i)
+                for k in range(1, len(idx) - 1):
+                    try:
+                        out[frozenset((verts[idx[0]], verts[idx[k]], verts[idx[k + 1]]))] = group
+                    except IndexError:
+                        continue
+    return out if seen else None
+
+
+def _attach_smooth_groups(parts: list[dict[str, Any]], path: Path) -> None:
+    """Set each part's ``smooth_groups`` ``[F]`` from the OBJ's ``s`` lines (unmatched faces: smooth)."""
+    try:
+        table = _obj_smooth_groups(path)
+    except (ValueError, IndexError):  # malformed lines: trimesh's own reading stands, smooth by angle
+        return
+    if table is None:
+        return
+    for p in parts:
+        tri = p["positions"][p["faces"]]
+        p["smooth_groups"] = np.array([table.get(frozenset(map(tuple, t.tolist())), 1) for t in tri], dtype=np.int64)
+
+
 def _has_file_normals(geom) -> bool:
     # trimesh keeps normals read from the file in its cache; computed ones appear only on access
     cache = getattr(geom, "_cache", None)
@@ -411,21 +461,24 @@ def _merge_parts(parts: list[dict[str, Any]], path: Path, warn_list: list[str]) 
     all_uv = all(p["uvs"] is not None for p in parts)
     any_uv = any(p["uvs"] is not None for p in parts)
     all_n = all(p["normals"] is not None for p in parts)
+    groups = [p.get("smooth_groups") for p in parts]
     uv_faces = 0
     for p in parts:
         positions.append(p["positions"])
         faces.append(p["faces"] + offset)
         if p["uvs"] is not None:
             uv_faces += len(p["faces"])
-        if all_uv:
-            uvs.append(p["uvs"])
+        if any_uv:  # a part without UVs gets NaN rows: the unwrap stage decides per material
+            uvs.append(p["uvs"] if p["uvs"] is not None else np.full((len(p["positions"]), 2), np.nan))
         if all_n:
             normals.append(p["normals"])
         ranges.append({"material": p["material"], "start": face_start, "count": int(len(p["faces"]))})
         offset += len(p["positions"])
         face_start += len(p["faces"])
     if any_uv and not all_uv:
-        warn_list.append(f"only {uv_faces} of {face_start} faces have UVs; the input UVs cannot be kept")
+        missing = sorted({p["material"] for p in parts if p["uvs"] is None})
+        warn_list.append(f"only {uv_faces} of {face_start} faces have UVs (none on material(s) "
+                         f"{', '.join(map(repr, missing))}); faces without UVs are unwrapped")
     pos = np.concatenate(positions)
     fac = np.concatenate(faces)
     bad = ~np.isfinite(pos).all(axis=1)
@@ -441,9 +494,13 @@ def _merge_parts(parts: list[dict[str, Any]], path: Path, warn_list: list[str]) 
                          hint="the mesh has no surface to texture; check the export (collapsed or flattened geometry)")
     mesh = MeshData(
         positions=pos, faces=fac,
-        uvs=np.concatenate(uvs) if all_uv else None,
+        uvs=np.concatenate(uvs) if any_uv else None,
         normals=np.concatenate(normals) if all_n else None,
+        smooth_groups=None if all(g is None for g in groups) else np.concatenate(
+            [g if g is not None else np.ones(len(p["faces"]), dtype=np.int64) for g, p in zip(groups, parts)]),
     )
+    if any_uv and not all_uv:
+        mesh.meta["uvs_partial"] = True  # NaN rows mark vertices without UVs (not bad input UVs)
     mesh.meta["material_ranges"] = ranges
     mesh.meta["uv_faces"] = int(uv_faces)
     return mesh

@@ -55,6 +55,73 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray, weld: bool = True) 
     return out
 
 
+def corner_normals(positions: np.ndarray, faces: np.ndarray, *, angle_deg: float = 180.0,
+                   smooth_groups: np.ndarray | None = None) -> np.ndarray:
+    """Angle-weighted normal of every face corner, smoothed only across soft edges.
+
+    positions ``[V, 3]``, faces ``[F, 3]`` → ``[F, 3, 3]`` unit. A corner averages (weighted
+    by corner angle, as :func:`vertex_normals`) the faces around its *position* (UV-seam
+    copies welded) that lie on the same smooth surface as its own face: with
+    ``smooth_groups`` ``[F]`` the faces of the same non-zero group (group 0 = flat: the face
+    alone, OBJ ``s off``); else the faces whose normal is within ``angle_deg`` of its own
+    face's (three.js ``toCreasedNormals``; Blender's Smooth by Angle compares the two faces of
+    an edge, which agrees except on fans that bend gradually). Hand-written: trimesh's
+    ``smooth_shaded`` merges by angle but drops UVs, pymeshlab has no per-wedge angle split.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    _, weld = np.unique(p, axis=0, return_inverse=True)
+    w = weld.reshape(-1)[f].reshape(-1)  # [C] welded vertex per corner (C = 3F, corner c = face c // 3)
+    tri = p[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn_len = np.linalg.norm(fn, axis=1, keepdims=True)
+    fn = np.where(fn_len > 0, fn / np.maximum(fn_len, 1e-300), 0.0)
+    angle = np.empty((len(f), 3))
+    for k in range(3):
+        e1, e2 = tri[:, (k + 1) % 3] - tri[:, k], tri[:, (k + 2) % 3] - tri[:, k]
+        cos = np.einsum("ij,ij->i", e1, e2) / np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-300)
+        angle[:, k] = np.arccos(np.clip(cos, -1.0, 1.0))
+    face_of = np.repeat(np.arange(len(f)), 3)
+    weighted = fn[face_of] * angle.reshape(-1, 1)  # [C, 3]
+    # every (corner, corner at the same welded position) pair: sum over positions of valence²
+    order = np.argsort(w, kind="stable")
+    counts = np.bincount(w, minlength=int(w.max()) + 1)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    n_of = counts[w[order]]
+    first = np.repeat(np.arange(len(order)), n_of)
+    base = np.repeat(start[w[order]], n_of)
+    offset = np.arange(len(first)) - np.repeat(np.cumsum(n_of) - n_of, n_of)
+    a, b = order[first], order[base + offset]  # corner a gathers corner b
+    fa, fb = face_of[a], face_of[b]
+    if smooth_groups is not None:
+        g = np.asarray(smooth_groups, dtype=np.int64).reshape(-1)
+        keep = (fa == fb) | ((g[fa] == g[fb]) & (g[fa] != 0))
+    else:
+        cos_limit = np.cos(np.deg2rad(float(angle_deg))) - 1e-9
+        keep = (fa == fb) | (np.einsum("ij,ij->i", fn[fa], fn[fb]) >= cos_limit)
+    out = np.zeros((len(w), 3))
+    for k in range(3):
+        out[:, k] = np.bincount(a[keep], weights=weighted[b[keep], k], minlength=len(w))
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    fallback = np.where(np.linalg.norm(fn[face_of], axis=1, keepdims=True) > 0, fn[face_of], [0.0, 0.0, 1.0])
+    return np.where(length > 1e-300, out / np.maximum(length, 1e-300), fallback).reshape(-1, 3, 3)
+
+
+def split_by_corner_normals(faces: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One vertex per distinct (vertex, corner normal): a hard edge becomes two vertices.
+
+    faces ``[F, 3]``, normals ``[F, 3, 3]`` per corner → (faces ``[F, 3]`` into the new
+    vertices, ``[V']`` source vertex of each new vertex (ascending: the input's order, each
+    vertex repeated once per distinct normal), ``[V', 3]`` normals). Corner normals equal
+    to 1e-6 are one vertex.
+    """
+    vid = np.asarray(faces, dtype=np.int64).reshape(-1)
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    key = np.concatenate([vid[:, None].astype(np.float64), np.rint(n * 1e6)], axis=1)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return inverse.reshape(-1, 3).astype(np.int64), vid[first], n[first]
+
+
 # --------------------------------------------------------------------------- normalize
 def normalize_mesh(mesh: MeshData, target_extent: float = 2.0) -> MeshData:
     """Centre the bounding box at the origin and scale its largest extent to ``target_extent``.
@@ -157,9 +224,12 @@ def topology_stats(positions: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------- clean-up
 def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str, Any]]:
-    """Clean, optionally repair/decimate, compute normals and normalize.
+    """Clean, optionally repair/decimate, keep (or compute) normals and normalize.
 
-    → (normalized mesh with ``to_original`` set and angle-weighted ``normals``,
+    The file's normals are kept with their hard-edge splits; a file without normals
+    gets :func:`corner_normals` (OBJ smoothing groups, else ``cfg.smooth_angle_deg``) and a
+    vertex per distinct corner normal (:func:`split_by_corner_normals`).
+    → (normalized mesh with ``to_original`` set and unit ``normals``,
     JSON-able report of what each step changed). Raises :class:`InputError` when
     the mesh exceeds ``cfg.max_faces`` (suggesting ``mesh.decimate_to``) or has no
     faces left after cleaning.
@@ -180,7 +250,7 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
 
     uvs = mesh.uvs
     meta = dict(mesh.meta)
-    if uvs is not None and not np.isfinite(uvs).all():
+    if uvs is not None and not np.isfinite(uvs).all() and not meta.get("uvs_partial"):
         bad = int((~np.isfinite(uvs).all(axis=1)).sum())
         msg = f"{bad} of {len(uvs)} input UVs are NaN/inf; the input UVs are dropped (the unwrap stage will run xatlas)"
         report["warnings"].append(msg)
@@ -211,7 +281,8 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
     step("remove_null_faces", ms.meshing_remove_null_faces)
     step("remove_unreferenced_vertices", ms.meshing_remove_unreferenced_vertices)
     merged_by_pymeshlab = False
-    if cfg.merge_close_vertices and uvs is None:
+    file_normals = mesh.normals
+    if cfg.merge_close_vertices and uvs is None and file_normals is None:
         # no UVs to keep: weld vertices closer than a fraction of the bbox diagonal
         step("merge_close_vertices", ms.meshing_merge_close_vertices,
              threshold=pymeshlab.PercentageValue(cfg.merge_threshold * 100.0))
@@ -242,6 +313,7 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
     forder = np.argsort(fsrc, kind="stable")
     fac, fsrc = fac[forder], fsrc[forder]
     new_uvs = None if uvs is None else uvs[vsrc]
+    new_normals = None if file_normals is None else file_normals[vsrc]
     # pymeshlab keeps each surviving face's index (fsrc), so its material follows it
     fmat = None if mesh.face_materials is None else mesh.face_materials[fsrc]
     if fmat is not None:
@@ -253,17 +325,19 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
         fac, split_src = split_vertex_indices(fac, fmat, len(pos))
         pos, vsrc = pos[split_src], vsrc[split_src]
         new_uvs = None if new_uvs is None else new_uvs[split_src]
+        new_normals = None if new_normals is None else new_normals[split_src]
         if len(pos) != before:
             steps["split_vertices_by_material"] = {"vertices_added": len(pos) - before}
 
-    if uvs is not None and cfg.merge_close_vertices:
-        # with UVs kept, only vertices equal in position AND uv (AND material) are the same
-        # vertex (merging anything else would tear or stitch UV seams, or join two materials)
+    if (uvs is not None or file_normals is not None) and cfg.merge_close_vertices:
+        # with UVs or normals kept, only vertices equal in position AND uv AND normal (AND material)
+        # are the same vertex (merging anything else would tear or stitch UV seams, smooth a hard
+        # edge, or join two materials)
         before = len(pos)
         from .unwrap import vertex_slots
 
         vmat = None if fmat is None else vertex_slots(fac, fmat, len(pos))  # one each: split above
-        pos, fac, new_uvs, vsrc = _merge_exact(pos, fac, new_uvs, vsrc, vmat)
+        pos, fac, new_uvs, new_normals, vsrc = _merge_exact(pos, fac, new_uvs, new_normals, vsrc, vmat)
         steps["merge_equal_position_and_uv"] = {"vertices_removed": before - len(pos), "faces_removed": 0}
     report["merged_close_vertices"] = merged_by_pymeshlab
 
@@ -274,6 +348,7 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
             pos, fac, new_uvs, fmat = _decimate_per_material(pos, fac, new_uvs, fmat, cfg.decimate_to)
         steps["decimate"] = {"target_faces": cfg.decimate_to, "faces_after": int(len(fac)),
                              "uvs_kept": new_uvs is not None, "per_material": fmat is not None}
+        new_normals = None  # recomputed below by angle: creases sharper than mesh.smooth_angle_deg stay hard
         vsrc = None  # decimation creates new vertices: no index map to the input
         report["warnings"].append("decimation changed the topology: vertex order and count are not the input's")
 
@@ -281,14 +356,30 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
     tri = pos[fac]
     area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     keep = area2 > 0
+    fgroups = None if (mesh.smooth_groups is None or "decimate" in steps) else mesh.smooth_groups[fsrc]
     if not keep.all():
         fac = fac[keep]
         fmat = None if fmat is None else fmat[keep]
+        fgroups = None if fgroups is None else fgroups[keep]
         steps["remove_degenerate_after_merge"] = {"faces_removed": int((~keep).sum())}
     if len(fac) == 0:
         raise InputError("no faces left after cleaning", path=src, hint="the mesh has no usable surface; check the export")
 
-    normals = vertex_normals(pos, fac)
+    if new_normals is not None:
+        normals = new_normals / np.maximum(np.linalg.norm(new_normals, axis=1, keepdims=True), 1e-300)
+        report["normals"] = "file"
+    else:
+        # a file without normals (or a decimated mesh): smoothing groups or the angle decide the hard edges
+        corner = corner_normals(pos, fac, angle_deg=cfg.smooth_angle_deg, smooth_groups=fgroups)
+        before = len(pos)
+        fac, nsrc, normals = split_by_corner_normals(fac, corner)
+        pos = pos[nsrc]
+        new_uvs = None if new_uvs is None else new_uvs[nsrc]
+        vsrc = None if vsrc is None else vsrc[nsrc]
+        report["normals"] = ("computed: OBJ smoothing groups" if fgroups is not None
+                             else f"computed: smooth below {cfg.smooth_angle_deg:g}°")
+        if len(pos) != before:
+            steps["split_hard_edges"] = {"vertices_added": int(len(pos) - before)}
     cleaned = MeshData(positions=pos, faces=fac, uvs=new_uvs, normals=normals,
                        to_original=mesh.to_original, textures=dict(mesh.textures), meta=meta,
                        face_materials=fmat, material_textures=[dict(t) for t in mesh.material_textures])
@@ -309,15 +400,16 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
     return out, report
 
 
-def _merge_exact(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray, vsrc: np.ndarray,
-                 vmat: np.ndarray | None = None):
-    """Merge vertices equal in position and UV (and material ``vmat`` ``[V]`` when given),
-    keeping the first occurrence's order."""
-    key = np.concatenate([pos, uvs] + ([] if vmat is None else [vmat[:, None].astype(np.float64)]), axis=1)
+def _merge_exact(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, normals: np.ndarray | None,
+                 vsrc: np.ndarray, vmat: np.ndarray | None = None):
+    """Merge vertices equal in position, UV and normal (those given; and material ``vmat`` ``[V]``
+    when given), keeping the first occurrence's order. → (pos, faces, uvs, normals, vsrc)."""
+    parts = [pos] + [a for a in (uvs, normals) if a is not None]
+    key = np.concatenate(parts + ([] if vmat is None else [vmat[:, None].astype(np.float64)]), axis=1)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
     if len(first) == len(pos):
-        return pos, fac, uvs, vsrc
+        return pos, fac, uvs, normals, vsrc
     keep = np.sort(first)
     rank = np.empty(len(pos), dtype=np.int64)
     # group id -> new index in first-occurrence order
@@ -325,7 +417,8 @@ def _merge_exact(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray, vsrc: np.nda
     group_of_keep = inverse[keep]
     group_new[group_of_keep] = np.arange(len(keep))
     rank[:] = group_new[inverse]
-    return pos[keep], rank[fac], uvs[keep], vsrc[keep]
+    return (pos[keep], rank[fac], None if uvs is None else uvs[keep], None if normals is None else normals[keep],
+            vsrc[keep])
 
 
 def _decimate_per_material(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, fmat: np.ndarray, target: int):

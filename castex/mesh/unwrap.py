@@ -218,6 +218,10 @@ def check_input_uvs(mesh: MeshData, cfg: UnwrapConfig, size: int = 512) -> dict[
             return {"usable": False, "reasons": [mesh.meta["uvs_dropped"]]}
         uv_faces = mesh.meta.get("uv_faces", 0)
         return {"usable": False, "reasons": [f"no UVs on every face ({uv_faces} of {mesh.num_faces} faces have UVs)"]}
+    finite_faces = np.isfinite(mesh.uvs[mesh.faces]).all(axis=(1, 2))
+    if mesh.meta.get("uvs_partial") and not finite_faces.all():  # the file gave some faces no UVs
+        return {"usable": False, "reasons": [
+            f"no UVs on every face ({int(finite_faces.sum())} of {mesh.num_faces} faces have UVs)"]}
     stats = uv_stats(mesh.uvs, mesh.faces, size)
     if not stats["finite"]:
         reasons.append("UVs contain NaN/inf")
@@ -477,11 +481,18 @@ def unwrap_per_material(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) ->
             continue
         used, local = np.unique(split.faces[fidx], return_inverse=True)
         local = local.reshape(-1, 3)
-        sub_meta = {"source": src, "uv_faces": int(len(fidx)) if split.uvs is not None else 0}
+        sub_uvs = None if split.uvs is None else split.uvs[used]
+        sub_meta = {"source": src, "uv_faces": 0}
+        if sub_uvs is not None:
+            sub_meta["uv_faces"] = int(np.isfinite(sub_uvs[local]).all(axis=(1, 2)).sum())
+            if split.meta.get("uvs_partial"):
+                sub_meta["uvs_partial"] = True
+                if not sub_meta["uv_faces"]:  # the file gave this material no UVs
+                    sub_uvs = None
         if split.meta.get("uvs_dropped"):
             sub_meta["uvs_dropped"] = split.meta["uvs_dropped"]
         sub = MeshData(positions=split.positions[used], faces=local,
-                       uvs=None if split.uvs is None else split.uvs[used],
+                       uvs=sub_uvs,
                        normals=None if split.normals is None else split.normals[used], meta=sub_meta)
         check = check_input_uvs(sub, cfg)
         entry["input_uv_check"] = check
