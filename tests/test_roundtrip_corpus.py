@@ -26,13 +26,10 @@ CASES = list(gltf_corpus.CASES)
 GLB_CASES = [c for c in CASES if not c.startswith("obj_")]
 NEEDS = {  # (check, case) -> the feature the case still needs
     ("material", "second_uv"): "needs TEXCOORD_1 (texCoord 1) read and written back",
-    ("geometry", "second_uv"): "needs TEXCOORD_1 kept in the export",
     ("material", "vertex_colours"): "needs COLOR_0 read (initial albedo) and written back",
-    ("geometry", "obj_smoothing_kd"): "needs OBJ smoothing groups honoured when the file has no vn",
     **{("nodes", c): "needs the input's node tree and names in the GLB export" for c in GLB_CASES},
 }
-for _c in CASES:  # preprocess still replaces the file's normals by averaged ones (issue #21 item 1)
-    NEEDS.setdefault(("geometry", _c), "needs the file's normals kept through preprocess")
+
 MATERIAL_FIELDS = ("base_color_factor", "metallic_factor", "roughness_factor", "emissive_factor", "alpha_mode",
                    "double_sided", "normal_scale", "occlusion_strength", "textures")
 
