@@ -251,3 +251,81 @@ def test_blender_sees_the_same_objects_hierarchy_and_slots(corpus, blender, case
         return sorted((o["name"], o["type"], o["parent"], tuple(o.get("slots", ()))) for o in objects)
 
     assert tree(blender[str(corpus[case]["glb"])]) == tree(blender[str(corpus[case]["input"])])
+
+
+# ----------------------------------------------------------------- item 6: refine trains only what it is asked
+QUICK = ["--preset", "smoke", "--set", "export.turntable=false", "--set", "export.contact_sheet=false",
+         "--set", "mesh.merge_close_vertices=false", "--set", "eval.enabled=false"]
+
+
+@pytest.mark.slow
+def test_refine_factor_only_training_albedo_keeps_metallic_0_and_roughness_half(tmp_path):
+    """Issue #21 acceptance: a factor-only GLB (metallicFactor 0, roughnessFactor 0.5) refined with --train albedo
+    exports metallic 0 and roughness 0.5 everywhere (±1/255): in the GLB (its factors, no texture) and in the map
+    files; the albedo is trained (a texture, factor 1); geometry as in the identity round trip."""
+    import pygltflib
+    from scipy.spatial import cKDTree
+
+    from castex.images import read_image
+    from cli_helpers import castex_cli
+
+    src = gltf_corpus.factors_only(tmp_path)
+    proc = castex_cli("refine", str(src), "a red sneaker", "-o", str(tmp_path / "run"), "--train", "albedo", *QUICK,
+                      "--set", "stage_2.steps=2", "--set", "texture.size=32")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    glb = tmp_path / "run" / "asset.glb"
+    (mat,) = pygltflib.GLTF2().load(str(glb)).materials
+    pbr = mat.pbrMetallicRoughness
+    assert (pbr.metallicFactor, pbr.roughnessFactor) == (0.0, 0.5) and pbr.metallicRoughnessTexture is None
+    assert pbr.baseColorTexture is not None and pbr.baseColorFactor == [1.0, 1.0, 1.0, 1.0]
+    for name, value in (("Metallic", 0.0), ("Roughness", 0.5)):
+        (file,) = (tmp_path / "run" / "textures").glob(f"*_{name}.png")
+        assert np.abs(read_image(file) / 255.0 - value).max() <= 1 / 255 + 1e-9
+    before, after = _loaded(src), _loaded(glb)
+    dist, _ = cKDTree(_corners(before)).query(_corners(after))
+    assert after.num_vertices == before.num_vertices and dist.max() < 1e-6
+
+
+@pytest.mark.slow
+def test_refine_train_none_is_the_identity_round_trip(tmp_path):
+    """``castex refine ASSET "…" --train none``: no stage II, the hard-edged cube comes back as in the corpus
+    (its material, its pixels, its vertices and hard normals)."""
+    from scipy.spatial import cKDTree
+
+    from cli_helpers import castex_cli
+
+    src = gltf_corpus.hard_cube(tmp_path)
+    proc = castex_cli("refine", str(src), "a cube", "-o", str(tmp_path / "run"), "--train", "none", *QUICK)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "stage_2" not in proc.stdout
+    before, after = _loaded(src), _loaded(tmp_path / "run" / "asset.glb")
+    assert _material(after.meta["material_params"][0]) == _material(before.meta["material_params"][0])
+    np.testing.assert_array_equal(after.textures["base_color"], before.textures["base_color"])
+    dist, _ = cKDTree(_corners(before)).query(_corners(after))
+    assert after.num_vertices == before.num_vertices == 24 and dist.max() < 1e-6
+
+
+@pytest.mark.slow
+def test_refine_hard_cube_training_roughness_keeps_the_rest(tmp_path):
+    """Item 6 on the hard-edged case: --train roughness changes the roughness only; the base colour image and its
+    factor, metallic 0 and the 24 hard-edged vertices come back as they were."""
+    import pygltflib
+    from scipy.spatial import cKDTree
+
+    from cli_helpers import castex_cli
+
+    src = gltf_corpus.hard_cube(tmp_path)
+    proc = castex_cli("refine", str(src), "a cube", "-o", str(tmp_path / "run"), "--train", "roughness", *QUICK,
+                      "--set", "stage_2.steps=2")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    glb = tmp_path / "run" / "asset.glb"
+    before, after = _loaded(src), _loaded(glb)
+    np.testing.assert_array_equal(after.textures["base_color"], before.textures["base_color"])
+    (mat,) = pygltflib.GLTF2().load(str(glb)).materials
+    pbr = mat.pbrMetallicRoughness
+    assert pbr.baseColorFactor == [1.0, 1.0, 1.0, 1.0] and pbr.metallicRoughnessTexture is not None
+    assert (pbr.metallicFactor, pbr.roughnessFactor) == (1.0, 1.0)  # the trained roughness absorbed its factor
+    mr = after.textures["metallic_roughness"]
+    assert (mr[..., 2] == 0).all() and not (mr[..., 1] == round(0.7 * 255)).all()
+    dist, _ = cKDTree(_corners(before)).query(_corners(after))
+    assert after.num_vertices == before.num_vertices == 24 and dist.max() < 1e-6
