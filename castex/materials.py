@@ -107,6 +107,7 @@ def join_material_maps(sets: list[PBRMaps]) -> PBRMaps:
 
 
 # --------------------------------------------------------------------------- material parameters
+# (default_params, apply_uv_transform, texture_transform_matrix live in castex.mesh.material_params, NumPy only)
 # What a material holds besides its images, read by castex.mesh.load (``meta["material_params"]``, one dict per
 # slot) and written back by the GLB / MTL export. The glTF field names (snake_case); None = "the file does not
 # say" (an MTL without Pr: the map starts from texture.init_*). A *trained* map absorbs its factor (the texture
@@ -115,38 +116,6 @@ def join_material_maps(sets: list[PBRMaps]) -> PBRMaps:
 FACTOR_OF = {"kd": "base_color_factor", "roughness": "roughness_factor", "metallic": "metallic_factor"}
 IMAGE_OF = {"kd": "base_color", "roughness": "metallic_roughness", "metallic": "metallic_roughness",
             "normal": "normal"}
-
-
-def default_params(name: str, declared: bool = True) -> dict:
-    """glTF's default material (spec values) for slot ``name``; ``declared`` False: the file has no material
-    (then the factors are None and the maps start from ``texture.init_*``)."""
-    unknown = None if not declared else 1.0
-    return {"name": name, "declared": declared,
-            "base_color_factor": [1.0, 1.0, 1.0, 1.0] if declared else None,
-            "metallic_factor": unknown, "roughness_factor": unknown, "emissive_factor": [0.0, 0.0, 0.0],
-            "alpha_mode": "OPAQUE", "alpha_cutoff": 0.5, "double_sided": False, "normal_scale": 1.0,
-            "occlusion_strength": 1.0, "texture_transform": None, "textures": []}
-
-
-def texture_transform_matrix(t: dict) -> np.ndarray:
-    """``[3, 3]`` KHR_texture_transform matrix ``T · R · S`` acting on glTF UVs (origin top-left), as the
-    extension's spec defines it; ``t``: ``{"offset": [2], "rotation": rad, "scale": [2]}``."""
-    (ox, oy), r, (sx, sy) = t.get("offset", [0, 0]), float(t.get("rotation", 0.0)), t.get("scale", [1, 1])
-    c, s = np.cos(r), np.sin(r)
-    translation = np.array([[1, 0, ox], [0, 1, oy], [0, 0, 1]], dtype=np.float64)
-    rotation = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]], dtype=np.float64)
-    scale = np.array([[sx, 0, 0], [0, sy, 0], [0, 0, 1]], dtype=np.float64)
-    return translation @ rotation @ scale
-
-
-def apply_uv_transform(uvs: np.ndarray, t: dict, inverse: bool = False) -> np.ndarray:
-    """``[N, 2]`` UVs (castex/OBJ convention, v up) through ``t`` (:func:`texture_transform_matrix`, which acts in
-    glTF's v-down frame), or through its inverse."""
-    m = texture_transform_matrix(t)
-    if inverse:
-        m = np.linalg.inv(m)
-    g = np.stack([uvs[:, 0], 1.0 - uvs[:, 1], np.ones(len(uvs))], axis=1) @ m.T
-    return np.stack([g[:, 0], 1.0 - g[:, 1]], axis=1)
 
 
 def _is_one(factor) -> bool:

@@ -183,7 +183,8 @@ def build_glb(
     if len(slot_of) != len(faces) or (len(slot_of) and int(slot_of.max()) >= len(materials)):
         raise ValueError(f"face_materials must be [F={len(faces)}] slots < {len(materials)}")
     if any(p and p.get("texture_transform") for p in params):  # the file's UVs: the inverse of the transform
-        from ..materials import apply_uv_transform, vertex_materials
+        from ..materials import vertex_materials
+        from ..mesh.material_params import apply_uv_transform
 
         file_uv = geometry["uvs"].astype(np.float64).copy()
         owner = vertex_materials(faces, slot_of, len(file_uv))

@@ -468,7 +468,7 @@ _GLTF_KEPT_EXTENSIONS = ("KHR_texture_transform",)
 def _material_params(path: Path, ext: str, names: list[str], warn_list: list[str]) -> list[dict[str, Any]]:
     """One :func:`castex.materials.default_params`-shaped dict per slot ``names[m]``: the file's factors, flags,
     texture transform and the features castex ignores (all of them named in ONE warning appended to ``warn_list``)."""
-    from ..materials import default_params
+    from .material_params import default_params
 
     if ext in (".gltf", ".glb"):
         params, ignored = _gltf_material_params(path, names)
@@ -494,7 +494,7 @@ def _numbers(value, default: list[float]) -> list[float]:
 
 def _gltf_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, Any]], list[str]]:
     """glTF materials → params per slot (matched by unique name, or the only material), + what is ignored."""
-    from ..materials import default_params
+    from .material_params import default_params
 
     doc = _gltf_json(path)
     materials = [m for m in doc.get("materials", []) or [] if isinstance(m, dict)]
@@ -560,7 +560,7 @@ def _gltf_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, 
 
 def _obj_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, Any]], list[str]]:
     """MTL ``Kd`` / ``Ks`` / ``Pr`` / ``Pm`` / ``d`` (``Tr`` = 1 - d) constants → params per slot."""
-    from ..materials import default_params
+    from .material_params import default_params
 
     found: dict[str, dict[str, Any]] = {}
     ignored: list[str] = []
@@ -626,7 +626,7 @@ def _apply_texture_transforms(uvs: np.ndarray | None, faces: np.ndarray, ranges:
     """UVs ``[V, 2]`` (OBJ convention) with each material's ``KHR_texture_transform`` applied to its vertices, so
     castex trains on the UVs the textures are sampled at; the GLB export writes the inverse back with the
     extension (:func:`castex.materials.texture_transform_matrix`)."""
-    from ..materials import apply_uv_transform
+    from .material_params import apply_uv_transform
 
     if uvs is None or not any(p.get("texture_transform") for p in params):
         return uvs
