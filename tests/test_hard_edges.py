@@ -1,0 +1,202 @@
+"""Issue #21 item 1: the file's normals and hard edges survive load → preprocess → unwrap → export.
+
+The known answer is geometric: a flat-shaded mesh (one normal per triangle) has every
+corner normal equal to its face's normal; a file without normals is smoothed only
+across edges flatter than ``mesh.smooth_angle_deg`` or inside an OBJ smoothing group.
+Blender (an independent OBJ/glTF reader) must see the same world-space corners in the
+input and in castex's output.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from castex.config import MeshConfig, UnwrapConfig
+from castex.mesh import MeshData
+from castex.mesh.load import load_mesh
+from castex.mesh.process import corner_normals, preprocess_mesh
+from castex.mesh.unwrap import unwrap_mesh
+
+N = 5  # 5 × 5 positions, 32 triangles, 96 corners
+
+
+def height_field(variant: str) -> tuple[str, np.ndarray, np.ndarray]:
+    """OBJ text of a low-poly height field with planar, continuous UVs (one ``vt`` per ``v``).
+
+    variant ``vn``: one ``vn`` per triangle (flat shading written out); ``s_off``: no ``vn``,
+    ``s off``; ``s1``: no ``vn``, one smoothing group. → (text, positions [25, 3], faces [32, 3]).
+    """
+    xs, ys = np.meshgrid(np.arange(N, dtype=float), np.arange(N, dtype=float), indexing="xy")
+    zs = 0.6 * np.sin(1.3 * xs) * np.cos(0.9 * ys) + 0.15 * xs  # bumpy: neighbouring faces differ by 10°-50°
+    pos = np.stack([xs.ravel(), zs.ravel(), -ys.ravel()], axis=1)  # Y up, the field in XZ
+    faces = []
+    for j in range(N - 1):
+        for i in range(N - 1):
+            a, b, c, d = j * N + i, j * N + i + 1, (j + 1) * N + i, (j + 1) * N + i + 1
+            faces += [[a, b, d], [a, d, c]]
+    faces = np.array(faces)
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in pos]
+    lines += [f"vt {x / (N - 1):.6f} {y / (N - 1):.6f}" for x, y in zip(xs.ravel(), ys.ravel())]
+    tri = pos[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    if variant == "vn":
+        lines += [f"vn {x:.7f} {y:.7f} {z:.7f}" for x, y, z in fn]
+        lines += [f"f {a + 1}/{a + 1}/{k + 1} {b + 1}/{b + 1}/{k + 1} {c + 1}/{c + 1}/{k + 1}"
+                  for k, (a, b, c) in enumerate(faces)]
+    else:
+        lines.append("s off" if variant == "s_off" else "s 1")
+        lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in faces]
+    return "\n".join(lines) + "\n", pos, faces
+
+
+def face_normals(pos: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    tri = pos[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return fn / np.linalg.norm(fn, axis=1, keepdims=True)
+
+
+def max_corner_angle_deg(pos: np.ndarray, normals: np.ndarray, faces: np.ndarray) -> float:
+    """Largest angle between a corner's normal and its face's normal."""
+    cos = np.einsum("fkc,fc->fk", normals[faces], face_normals(pos, faces))
+    return float(np.degrees(np.arccos(np.clip(cos, -1, 1))).max())
+
+
+@pytest.mark.parametrize("variant", ["vn", "s_off"])
+def test_flat_height_field_keeps_one_normal_per_triangle(tmp_path, variant):
+    text, _, faces = height_field(variant)
+    (tmp_path / "hf.obj").write_text(text)
+    mesh, rep = preprocess_mesh(load_mesh(tmp_path / "hf.obj"), MeshConfig())
+    assert rep["normals"] == ("file" if variant == "vn" else "computed: OBJ smoothing groups")
+    out, _ = unwrap_mesh(mesh, UnwrapConfig(mode="keep"), 64)
+    # 96 corners stay 96 vertices (the UVs are continuous: only the normals split them)
+    assert out.num_vertices == 3 * len(faces) and out.num_faces == len(faces)
+    assert max_corner_angle_deg(out.positions, out.normals, out.faces) < 0.01
+    # tangents are built on the kept normals: perpendicular to them
+    assert np.abs(np.einsum("ij,ij->i", out.tangents[:, :3], out.normals)).max() < 1e-9
+
+
+def test_smoothing_group_and_angle_decide_without_normals(tmp_path):
+    text, _, faces = height_field("s1")
+    (tmp_path / "hf.obj").write_text(text)
+    loaded = load_mesh(tmp_path / "hf.obj")
+    assert loaded.normals is None and (loaded.smooth_groups == 1).all()
+    smooth, rep = preprocess_mesh(loaded, MeshConfig())
+    assert smooth.num_vertices == N * N and "split_hard_edges" not in rep["steps"]  # one group: all smooth
+    # no `s` at all: the angle decides; a cube's 90° edges are hard at 30°, soft at 180°
+    import trimesh
+
+    box = trimesh.creation.box()
+    cube = MeshData(positions=box.vertices, faces=box.faces)
+    hard, rep = preprocess_mesh(cube, MeshConfig(smooth_angle_deg=30))
+    assert hard.num_vertices == 24 and rep["steps"]["split_hard_edges"]["vertices_added"] == 16
+    assert max_corner_angle_deg(hard.positions, hard.normals, hard.faces) < 1e-9
+    soft, _ = preprocess_mesh(cube, MeshConfig(smooth_angle_deg=180))
+    assert soft.num_vertices == 8
+    np.testing.assert_allclose(np.abs(soft.normals), 1 / np.sqrt(3), atol=1e-12)  # corner of a cube: the diagonal
+    # a fine sphere has no edge sharper than 30°: nothing splits, normals ≈ radial
+    ico = trimesh.creation.icosphere(subdivisions=3)
+    cn = corner_normals(ico.vertices, ico.faces, angle_deg=30)
+    radial = ico.vertices[ico.faces] / np.linalg.norm(ico.vertices[ico.faces], axis=2, keepdims=True)
+    assert np.degrees(np.arccos(np.clip(np.einsum("fkc,fkc->fk", cn, radial), -1, 1))).max() < 1.0
+
+
+def test_glb_normals_and_splits_are_kept(tmp_path):
+    """A flat-shaded GLB box (24 vertices, NORMAL per face side): preprocess keeps all 24 and their normals."""
+    import trimesh
+
+    from castex.mesh.process import split_by_corner_normals
+
+    cube = trimesh.creation.box()
+    faces, src, normals = split_by_corner_normals(cube.faces, corner_normals(cube.vertices, cube.faces, angle_deg=0))
+    box = trimesh.Trimesh(cube.vertices[src], faces, vertex_normals=normals, process=False,
+                          visual=trimesh.visual.TextureVisuals(uv=(cube.vertices[src][:, [0, 2]] + 0.5) * 0.9))
+    assert len(box.vertices) == 24  # the 24 vertices a DCC exports for a flat box
+    box.export(tmp_path / "box.glb", include_normals=True)
+    loaded = load_mesh(tmp_path / "box.glb")
+    assert loaded.num_vertices == 24 and loaded.normals is not None
+    out, rep = preprocess_mesh(loaded, MeshConfig())
+    assert rep["normals"] == "file" and out.num_vertices == 24
+    assert max_corner_angle_deg(out.positions, out.normals, out.faces) < 1e-5
+
+
+# ----------------------------------------------------------------- through the CLI, checked by Blender
+BLENDER_CORNERS = r'''
+import bpy, json, sys
+bpy.ops.wm.read_factory_settings(use_empty=True)
+path = sys.argv[1]
+if path.endswith(".glb"):
+    bpy.ops.import_scene.gltf(filepath=path)
+else:
+    bpy.ops.wm.obj_import(filepath=path)
+out = []
+for ob in bpy.data.objects:
+    entry = {"name": ob.name, "type": ob.type, "parent": ob.parent.name if ob.parent else None}
+    if ob.type == "MESH":
+        me, mw = ob.data, ob.matrix_world
+        nm = mw.to_3x3().inverted().transposed()
+        cn = me.corner_normals
+        entry["corners"] = [list(mw @ me.vertices[lp.vertex_index].co) + list((nm @ cn[lp.index].vector).normalized())
+                            for lp in me.loops]
+    out.append(entry)
+print("CASTEX_RESULT " + json.dumps(out))
+'''
+
+
+def blender_corners(bpy_python: Path, tmp_path: Path, path: Path) -> list[dict]:
+    """Blender's objects (name, type, parent) and every mesh corner's world position + normal ``[6]``."""
+    from castex.eval.blender import _clean_env  # Blender's Python must not see our NumPy 2
+
+    script = tmp_path / "corners.py"
+    script.write_text(BLENDER_CORNERS)
+    proc = subprocess.run([str(bpy_python), str(script), str(path)], capture_output=True, text=True,
+                          timeout=300, env=_clean_env())
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("CASTEX_RESULT ")]
+    assert proc.returncode == 0 and line, f"Blender failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}"
+    return json.loads(line[0].split(" ", 1)[1])
+
+
+def assert_same_corners(a: list[dict], b: list[dict], tol: float = 1e-5) -> None:
+    """Every world-space corner (position, normal) of ``a``'s meshes has one in ``b`` within ``tol`` and back."""
+    from scipy.spatial import cKDTree
+
+    ca = np.concatenate([np.asarray(o["corners"]) for o in a if o["type"] == "MESH"])
+    cb = np.concatenate([np.asarray(o["corners"]) for o in b if o["type"] == "MESH"])
+    assert len(ca) == len(cb)
+    for x, y in ((ca, cb), (cb, ca)):
+        dist, _ = cKDTree(y).query(x, p=np.inf)
+        assert dist.max() < tol, f"a corner is {dist.max():.2e} from the other file's nearest"
+
+
+@pytest.mark.parametrize("variant", ["vn", "s_off"])
+def test_cli_smoke_flat_height_field(tmp_path, variant, gltf_validate, bpy_python):
+    """Acceptance (#21): textured with --preset smoke, every exported corner normal is within 1° of its face's
+    normal (GLB and OBJ), the GLB validates 0/0, and Blender sees the input's corners in the output."""
+    import trimesh
+
+    from cli_helpers import castex_cli
+
+    text, _, faces = height_field(variant)
+    src = tmp_path / "hf.obj"
+    src.write_text(text)
+    out = tmp_path / "run"
+    proc = castex_cli("texture", str(src), "rusty metal", "-o", str(out), "--preset", "smoke", "--texture-size", "32",
+                      "--set", "stage_1.steps=2", "--set", "stage_2.steps=1", "--set", "export.turntable=false")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    glb = trimesh.load(out / "asset.glb", force="mesh", process=False)
+    assert len(glb.faces) == len(faces)
+    assert max_corner_angle_deg(np.asarray(glb.vertices), np.asarray(glb.vertex_normals), np.asarray(glb.faces)) < 1.0
+    exported = load_mesh(out / "asset.obj")  # castex's OBJ: the same corners, each with its vn
+    assert max_corner_angle_deg(exported.positions, exported.normals, exported.faces) < 1.0
+    (rep,) = gltf_validate(out / "asset.glb")
+    assert rep["numErrors"] == 0 and rep["numWarnings"] == 0, json.dumps(rep["messages"], indent=1)[:3000]
+    before = blender_corners(bpy_python, tmp_path, src)
+    for result in (out / "asset.glb", out / "asset.obj"):
+        after = blender_corners(bpy_python, tmp_path, result)
+        assert [o["type"] for o in after] == [o["type"] for o in before]
+        assert_same_corners(before, after)
