@@ -30,6 +30,7 @@ from typing import Any, Iterable, Mapping
 
 from .config import CastexConfig, load_config
 from .errors import ConfigError
+from .names import source_asset_id
 
 # keyword (CLI flag name) -> config path
 ALIASES = {"texture_size": "texture.size", "uv": "unwrap.mode", "device": "render.device",
@@ -181,8 +182,11 @@ def _flows(out: str | Path, verbose: bool = False):
 # --------------------------------------------------------------------------- the API
 
 def texture(mesh: str | Path, prompt: str, out: str | Path, preset: str | Path = "paper", *,
-            resume: bool = True, verbose: bool = False, **overrides: Any) -> RunResult:
+            resume: bool = True, verbose: bool = False, asset_id: str | None = None, **overrides: Any) -> RunResult:
     """Texture one mesh from a prompt: the whole DAG (load → … → export); returns the run's result.
+
+    ``asset_id`` names the exported files and datablocks (:mod:`castex.names`); default: the
+    id a castex-made GLB carries, else the mesh file's stem.
 
     ``resume=True`` reuses finished stages and checkpoints in ``out``. Raises a
     :class:`~castex.errors.CastexError` for bad input or a failed stage.
@@ -194,7 +198,8 @@ def texture(mesh: str | Path, prompt: str, out: str | Path, preset: str | Path =
     check_device(cfg)
     prompt = validate_texture_job(mesh, prompt, out, cfg)  # before Prefect starts; writes nothing on failure
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.texture_asset(
-        str(mesh), prompt, str(out), cfg.model_dump(mode="json"), resume=resume))
+        str(mesh), prompt, str(out), cfg.model_dump(mode="json"), resume=resume,
+        asset_id=asset_id or source_asset_id(mesh)))
     return RunResult.from_run(result["out"])
 
 
@@ -215,8 +220,10 @@ def train_maps(train: str | list[str] | tuple[str, ...]) -> list[str]:
 
 def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str | Path, preset: str | Path = "paper", *,
            train: str | list[str] | None = None, freeze_diffuse: bool = False, diffuse_only: bool = False,
-           resume: bool = True, verbose: bool = False, **overrides: Any) -> RunResult:
+           resume: bool = True, verbose: bool = False, asset_id: str | None = None, **overrides: Any) -> RunResult:
     """Stage II on the mesh's own UVs: from another tool's diffuse map, or from the asset's own maps.
+
+    ``asset_id``: as for :func:`texture` (refining castex's own ``asset.glb`` keeps its id).
 
     ``diffuse``: an image laid out on the mesh's UVs (sRGB PNG/JPEG/TIFF, linear
     EXR), or None to start from the asset's own material (a textured GLB/glTF or
@@ -246,7 +253,7 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
     prompt = validate_refine_job(mesh, prompt, diffuse, out, cfg)
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.refine_texture(
         str(mesh), prompt, None if diffuse is None else str(diffuse), str(out), cfg.model_dump(mode="json"),
-        resume=resume))
+        resume=resume, asset_id=asset_id or source_asset_id(mesh)))
     return RunResult.from_run(result["out"])
 
 

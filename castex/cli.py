@@ -250,11 +250,13 @@ def texture(
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. stage_1.steps=100"),
     device: Optional[str] = typer.Option(None, "--device", help=DEVICE_HELP),
     export_profile: Optional[str] = typer.Option(None, "--export-profile", help=EXPORT_PROFILE_HELP),
+    asset_id: Optional[str] = typer.Option(None, "--asset-id", help="name the files and datablocks after this id "
+                                           "(default: a castex GLB's own id, else the mesh file's stem)"),
 ) -> None:
     """Texture one mesh from a prompt: the whole DAG (load → … → export)."""
     from . import api
 
-    result = api.texture(mesh, prompt, out, preset, resume=resume, verbose=_VERBOSE[0], **_api_overrides(
+    result = api.texture(mesh, prompt, out, preset, resume=resume, verbose=_VERBOSE[0], asset_id=asset_id, **_api_overrides(
         overrides, {"texture_size": texture_size, "seed": seed, "uv": uv, "device": device,
                     "merge_materials": merge_materials or None, "render.envmap": _envmap_flag(envmap),
                     "export_profile": export_profile}))
@@ -318,6 +320,8 @@ def refine(
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE"),
     device: Optional[str] = typer.Option(None, "--device", help=DEVICE_HELP),
     export_profile: Optional[str] = typer.Option(None, "--export-profile", help=EXPORT_PROFILE_HELP),
+    asset_id: Optional[str] = typer.Option(None, "--asset-id", help="name the files and datablocks after this id "
+                                           "(default: a castex GLB's own id, else the mesh file's stem)"),
 ) -> None:
     """Stage II on the mesh's own UVs: from the asset's own maps, or from another tool's diffuse map (--diffuse)."""
     from . import api
@@ -327,7 +331,7 @@ def refine(
     if texture_size is not None:
         flags.update({"texture.size": texture_size, "texture.resize_inputs": True})
     result = api.refine(mesh, prompt, diffuse, out, preset, verbose=_VERBOSE[0], train=train,
-                        freeze_diffuse=freeze_diffuse, diffuse_only=diffuse_only,
+                        freeze_diffuse=freeze_diffuse, diffuse_only=diffuse_only, asset_id=asset_id,
                         resume=resume, **_api_overrides(overrides, flags))
     _print_stages(result)
 

@@ -97,10 +97,18 @@ class AssetNames:
     asset_id: str
     slots: tuple[str, ...]
     templates: dict[str, str]
+    kept: tuple[str | None, ...] = ()  # the input's own material names, verbatim (None: the template names it)
+    warnings: tuple[str, ...] = ()
 
     @classmethod
-    def build(cls, asset_id: str, slot_names: list[str | None], templates: dict[str, str]) -> "AssetNames":
-        """Sanitize ``asset_id`` and the slot names (unique, ``mat<i>`` when missing) and check the templates."""
+    def build(cls, asset_id: str, slot_names: list[str | None], templates: dict[str, str],
+              kept: list[str | None] | None = None) -> "AssetNames":
+        """Sanitize ``asset_id`` and the slot names (unique, ``mat<i>`` when missing) and check the templates.
+
+        ``kept``: per slot, the material name the input file gave (None where it gave none):
+        the export keeps it verbatim as the material's name (:func:`keep_name`); the texture
+        files still follow the templates (file names must be library-safe).
+        """
         for field, template in templates.items():
             check_template(field, template)
         slots: list[str] = []
@@ -109,7 +117,18 @@ class AssetNames:
             if name in slots:  # two slots sanitized alike ("a b", "a-b"): keep both apart by index
                 name = safe_identifier(f"{name}_{i}", max_len=SLOT_MAX, digit_prefix="S")
             slots.append(name)
-        names = cls(safe_identifier(asset_id), tuple(slots) or ("mat0",), dict(templates))
+        verbatim: list[str | None] = []
+        notes: list[str] = []
+        for raw in list(kept or [])[:len(slots)]:
+            name = None if raw is None else keep_name(raw)
+            if raw is not None and name != raw:
+                notes.append(f"material name {raw!r} exported as {name!r} (Blender cuts names over "
+                             f"{BLENDER_NAME_BYTES} bytes; control characters are refused)")
+            while name is not None and name in verbatim:  # two inputs made equal by the cut: keep them apart
+                name = keep_name(f"{name}_{len(verbatim)}")
+            verbatim.append(name)
+        names = cls(safe_identifier(asset_id), tuple(slots) or ("mat0",), dict(templates), tuple(verbatim),
+                    tuple(notes))
         for i in range(len(names.slots)):  # fail before any work on a name Blender would cut
             names.material(i)
             names.texture(i, "BaseColor")
@@ -132,7 +151,10 @@ class AssetNames:
         return self._format("mesh")
 
     def material(self, slot: int) -> str:
-        """The material name of slot ``slot`` (``M_<id>``, or ``M_<id>_<slot>`` when there are several)."""
+        """The material name of slot ``slot``: the input's own name when it gave one (:attr:`kept`), else
+        ``M_<id>``, or ``M_<id>_<slot>`` when there are several."""
+        if slot < len(self.kept) and self.kept[slot] is not None:
+            return self.kept[slot]
         if self.multi:
             return self._format("material_slot", slot=self.slots[slot])
         return self._format("material")
@@ -148,4 +170,40 @@ class AssetNames:
         return f"{base}_{slot}" if self.multi else base
 
 
-__all__ = ["safe_identifier", "AssetNames", "check_template", "check_name", "TEMPLATE_FIELDS"]
+def keep_name(text: str) -> str:
+    """An input's datablock name kept verbatim where glTF, Blender and Unreal accept it.
+
+    glTF takes any string; Blender cuts names at 63 UTF-8 bytes (and would then rename a
+    second, cut-alike name ``.001``); control characters break OBJ/MTL lines and
+    Unreal's importer. So: control characters become ``_``, an empty name becomes
+    ``material``, a name over 63 bytes is cut (on a character boundary) to 56 bytes +
+    ``_`` + 6 hex digits of its SHA-1. Everything else (spaces, dots, Unicode) is kept.
+    """
+    name = "".join("_" if unicodedata.category(c).startswith("C") else c for c in str(text)).strip()
+    if not name:
+        return "material"
+    raw = name.encode("utf-8")
+    if len(raw) > BLENDER_NAME_BYTES:
+        digest = hashlib.sha1(raw).hexdigest()[:6]
+        name = raw[:BLENDER_NAME_BYTES - 7].decode("utf-8", "ignore") + "_" + digest
+    return name
+
+
+def source_asset_id(mesh_path) -> str | None:
+    """The asset id a castex-made glTF/GLB carries (``asset.extras.asset_id``, written by the export), else None.
+
+    Refining castex's own ``asset.glb`` keeps the asset's names (``T_<id>_*``), not ``T_asset_*``.
+    """
+    from pathlib import Path
+
+    from .mesh.load import _gltf_json
+
+    path = Path(mesh_path)
+    if path.suffix.lower() not in (".glb", ".gltf") or not path.is_file():
+        return None
+    extras = (_gltf_json(path).get("asset") or {}).get("extras")
+    value = extras.get("asset_id") if isinstance(extras, dict) else None
+    return value if isinstance(value, str) and value.strip() else None
+
+
+__all__ = ["source_asset_id", "keep_name", "safe_identifier", "AssetNames", "check_template", "check_name", "TEMPLATE_FIELDS"]

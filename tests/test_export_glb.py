@@ -148,7 +148,7 @@ def test_glb_json_layout(export_runs):
              (pbr["baseColorTexture"]["index"], pbr["metallicRoughnessTexture"]["index"], mat["normalTexture"]["index"])]
     assert names == ["T_spot_BaseColor", "T_spot_ORM", "T_spot_Normal"]
     assert doc["nodes"][0]["name"] == "spot" and doc["meshes"][0]["name"] == "SM_spot"
-    assert [m["name"] for m in doc["materials"]] == ["M_spot"]
+    assert [m["name"] for m in doc["materials"]] == ["initialShadingGroup"]  # the OBJ's own usemtl name (#21)
     assert doc["samplers"] == [{"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}]
     extras = doc["asset"]["extras"]
     assert extras["prompt"] == "a spot" and extras["seed"] == 7
@@ -317,7 +317,7 @@ def test_obj_mtl_round_trip(export_runs):
     run = export_runs["spot"]
     obj, mtl = run["outputs"]["obj"], run["outputs"]["mtl"]
     text = mtl.read_text()
-    for key in ("newmtl M_spot", "map_Kd textures/T_spot_BaseColor.png", "map_Pr textures/T_spot_Roughness.png",
+    for key in ("newmtl initialShadingGroup", "map_Kd textures/T_spot_BaseColor.png", "map_Pr textures/T_spot_Roughness.png",
                 "map_Pm textures/T_spot_Metallic.png", "norm textures/T_spot_Normal.png"):
         assert key in text
     back = load_mesh(obj)  # castex's own OBJ reader (trimesh underneath)

@@ -309,7 +309,8 @@ def test_three_assets_in_one_blender_scene_keep_their_names(export_runs, three_m
     assert not [n for n in names if "." in n], names
     assert sorted(o["name"] for o in res["objects"]) == ["blub", "spot", "spot_parts"]
     assert {"SM_spot", "SM_blub", "SM_spot_parts"} <= set(res["meshes"])
-    assert {"M_spot", "M_blub", *(f"M_spot_parts_{s}" for s in SLOTS)} == set(res["materials"])
+    # spot keeps its OBJ's material name (#21); blub's OBJ names none: the template names it
+    assert {"initialShadingGroup", "M_blub", *(f"M_spot_parts_{s}" for s in SLOTS)} == set(res["materials"])
     assert len(res["images"]) == 3 + 3 + 9 and "T_blub_ORM" in res["images"]
 
 

@@ -431,7 +431,8 @@ def test_cli_smoke_run_on_the_3_material_glb(spot3_glb, tmp_path, merge, capsys,
         assert (face_slot == 0).all()
     else:  # slot k of the export holds material_names[k]; each is one input group
         slot_group = _slot_to_group(MeshData.load(out / "mesh" / "uv.npz"), spot3_glb)
-        assert obj["slots"] == [f"M_spot3_{n}" for n in MeshData.load(out / "mesh" / "uv.npz").meta["material_names"]]
+        # the input's own material names, verbatim (#21)
+        assert obj["slots"] == MeshData.load(out / "mesh" / "uv.npz").meta["material_names"]
         np.testing.assert_array_equal(slot_group[face_slot], input_group)
     with capsys.disabled():
         print(f"\n[spot3 CLI smoke, {count} set(s), 64² texture] {seconds:.1f} s")

@@ -70,6 +70,10 @@ def load_mesh(path: str | Path) -> MeshData:
         raise
     if ext == ".obj" and not file_counts.get("vn"):
         _attach_smooth_groups(parts, path)
+    elif ext in (".gltf", ".glb"):
+        for p in parts:  # glTF 2.0 §3.7.2.1: without NORMAL, clients MUST compute flat normals
+            if p["normals"] is None:
+                p["smooth_groups"] = np.zeros(len(p["faces"]), dtype=np.int64)
     mesh = _merge_parts(parts, path, warn_list)
 
     meta: dict[str, Any] = {
@@ -92,6 +96,10 @@ def load_mesh(path: str | Path) -> MeshData:
     file_order = _file_material_order(path, ext)
     names.sort(key=lambda n: file_order.index(n) if n in file_order else len(file_order))
     meta["material_names"] = names
+    # which names the artist gave (OBJ `usemtl`, glTF `materials[].name`), not trimesh's stand-ins
+    # (`material_0` for an OBJ without usemtl, our `default` for an unnamed glTF material): the
+    # export keeps those verbatim (castex.names.AssetNames.kept)
+    meta["file_material_names"] = [n for n in names if n in file_order]
     meta["nodes"] = _scene_nodes(scene)
 
     # the source images of every material slot
@@ -462,6 +470,9 @@ def _merge_parts(parts: list[dict[str, Any]], path: Path, warn_list: list[str]) 
     any_uv = any(p["uvs"] is not None for p in parts)
     all_n = all(p["normals"] is not None for p in parts)
     groups = [p.get("smooth_groups") for p in parts]
+    if not all_n and any(p["normals"] is not None for p in parts):
+        warn_list.append("only some primitives have normals; the file's normals cannot be kept: all are computed "
+                         "(flat where the file gives none, smooth elsewhere)")
     uv_faces = 0
     for p in parts:
         positions.append(p["positions"])

@@ -343,12 +343,15 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
 
     if cfg.decimate_to is not None and len(fac) > cfg.decimate_to:
         if fmat is None:
-            pos, fac, new_uvs = _decimate(pos, fac, new_uvs, cfg.decimate_to)
+            pos, fac, new_uvs, new_normals = _decimate(pos, fac, new_uvs, cfg.decimate_to, normals=new_normals)
         else:
-            pos, fac, new_uvs, fmat = _decimate_per_material(pos, fac, new_uvs, fmat, cfg.decimate_to)
+            pos, fac, new_uvs, new_normals, fmat = _decimate_per_material(pos, fac, new_uvs, fmat, cfg.decimate_to,
+                                                                          normals=new_normals)
         steps["decimate"] = {"target_faces": cfg.decimate_to, "faces_after": int(len(fac)),
-                             "uvs_kept": new_uvs is not None, "per_material": fmat is not None}
-        new_normals = None  # recomputed below by angle: creases sharper than mesh.smooth_angle_deg stay hard
+                             "uvs_kept": new_uvs is not None, "per_material": fmat is not None,
+                             "hard_edges_kept": new_normals is not None}
+        # the file's hard edges were kept fixed and normals re-averaged within each smooth patch
+        # (_decimate); without file normals they are computed below by angle
         vsrc = None  # decimation creates new vertices: no index map to the input
         report["warnings"].append("decimation changed the topology: vertex order and count are not the input's")
 
@@ -421,40 +424,59 @@ def _merge_exact(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, norma
             vsrc[keep])
 
 
-def _decimate_per_material(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, fmat: np.ndarray, target: int):
+def _decimate_per_material(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, fmat: np.ndarray, target: int,
+                           normals: np.ndarray | None = None):
     """Decimate each material's faces on their own, so every face keeps its material.
 
     Each material gets a share of ``target`` proportional to its face count. Its
     boundary (where it meets another material) is kept fixed (MeshLab's
     ``preserveboundary``: boundary vertices are never moved or collapsed), so both
     sides of a material border keep the same vertices and the surface does not crack.
-    → (positions, faces, uvs, face_materials), materials in slot order.
+    ``normals`` as for :func:`_decimate`.
+    → (positions, faces, uvs, normals, face_materials), materials in slot order.
     """
-    out_p, out_f, out_uv, out_m = [], [], [], []
+    out_p, out_f, out_uv, out_n, out_m = [], [], [], [], []
     offset = 0
     total = len(fac)
     for m in np.unique(fmat):
         sub = fac[fmat == m]
         used, local = np.unique(sub, return_inverse=True)
         share = max(int(round(target * len(sub) / total)), 1)
-        p, f, uv = _decimate(pos[used], local.reshape(-1, 3), None if uvs is None else uvs[used], share,
-                             preserve_boundary=True)
+        p, f, uv, n = _decimate(pos[used], local.reshape(-1, 3), None if uvs is None else uvs[used], share,
+                                preserve_boundary=True, normals=None if normals is None else normals[used])
         out_p.append(p)
         out_f.append(f + offset)
         out_uv.append(uv)
+        out_n.append(n)
         out_m.append(np.full(len(f), m, dtype=np.int64))
         offset += len(p)
     return (np.concatenate(out_p), np.concatenate(out_f), None if uvs is None else np.concatenate(out_uv),
-            np.concatenate(out_m))
+            None if normals is None else np.concatenate(out_n), np.concatenate(out_m))
 
 
-def _decimate(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, target: int, preserve_boundary: bool = False):
+def _decimate(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, target: int, preserve_boundary: bool = False,
+              normals: np.ndarray | None = None):
     """Quadric edge collapse to at most ``target`` faces (texture-aware when UVs exist);
-    ``preserve_boundary``: never move or collapse boundary vertices."""
+    ``preserve_boundary``: never move or collapse boundary vertices.
+
+    ``normals`` ``[V, 3]`` (the file's), without UVs: vertices are welded only where position
+    AND normal agree, so a hard edge is a boundary that MeshLab keeps fixed
+    (``preserveboundary``) and no collapse merges across it; the new normals are
+    angle-weighted within each smooth patch. With UVs the texture-aware collapse welds every
+    seam, hard edges included, and returns normals None (the caller recomputes them by angle).
+    → (positions, faces, uvs, normals or None).
+    """
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
-    if uvs is not None:
+    if normals is not None and uvs is None:
+        _, first, inverse = np.unique(np.concatenate([pos, normals], axis=1), axis=0, return_index=True,
+                                      return_inverse=True)
+        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=pos[first], face_matrix=inverse.reshape(-1)[fac].astype(np.int32)))
+        # autoclean off: its duplicate-vertex removal would weld the two sides of every hard edge
+        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target), preservenormal=True,
+                                                    preservetopology=True, preserveboundary=True, autoclean=False)
+    elif uvs is not None:
         # per-vertex UVs → per-wedge (this also sets the wedge texture index MeshLab's
         # texture-aware collapse needs), then weld the seam copies so the surface is
         # one piece and seams live in the wedges
@@ -471,11 +493,12 @@ def _decimate(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, target: 
     m = ms.current_mesh()
     p = m.vertex_matrix().astype(np.float64)
     f = m.face_matrix().astype(np.int64)
-    if uvs is None:
-        return p, f, None
+    if uvs is None:  # per smooth patch: the hard edges are apart
+        return p, f, None, None if normals is None else vertex_normals(p, f, weld=False)
     w = m.wedge_tex_coord_matrix().astype(np.float64).reshape(-1, 3, 2)
     # per-wedge UVs → per-vertex: one vertex per distinct (position index, uv)
     corners = np.concatenate([f.reshape(-1, 1).astype(np.float64), w.reshape(-1, 2)], axis=1)
     uniq, inverse = np.unique(corners, axis=0, return_inverse=True)
-    new_pos = p[uniq[:, 0].astype(np.int64)]
-    return new_pos, inverse.reshape(-1, 3).astype(np.int64), uniq[:, 1:]
+    # with UVs MeshLab's texture-aware collapse needs the seams welded (a wedge texture index is only
+    # set by transfer_vertex_to_wedge), so hard edges are welded too: normals are recomputed by angle
+    return p[uniq[:, 0].astype(np.int64)], inverse.reshape(-1, 3).astype(np.int64), uniq[:, 1:], None

@@ -24,6 +24,7 @@ last and ``export.json`` after it — a failure at any point leaves no new
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import tempfile
@@ -50,6 +51,7 @@ from . import finish_stage, start_stage
 REPORT_NAME = "export.json"
 FORMAT_ORDER = ("maps", "obj", "glb")
 STAGING_PREFIX = ".export-staging-"
+log = logging.getLogger(__name__)
 
 
 def load_maps_file(path: str | Path) -> PBRMaps:
@@ -153,7 +155,9 @@ def run(uv_mesh: Path, maps: Path, cfg: ExportConfig, out_dir: Path, *, metadata
     profile = get_profile(cfg.profile)  # an unknown profile fails before any work
     mesh = _load_mesh(uv_mesh)
     names = AssetNames.build(_asset_id(asset_id, metadata, mesh), _slot_names(mesh),
-                             cfg.names.model_dump())
+                             cfg.names.model_dump(), kept=_kept_names(mesh))
+    for note in names.warnings:
+        log.warning("%s", note)
     pbr = load_maps_file(maps)
     padded, info = prepare_maps(pbr, mesh, cfg)
     formats = set(cfg.formats)
@@ -199,7 +203,7 @@ def run(uv_mesh: Path, maps: Path, cfg: ExportConfig, out_dir: Path, *, metadata
                  {"metadata": extras, **info, "vertices": mesh.num_vertices, "faces": mesh.num_faces,
                   "asset_id": names.asset_id, "profile": profile.name, "normal_convention": profile.normal_convention,
                   "names": {"node": names.node, "mesh": names.mesh}, "materials": materials,
-                  "timings_s": timings}, config=cfg)
+                  "warnings": list(names.warnings), "timings_s": timings}, config=cfg)
     return {**outputs, "report": report_path}
 
 
@@ -217,6 +221,12 @@ def _slot_names(mesh: MeshData) -> list[str | None]:
     """One raw name per material slot (``meta["material_names"]``; missing ones None)."""
     given = list(mesh.meta.get("material_names") or [])
     return [given[i] if i < len(given) else None for i in range(mesh.num_materials)]
+
+
+def _kept_names(mesh: MeshData) -> list[str | None]:
+    """Per slot, the material name the input file gave (one of ``meta["file_material_names"]``), else None."""
+    from_file = set(mesh.meta.get("file_material_names") or [])
+    return [n if n in from_file else None for n in _slot_names(mesh)]
 
 
 def _output_names(out_dir: Path, rel: set[str], keyed: dict[str, str]) -> dict[str, Path]:
