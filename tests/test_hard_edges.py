@@ -214,18 +214,17 @@ def test_obj_material_names_come_back_verbatim(tmp_path):
                                       "vt 1 1\nusemtl Default_OBJ\nf 1/1 2/2 3/3\nusemtl None\nf 2/2 4/4 3/3\n")
     mesh = load_mesh(tmp_path / "two.obj")
     assert mesh.meta["material_names"] == ["Default_OBJ", "None"]
-    names = AssetNames.build("two", mesh.meta["material_names"], {
-        "texture": "T_{id}_{map}", "texture_slot": "T_{id}_{slot}_{map}", "material": "M_{id}",
-        "material_slot": "M_{id}_{slot}", "mesh": "SM_{id}", "node": "{id}"}, kept=_kept_names(mesh))
+    from castex.config import ExportConfig
+
+    templates = ExportConfig().names.model_dump()
+    names = AssetNames.build("two", mesh.meta["material_names"], templates, kept=_kept_names(mesh))
     assert [names.material(0), names.material(1)] == ["Default_OBJ", "None"] and not names.warnings
     (tmp_path / "bare.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     assert _kept_names(load_mesh(tmp_path / "bare.obj")) == [None]  # trimesh's `material_0` is not the artist's
     long = "Ä" * 40  # 80 UTF-8 bytes: Blender would cut it
     cut = keep_name(long)
     assert len(cut.encode()) <= 63 and cut.startswith("Ä" * 28) and keep_name("Material.001 (copy)") == "Material.001 (copy)"
-    built = AssetNames.build("x", [long], {"texture": "T_{id}_{map}", "texture_slot": "T_{id}_{slot}_{map}",
-                                           "material": "M_{id}", "material_slot": "M_{id}_{slot}", "mesh": "SM_{id}",
-                                           "node": "{id}"}, kept=[long])
+    built = AssetNames.build("x", [long], templates, kept=[long])
     assert built.material(0) == cut and len(built.warnings) == 1 and repr(long) in built.warnings[0]
 
 
@@ -233,7 +232,6 @@ def test_decimation_never_merges_across_hard_edges():
     """A finely tessellated flat-shaded box (the file's normals: one per side, no UVs) decimated to a quarter: every
     corner normal still equals its face's normal, i.e. no collapse smoothed or moved a hard edge. (With UVs MeshLab's
     texture-aware collapse welds the seams, hard edges too: not covered, see README.)"""
-    with_uvs = False
     import trimesh
 
     from castex.mesh.process import split_by_corner_normals
@@ -243,8 +241,7 @@ def test_decimation_never_merges_across_hard_edges():
         cube = cube.subdivide()  # 768 faces, planar sides
     faces, src, normals = split_by_corner_normals(cube.faces, corner_normals(cube.vertices, cube.faces, angle_deg=1))
     pos = cube.vertices[src]
-    uvs = (pos[:, [0, 1]] + pos[:, [2, 2]] * 0.3 + 1.0) / 3.0 if with_uvs else None
-    mesh = MeshData(positions=pos, faces=faces, uvs=uvs, normals=normals)
+    mesh = MeshData(positions=pos, faces=faces, normals=normals)
     out, rep = preprocess_mesh(mesh, MeshConfig(decimate_to=200))
     assert out.num_faces <= 200 and rep["steps"]["decimate"]["hard_edges_kept"]
     assert max_corner_angle_deg(out.positions, out.normals, out.faces) < 1e-6
