@@ -350,7 +350,12 @@ def test_material_node_uses_each_materials_base_colour(spot3_stage_inputs, tmp_p
         assert tile.encoded["kd"].shape == (16, 16, 3)
         assert (tile.encoded["kd"].reshape(-1, 3) == torch.tensor(SPOT3_COLOURS[m], dtype=torch.uint8)).all()
     report = json.loads(Path(written["report"]).read_text())
-    assert report["imported"] == ["kd"] and any("(material spot3_m0)" in m for m in report["defaulted"])
+    # glTF materials: roughness/metallic start from each material's factors (spec default 1), no normal map = flat
+    assert report["imported"] == ["kd", "roughness", "metallic", "normal"] and report["defaulted"] == []
+    params = report["material_params"]
+    for m, tile in enumerate(split_material_maps(maps, 3)):
+        assert (tile.roughness == params[m]["roughness_factor"]).all()
+        assert (tile.metallic == params[m]["metallic_factor"]).all()
 
 
 def test_refine_from_an_asset_refuses_merge_materials(spot3_glb):
