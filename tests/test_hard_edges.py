@@ -195,11 +195,20 @@ def test_cli_smoke_flat_height_field(tmp_path, variant, gltf_validate, bpy_pytho
     assert max_corner_angle_deg(exported.positions, exported.normals, exported.faces) < 1.0
     (rep,) = gltf_validate(out / "asset.glb")
     assert rep["numErrors"] == 0 and rep["numWarnings"] == 0, json.dumps(rep["messages"], indent=1)[:3000]
+    # Blender's reading of the output against the input file's own corners (face normals; Blender is Z-up:
+    # (x, y, z) → (x, −z, y)), 1e-5; and against Blender's reading of the input: positions 1e-5, normals 1e-5 where
+    # Blender computes them (s off) — Blender stores an OBJ's vn as custom normals encoded relative to its own smooth
+    # normal of the welded input (measured up to 6.0e-3 off the file's vn here), so 1e-2 there
+    _, pos, _ = height_field(variant)
+    fn = face_normals(pos, faces)
+    file_corners = np.concatenate([pos[faces].reshape(-1, 3), np.repeat(fn, 3, axis=0)], axis=1)[:, [0, 2, 1, 3, 5, 4]]
+    file_corners[:, [1, 4]] *= -1
     before = blender_corners(bpy_python, tmp_path, src)
     for result in (out / "asset.glb", out / "asset.obj"):
         after = blender_corners(bpy_python, tmp_path, result)
-        assert [o["type"] for o in after] == [o["type"] for o in before]
-        assert_same_corners(before, after)
+        assert [o["type"] for o in after] == [o["type"] for o in before] == ["MESH"]
+        assert_same_corners([{"type": "MESH", "corners": file_corners}], after)
+        assert_same_corners(before, after, tol=1e-5 if variant == "s_off" else 1e-2)
 
 
 # ----------------------------------------------------------------- names (#21 item 4)
@@ -259,3 +268,26 @@ def test_refine_of_a_castex_asset_keeps_its_id(tmp_path):
     assert source_asset_id(tmp_path / "asset.glb") == "rock_07"
     (tmp_path / "other.glb").write_bytes(pack_glb({"asset": {"version": "2.0"}}, b""))
     assert source_asset_id(tmp_path / "other.glb") is None and source_asset_id(tmp_path / "none.obj") is None
+
+
+def test_partial_uv_obj_is_decided_per_material(tmp_path):
+    """#21: a material with UVs keeps them although another has none (was: every UV dropped, "0 of N faces")."""
+    (tmp_path / "part.mtl").write_text("newmtl withuv\nKd 1 1 1\nnewmtl nouv\nKd 1 1 1\n")
+    lines = ["mtllib part.mtl", "v 0 0 0", "v 1 0 0", "v 1 1 0", "v 0 1 0", "v 2 0 0", "v 2 1 0",
+             "vt 0.1 0.1", "vt 0.9 0.1", "vt 0.9 0.9", "vt 0.1 0.9",
+             "usemtl withuv", "f 1/1 2/2 3/3", "f 1/1 3/3 4/4", "usemtl nouv", "f 2 5 6", "f 2 6 3"]
+    (tmp_path / "part.obj").write_text("\n".join(lines) + "\n")
+    loaded = load_mesh(tmp_path / "part.obj")
+    assert loaded.meta["uvs_partial"] and loaded.meta["uv_faces"] == 2
+    assert any("only 2 of 4 faces have UVs" in w and "'nouv'" in w for w in loaded.meta["warnings"])
+    mesh, _ = preprocess_mesh(loaded, MeshConfig())
+    out, rep = unwrap_mesh(mesh, UnwrapConfig(mode="auto"), 64)
+    by_name = {e["name"]: e for e in rep["materials"]}
+    assert by_name["withuv"]["uv_source"] == "input"
+    assert by_name["nouv"]["uv_source"] == "xatlas"
+    assert by_name["nouv"]["why"] == ["no UVs on every face (0 of 2 faces have UVs)"]
+    slot = loaded.meta["material_names"].index("withuv")
+    kept = out.uvs[out.faces[out.face_materials == slot]]
+    np.testing.assert_allclose(np.sort(kept.reshape(-1, 2), axis=0),
+                               np.sort(np.array([[.1, .1], [.9, .1], [.9, .9], [.1, .1], [.9, .9], [.1, .9]]), axis=0))
+    assert np.isfinite(out.uvs).all()
