@@ -350,7 +350,12 @@ def test_material_node_uses_each_materials_base_colour(spot3_stage_inputs, tmp_p
         assert tile.encoded["kd"].shape == (16, 16, 3)
         assert (tile.encoded["kd"].reshape(-1, 3) == torch.tensor(SPOT3_COLOURS[m], dtype=torch.uint8)).all()
     report = json.loads(Path(written["report"]).read_text())
-    assert report["imported"] == ["kd"] and any("(material spot3_m0)" in m for m in report["defaulted"])
+    # glTF materials: roughness/metallic start from each material's factors (spec default 1), no normal map = flat
+    assert report["imported"] == ["kd", "roughness", "metallic", "normal"] and report["defaulted"] == []
+    params = report["material_params"]
+    for m, tile in enumerate(split_material_maps(maps, 3)):
+        assert (tile.roughness == params[m]["roughness_factor"]).all()
+        assert (tile.metallic == params[m]["metallic_factor"]).all()
 
 
 def test_refine_from_an_asset_refuses_merge_materials(spot3_glb):
@@ -431,7 +436,8 @@ def test_cli_smoke_run_on_the_3_material_glb(spot3_glb, tmp_path, merge, capsys,
         assert (face_slot == 0).all()
     else:  # slot k of the export holds material_names[k]; each is one input group
         slot_group = _slot_to_group(MeshData.load(out / "mesh" / "uv.npz"), spot3_glb)
-        assert obj["slots"] == [f"M_spot3_{n}" for n in MeshData.load(out / "mesh" / "uv.npz").meta["material_names"]]
+        # the input's own material names, verbatim (#21)
+        assert obj["slots"] == MeshData.load(out / "mesh" / "uv.npz").meta["material_names"]
         np.testing.assert_array_equal(slot_group[face_slot], input_group)
     with capsys.disabled():
         print(f"\n[spot3 CLI smoke, {count} set(s), 64² texture] {seconds:.1f} s")

@@ -68,6 +68,12 @@ def load_mesh(path: str | Path) -> MeshData:
                 path=path, hint="re-export the mesh",
             ) from None
         raise
+    if ext == ".obj" and not file_counts.get("vn"):
+        _attach_smooth_groups(parts, path)
+    elif ext in (".gltf", ".glb"):
+        for p in parts:  # glTF 2.0 §3.7.2.1: without NORMAL, clients MUST compute flat normals
+            if p["normals"] is None:
+                p["smooth_groups"] = np.zeros(len(p["faces"]), dtype=np.int64)
     mesh = _merge_parts(parts, path, warn_list)
 
     meta: dict[str, Any] = {
@@ -79,6 +85,8 @@ def load_mesh(path: str | Path) -> MeshData:
         "uv_faces": mesh.meta.pop("uv_faces"),
         "warnings": warn_list,
     }
+    if mesh.meta.get("uvs_partial"):
+        meta["uvs_partial"] = True
     # distinct materials (several primitives may share one), in the file's order: an OBJ's
     # first `usemtl` of each, a glTF's materials array (trimesh reorders the parts)
     names: list[str] = []
@@ -88,6 +96,10 @@ def load_mesh(path: str | Path) -> MeshData:
     file_order = _file_material_order(path, ext)
     names.sort(key=lambda n: file_order.index(n) if n in file_order else len(file_order))
     meta["material_names"] = names
+    # which names the artist gave (OBJ `usemtl`, glTF `materials[].name`), not trimesh's stand-ins
+    # (`material_0` for an OBJ without usemtl, our `default` for an unnamed glTF material): the
+    # export keeps those verbatim (castex.names.AssetNames.kept)
+    meta["file_material_names"] = [n for n in names if n in file_order]
     meta["nodes"] = _scene_nodes(scene)
 
     # the source images of every material slot
@@ -110,6 +122,11 @@ def load_mesh(path: str | Path) -> MeshData:
             for slot, image in _gltf_declared_textures(path).items():
                 if slot not in loaded_slots:
                     warn_list.append(f"{slot} texture {image!r} is declared but could not be loaded; continuing without it")
+    meta["material_params"] = _material_params(path, ext, names, warn_list)
+    uvs = _apply_texture_transforms(mesh.uvs, mesh.faces, meta["material_ranges"], names, meta["material_params"])
+    if ext == ".obj":  # the MTL's maps, as the glTF reader lists a material's textures
+        for m, params in enumerate(meta["material_params"]):
+            params["textures"] = sorted(sets[m]) if params.get("declared") else []
     face_materials = None
     if len(names) > 1:
         face_materials = np.concatenate([np.full(len(p["faces"]), names.index(p["material"]), dtype=np.int64)
@@ -125,9 +142,9 @@ def load_mesh(path: str | Path) -> MeshData:
     for w in warn_list:
         log.warning("%s: %s", path, w)
     return MeshData(
-        positions=mesh.positions, faces=mesh.faces, uvs=mesh.uvs, normals=mesh.normals,
+        positions=mesh.positions, faces=mesh.faces, uvs=uvs, normals=mesh.normals,
         textures=sets[0] if single else {}, meta=meta, face_materials=face_materials,
-        material_textures=[] if single else sets,
+        material_textures=[] if single else sets, smooth_groups=mesh.smooth_groups,
     )
 
 
@@ -278,6 +295,52 @@ def _scene_parts(scene, path: Path) -> list[dict[str, Any]]:
     return parts
 
 
+def _obj_smooth_groups(path: Path) -> dict[frozenset, int] | None:
+    """An OBJ's smoothing group per triangle: ``{frozenset of the 3 corner positions: group}``, None without ``s`` lines.
+
+    Hand-written because trimesh ignores ``s``. ``s off`` / ``s 0`` is group 0 (flat); the faces
+    before the first ``s`` line are smooth (group 1, what Blender's importer does). Polygons are
+    fan-triangulated as trimesh does, and triangles are matched to trimesh's by their corner
+    positions (parsed with the same ``float``), whatever order trimesh puts the faces in.
+    """
+    verts: list[tuple[float, float, float]] = []
+    out: dict[frozenset, int] = {}
+    group, seen = 1, False
+    with open(path, "rb") as f:
+        for line in f:
+            if line.startswith(b"v "):
+                tok = line.split()
+                verts.append((float(tok[1]), float(tok[2]), float(tok[3])))
+            elif line.startswith(b"s ") or line.strip() == b"s":
+                seen = True
+                arg = line[1:].strip().lower()
+                group = 0 if arg in (b"", b"off", b"0") else (int(arg) if arg.isdigit() else 1)
+            elif line.startswith(b"f "):
+                idx = []
+                for corner in line.split()[1:]:
+                    i = int(corner.split(b"/")[0])
+                    idx.append(i - 1 if i > 0 else len(verts) + i)
+                for k in range(1, len(idx) - 1):
+                    try:
+                        out[frozenset((verts[idx[0]], verts[idx[k]], verts[idx[k + 1]]))] = group
+                    except IndexError:
+                        continue
+    return out if seen else None
+
+
+def _attach_smooth_groups(parts: list[dict[str, Any]], path: Path) -> None:
+    """Set each part's ``smooth_groups`` ``[F]`` from the OBJ's ``s`` lines (unmatched faces: smooth)."""
+    try:
+        table = _obj_smooth_groups(path)
+    except (ValueError, IndexError):  # malformed lines: trimesh's own reading stands, smooth by angle
+        return
+    if table is None:
+        return
+    for p in parts:
+        tri = p["positions"][p["faces"]]
+        p["smooth_groups"] = np.array([table.get(frozenset(map(tuple, t.tolist())), 1) for t in tri], dtype=np.int64)
+
+
 def _has_file_normals(geom) -> bool:
     # trimesh keeps normals read from the file in its cache; computed ones appear only on access
     cache = getattr(geom, "_cache", None)
@@ -397,10 +460,190 @@ def _gltf_material_textures(path: Path) -> dict[str, dict[str, np.ndarray]]:
         slots = {}
         for slot, ref in (("base_color", pbr.get("baseColorTexture")),
                           ("metallic_roughness", pbr.get("metallicRoughnessTexture")),
-                          ("normal", mat.get("normalTexture"))):
+                          ("normal", mat.get("normalTexture")), ("emissive", mat.get("emissiveTexture")),
+                          ("occlusion", mat.get("occlusionTexture"))):
             if isinstance(ref, dict) and (img := image(ref)) is not None:
                 slots[slot] = img
         out[name] = slots
+    return out
+
+
+# --------------------------------------------------------------------------- material parameters
+# What castex keeps of a material besides its images (castex.materials.MaterialParams documents the fields).
+_GLTF_KEPT_EXTENSIONS = ("KHR_texture_transform",)
+
+
+def _material_params(path: Path, ext: str, names: list[str], warn_list: list[str]) -> list[dict[str, Any]]:
+    """One :func:`castex.materials.default_params`-shaped dict per slot ``names[m]``: the file's factors, flags,
+    texture transform and the features castex ignores (all of them named in ONE warning appended to ``warn_list``)."""
+    from .material_params import default_params
+
+    if ext in (".gltf", ".glb"):
+        params, ignored = _gltf_material_params(path, names)
+    elif ext == ".obj":
+        params, ignored = _obj_material_params(path, names)
+    else:
+        params, ignored = [default_params(n, declared=False) for n in names], []
+    if ignored:
+        warn_list.append("material features castex cannot represent: " + "; ".join(ignored))
+    return params
+
+
+def _number(value, default: float) -> float:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value) \
+        else default
+
+
+def _numbers(value, default: list[float]) -> list[float]:
+    if isinstance(value, list) and len(value) == len(default):
+        return [_number(v, d) for v, d in zip(value, default)]
+    return list(default)
+
+
+def _gltf_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, Any]], list[str]]:
+    """glTF materials → params per slot (matched by unique name, or the only material), + what is ignored."""
+    from .material_params import default_params
+
+    doc = _gltf_json(path)
+    materials = [m for m in doc.get("materials", []) or [] if isinstance(m, dict)]
+    file_names = [str(m.get("name") or "") for m in materials]
+    ignored: list[str] = []
+    out = []
+    for name in names:
+        if file_names.count(name) == 1:
+            mat = materials[file_names.index(name)]
+        elif len(materials) == 1:
+            mat = materials[0]
+        else:  # no material (glTF's default material) or an ambiguous name
+            out.append(default_params(name, declared=bool(materials)))
+            continue
+        p = default_params(name)
+        pbr = mat.get("pbrMetallicRoughness", {}) or {}
+        p["base_color_factor"] = _numbers(pbr.get("baseColorFactor"), p["base_color_factor"])
+        p["metallic_factor"] = _number(pbr.get("metallicFactor"), 1.0)
+        p["roughness_factor"] = _number(pbr.get("roughnessFactor"), 1.0)
+        p["emissive_factor"] = _numbers(mat.get("emissiveFactor"), p["emissive_factor"])
+        if mat.get("alphaMode") in ("OPAQUE", "MASK", "BLEND"):
+            p["alpha_mode"] = mat["alphaMode"]
+        p["alpha_cutoff"] = _number(mat.get("alphaCutoff"), 0.5)
+        p["double_sided"] = mat.get("doubleSided") is True
+        refs = {"base_color": pbr.get("baseColorTexture"), "metallic_roughness": pbr.get("metallicRoughnessTexture"),
+                "normal": mat.get("normalTexture"), "emissive": mat.get("emissiveTexture"),
+                "occlusion": mat.get("occlusionTexture")}
+        refs = {k: r for k, r in refs.items() if isinstance(r, dict)}
+        p["textures"] = sorted(refs)
+        if "normal" in refs:
+            p["normal_scale"] = _number(refs["normal"].get("scale"), 1.0)
+        if "occlusion" in refs:
+            p["occlusion_strength"] = _number(refs["occlusion"].get("strength"), 1.0)
+        sets = {k: int(_number(r.get("texCoord"), 0)) for k, r in refs.items()}
+        if any(sets.values()):
+            ignored.append(f"material {name!r}: texCoord {sorted(set(sets.values()))} (castex reads TEXCOORD_0 only; "
+                           "TEXCOORD_0 is used)")
+        transforms = {k: (r.get("extensions") or {}).get("KHR_texture_transform") for k, r in refs.items()}
+        transforms = {k: t for k, t in transforms.items() if isinstance(t, dict)}
+        if transforms:
+            first = transforms.get("base_color", next(iter(transforms.values())))
+            t = {"offset": _numbers(first.get("offset"), [0.0, 0.0]), "rotation": _number(first.get("rotation"), 0.0),
+                 "scale": _numbers(first.get("scale"), [1.0, 1.0])}
+            if len(transforms) < len(refs) or any(x != first for x in transforms.values()):
+                ignored.append(f"material {name!r}: KHR_texture_transform differs between its textures (the "
+                               f"{next(k for k, x in transforms.items() if x is first)} texture's is used for all)")
+            if "texCoord" in first:
+                ignored.append(f"material {name!r}: KHR_texture_transform texCoord override")
+            p["texture_transform"] = t
+        for ext_name in sorted((mat.get("extensions") or {})):
+            ignored.append(f"material {name!r}: {ext_name} ignored")
+        out.append(p)
+    attributes = {a for mesh in doc.get("meshes", []) or [] if isinstance(mesh, dict)
+                  for prim in mesh.get("primitives", []) or [] if isinstance(prim, dict)
+                  for a in (prim.get("attributes") or {})}
+    for a in sorted(attributes):
+        if a.startswith("COLOR_"):
+            ignored.append(f"{a} vertex colours ignored")
+        elif a.startswith("TEXCOORD_") and a != "TEXCOORD_0":
+            ignored.append(f"{a} UV set dropped (castex keeps TEXCOORD_0)")
+    return out, ignored
+
+
+def _obj_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, Any]], list[str]]:
+    """MTL ``Kd`` / ``Ks`` / ``Pr`` / ``Pm`` / ``d`` (``Tr`` = 1 - d) constants → params per slot."""
+    from .material_params import default_params
+
+    found: dict[str, dict[str, Any]] = {}
+    ignored: list[str] = []
+    root = path.parent
+    for mtl_name in _mtllib_names(path):
+        mtl_path = resolve_inside(root, mtl_name, referrer=path, what="material library")
+        if not mtl_path.is_file():
+            continue
+        current = None
+        for mat, slots in _mtl_maps(mtl_path).items():
+            found.setdefault(mat, {})["maps"] = slots
+        for line in mtl_path.read_text(encoding="utf-8", errors="replace").splitlines():
+            tokens = line.strip().split()
+            if not tokens or tokens[0].startswith("#"):
+                continue
+            key = tokens[0].lower()
+            if key == "newmtl":
+                current = found.setdefault(" ".join(tokens[1:]), {})
+            elif current is not None and key in ("kd", "ks", "pr", "pm", "d", "tr", "ke") and len(tokens) > 1:
+                values = [float(t) for t in tokens[1:4] if _is_number(t)]
+                if values:
+                    current[key] = values
+            elif current is not None and key in ("map_ke", "map_d", "map_ks", "pc", "ps", "map_ps", "aniso"):
+                ignored.append(f"MTL {tokens[0]} ignored")
+    out = []
+    for name in names:
+        mtl = found.get(name)
+        if mtl is None:
+            out.append(default_params(name, declared=False))
+            continue
+        # MTL constants stand for a map only where the MTL has no map for it (a map_Kd is not multiplied by Kd:
+        # Blender's importer and most exporters, which write `Kd 0.8` beside a map, mean it so); a map with
+        # neither starts from texture.init_* as before
+        p = default_params(name)
+        maps = mtl.get("maps", {})
+        p["metallic_factor"] = p["roughness_factor"] = None
+        kd = mtl.get("kd")
+        if kd is not None or "base_color" in maps:
+            rgb = [1.0, 1.0, 1.0] if "base_color" in maps or kd is None else ((kd * 3)[:3] if len(kd) == 1 else kd[:3])
+            alpha = mtl["d"][0] if "d" in mtl else (1.0 - mtl["tr"][0] if "tr" in mtl else 1.0)
+            p["base_color_factor"] = [*map(float, rgb), float(np.clip(alpha, 0.0, 1.0))]
+            if p["base_color_factor"][3] < 1.0:
+                p["alpha_mode"] = "BLEND"
+        else:
+            p["base_color_factor"] = None
+        if "pr" in mtl or "roughness" in maps:
+            p["roughness_factor"] = 1.0 if "roughness" in maps else float(np.clip(mtl["pr"][0], 0.0, 1.0))
+        if "pm" in mtl or "metallic" in maps:
+            p["metallic_factor"] = 1.0 if "metallic" in maps else float(np.clip(mtl["pm"][0], 0.0, 1.0))
+        if "ks" in mtl:
+            ks = mtl["ks"]
+            p["specular"] = (ks * 3)[:3] if len(ks) == 1 else ks[:3]
+        if "ke" in mtl:
+            ke = mtl["ke"]
+            p["emissive_factor"] = (ke * 3)[:3] if len(ke) == 1 else ke[:3]
+        p["mtl_keys"] = sorted(k for k in mtl if k != "maps")
+        out.append(p)
+    return out, sorted(set(ignored))
+
+
+def _apply_texture_transforms(uvs: np.ndarray | None, faces: np.ndarray, ranges: list[dict[str, Any]],
+                              names: list[str], params: list[dict[str, Any]]) -> np.ndarray | None:
+    """UVs ``[V, 2]`` (OBJ convention) with each material's ``KHR_texture_transform`` applied to its vertices, so
+    castex trains on the UVs the textures are sampled at; the GLB export writes the inverse back with the
+    extension (:func:`castex.materials.texture_transform_matrix`)."""
+    from .material_params import apply_uv_transform
+
+    if uvs is None or not any(p.get("texture_transform") for p in params):
+        return uvs
+    out = uvs.copy()
+    for r in ranges:
+        t = params[names.index(r["material"])].get("texture_transform") if r["material"] in names else None
+        if t:
+            idx = np.unique(faces[r["start"]:r["start"] + r["count"]].reshape(-1))
+            out[idx] = apply_uv_transform(uvs[idx], t)
     return out
 
 
@@ -411,21 +654,27 @@ def _merge_parts(parts: list[dict[str, Any]], path: Path, warn_list: list[str]) 
     all_uv = all(p["uvs"] is not None for p in parts)
     any_uv = any(p["uvs"] is not None for p in parts)
     all_n = all(p["normals"] is not None for p in parts)
+    groups = [p.get("smooth_groups") for p in parts]
+    if not all_n and any(p["normals"] is not None for p in parts):
+        warn_list.append("only some primitives have normals; the file's normals cannot be kept: all are computed "
+                         "(flat where the file gives none, smooth elsewhere)")
     uv_faces = 0
     for p in parts:
         positions.append(p["positions"])
         faces.append(p["faces"] + offset)
         if p["uvs"] is not None:
             uv_faces += len(p["faces"])
-        if all_uv:
-            uvs.append(p["uvs"])
+        if any_uv:  # a part without UVs gets NaN rows: the unwrap stage decides per material
+            uvs.append(p["uvs"] if p["uvs"] is not None else np.full((len(p["positions"]), 2), np.nan))
         if all_n:
             normals.append(p["normals"])
         ranges.append({"material": p["material"], "start": face_start, "count": int(len(p["faces"]))})
         offset += len(p["positions"])
         face_start += len(p["faces"])
     if any_uv and not all_uv:
-        warn_list.append(f"only {uv_faces} of {face_start} faces have UVs; the input UVs cannot be kept")
+        missing = sorted({p["material"] for p in parts if p["uvs"] is None})
+        warn_list.append(f"only {uv_faces} of {face_start} faces have UVs (none on material(s) "
+                         f"{', '.join(map(repr, missing))}); faces without UVs are unwrapped")
     pos = np.concatenate(positions)
     fac = np.concatenate(faces)
     bad = ~np.isfinite(pos).all(axis=1)
@@ -441,9 +690,13 @@ def _merge_parts(parts: list[dict[str, Any]], path: Path, warn_list: list[str]) 
                          hint="the mesh has no surface to texture; check the export (collapsed or flattened geometry)")
     mesh = MeshData(
         positions=pos, faces=fac,
-        uvs=np.concatenate(uvs) if all_uv else None,
+        uvs=np.concatenate(uvs) if any_uv else None,
         normals=np.concatenate(normals) if all_n else None,
+        smooth_groups=None if all(g is None for g in groups) else np.concatenate(
+            [g if g is not None else np.ones(len(p["faces"]), dtype=np.int64) for g, p in zip(groups, parts)]),
     )
+    if any_uv and not all_uv:
+        mesh.meta["uvs_partial"] = True  # NaN rows mark vertices without UVs (not bad input UVs)
     mesh.meta["material_ranges"] = ranges
     mesh.meta["uv_faces"] = int(uv_faces)
     return mesh
@@ -518,7 +771,8 @@ def _gltf_declared_textures(path: Path) -> dict[str, str]:
         pbr = mat.get("pbrMetallicRoughness", {})
         for slot, ref in (("base_color", pbr.get("baseColorTexture")),
                           ("metallic_roughness", pbr.get("metallicRoughnessTexture")),
-                          ("normal", mat.get("normalTexture"))):
+                          ("normal", mat.get("normalTexture")), ("emissive", mat.get("emissiveTexture")),
+                          ("occlusion", mat.get("occlusionTexture"))):
             if ref is not None:
                 out.setdefault(slot, name(ref))
     return out
