@@ -450,6 +450,15 @@ def config_show(
     typer.echo(resolve_config(preset, **overrides_from_strings(overrides)).to_yaml(), nl=False)
 
 
+@config_app.command("presets")
+@friendly_errors
+def config_presets() -> None:
+    """List the built-in presets, one name a line (what --preset accepts besides a YAML file)."""
+    from .config import available_presets
+
+    typer.echo("\n".join(available_presets()))
+
+
 def main() -> None:  # pragma: no cover - console entry
     import gc
 

@@ -1,0 +1,1 @@
+"""Front ends that drive castex from other applications (no torch imports here)."""
