@@ -129,7 +129,16 @@ def run(action: dict) -> dict:
     prefs.run_via = action.get("run_via", "EXECUTABLE")
     if "prefect_api_url" in action:
         prefs.prefect_api_url = action["prefect_api_url"]
-    selected = build_scene(action["scene"])
+    if action["scene"] == "keep":  # press again on the scene as the last action left it
+        selected = [o.name for o in bpy.context.selected_objects]
+    elif action["scene"] == "restore":  # put every backup material back in its slot (the undo a user would do)
+        selected = [o.name for o in bpy.context.selected_objects]
+        for name in selected:
+            for slot in bpy.data.objects[name].material_slots:
+                if slot.material is not None and slot.material.get("castex_backup"):
+                    slot.material = bpy.data.materials[slot.material["castex_backup"]]
+    else:
+        selected = build_scene(action["scene"])
     s = bpy.context.scene.castex
     out = {"preset_items": [i[0] for i in addon._preset_items(s, bpy.context)],
            "profile_items": [i[0] for i in addon._profile_items(s, bpy.context)]}

@@ -205,20 +205,22 @@ class CASTEX_OT_texture_selected(bpy.types.Operator):
             _export_selection(self.objects, Path(tmp))
             job = cache / settings.key(_sha256(Path(tmp)))
             job.mkdir(exist_ok=True)
-            os.replace(tmp, job / "input.glb")
+            # castex names the exported materials and maps after the file's stem (M_<name>, T_<name>_…)
+            glb = job / f"{bpy.path.clean_name(self.objects[0].name)}.glb"
+            os.replace(tmp, glb)
         finally:
             Path(tmp).unlink(missing_ok=True)
         self.job_dir, self.run_dir, self.settings = job, job / "run", settings
         LAST.clear()
         LAST.update(job_dir=str(job), run_dir=str(self.run_dir), status="running")
         if prefs.run_via == "EXECUTABLE":
-            argv = command + settings.cli_args(job / "input.glb", self.run_dir)
+            argv = command + settings.cli_args(glb, self.run_dir)
             self.job = runner.LocalJob(argv, job / "castex.log", job)
         else:
             if settings.mode != "texture":
                 return ("error: mode: refine has no Prefect deployment in castex's prefect.yaml; "
                         "run it with the castex executable")
-            params = {"mesh": str(job / "input.glb"), "prompt": settings.prompt, "out": str(self.run_dir),
+            params = {"mesh": str(glb), "prompt": settings.prompt, "out": str(self.run_dir),
                       "preset": settings.preset, "overrides": settings.set_overrides(), "resume": True}
             self.job = runner.PrefectJob(prefs.prefect_api_url, prefs.deployment, params)
             LAST["flow_run_id"] = self.job.flow_run_id
