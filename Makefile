@@ -4,7 +4,7 @@
 #   make test  installs everything the test suite drives (scripts/setup.sh: apt, npm, bpy),
 #              then runs it with --require-tools: a tool that set-up should have installed
 #              and that is missing FAILS its tests instead of skipping them.
-.PHONY: setup demo test
+.PHONY: setup demo test blender-addon
 
 PYTHON ?= python
 
@@ -19,3 +19,7 @@ demo:
 
 test: setup
 	$(PYTHON) -m pytest -q --require-tools
+
+# The Blender extension zip (dist/castex_blender-<version>.zip; docs/blender.md).
+blender-addon:
+	$(PYTHON) -m castex.integrations.blender build -o dist

@@ -1,0 +1,106 @@
+"""The add-on's bpy-free half (integrations/blender/castex_blender/runner.py) and its CLI/make hooks, fast."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def runner():
+    path = REPO / "integrations" / "blender" / "castex_blender" / "runner.py"
+    spec = importlib.util.spec_from_file_location("castex_blender_runner", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cli_args_carry_every_panel_choice(runner, tmp_path):
+    s = runner.Settings(prompt="a crate", preset="smoke", mode="texture", texture_size=512, seed=7,
+                        maps=("albedo", "normal"), export_profile="blender", overrides=("stage_1.steps=3",))
+    args = s.cli_args(tmp_path / "x.glb", tmp_path / "run")
+    assert args[:7] == ["texture", str(tmp_path / "x.glb"), "a crate", "-o", str(tmp_path / "run"), "--preset", "smoke"]
+    sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
+    assert sets == ["unwrap.mode=keep", "seed=7", "export.profile=blender", "texture.size=512",
+                    "stage_1.train_maps=[kd, normal]", "stage_2.train_maps=[kd, normal]", "stage_1.steps=3"]
+    refine = runner.Settings(prompt="p", mode="refine", texture_size=256, maps=("roughness",))
+    sets = refine.set_overrides()
+    assert "texture.resize_inputs=true" in sets and "stage_2.train_maps=[roughness]" in sets
+    assert not any(v.startswith("stage_1.") for v in sets)
+
+
+def test_castex_accepts_the_overrides_the_addon_writes(runner, tmp_path):
+    """castex itself resolves the add-on's --set strings (`castex config show` exits 0 and reflects them)."""
+    s = runner.Settings(prompt="p", preset="smoke", seed=3, maps=("albedo", "metallic"), texture_size=128)
+    argv = [sys.executable, "-m", "castex.cli", "config", "show", "--preset", "smoke"]
+    for v in s.set_overrides():
+        argv += ["--set", v]
+    out = subprocess.run(argv, capture_output=True, text=True, cwd=REPO, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert out.returncode == 0, out.stderr
+    import yaml
+
+    cfg = yaml.safe_load(out.stdout)
+    assert cfg["seed"] == 3 and cfg["texture"]["size"] == 128 and cfg["unwrap"]["mode"] == "keep"
+    assert cfg["stage_1"]["train_maps"] == ["kd", "metallic"] == cfg["stage_2"]["train_maps"]
+
+
+def test_no_maps_is_refused(runner, tmp_path):
+    with pytest.raises(runner.JobError, match="maps to train"):
+        runner.Settings(prompt="p", maps=()).cli_args(tmp_path / "a.glb", tmp_path / "r")
+
+
+def test_job_key_changes_with_any_input(runner):
+    a = runner.Settings(prompt="a crate")
+    assert a.key("0" * 64) == runner.Settings(prompt="a crate").key("0" * 64)
+    assert a.key("0" * 64) != a.key("1" * 64)
+    assert a.key("0" * 64) != runner.Settings(prompt="a crate", seed=1).key("0" * 64)
+
+
+def test_progress_reads_tqdm_bars_and_progress_log_lines(runner):
+    p = runner.Progress()
+    p.feed("stage_1:   0%|          | 0/12 [00:00<?, ?it/s]\rstage_1:  42%|████▏     | 5/12 [00:02<00:04]\r")
+    assert (p.stage, p.step, p.total) == ("stage_1", 5, 12) and p.first_step == {"stage_1": 0}
+    assert p.fraction() == pytest.approx(0.5 * 5 / 12)
+    p.feed("12:00:01 INFO castex.optimize stage_2: resuming from checkpoint at step 4/8\n"
+           "stage_2 step 6/8 (75%) loss 1.2 t 300 ETA 0m02s\n")
+    assert p.resumed == {"stage_2": 4} and (p.stage, p.step) == ("stage_2", 6)
+    assert p.fraction() == pytest.approx(0.5 + 0.5 * 6 / 8)
+    assert runner.error_line("noise\nerror: prompt: is empty; give one\n") == "error: prompt: is empty; give one"
+
+
+def test_find_castex(runner, tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(runner.JobError, match="no `castex` on PATH"):
+        runner.find_castex("")
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    exe = venv / "bin" / "castex"
+    exe.write_text("#!/bin/sh\n")
+    exe.chmod(0o755)
+    assert runner.find_castex(str(venv)) == [str(exe)] == runner.find_castex(str(exe))
+    with pytest.raises(runner.JobError, match="does not exist"):
+        runner.find_castex(str(tmp_path / "missing"))
+
+
+def test_config_presets_lists_the_registry():
+    from castex.config import available_presets
+
+    out = subprocess.run([sys.executable, "-m", "castex.cli", "config", "presets"], capture_output=True, text=True,
+                         cwd=REPO, timeout=60, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert out.returncode == 0 and out.stdout.split() == available_presets()
+    assert "smoke" in out.stdout.split()
+
+
+def test_make_blender_addon_builds_the_zip():
+    from test_make import _dry_run
+
+    assert _dry_run("blender-addon") == ["python -m castex.integrations.blender build -o dist"]
