@@ -47,11 +47,24 @@ def addon_zip(tmp_path_factory) -> Path:
     return Path(proc.stdout.strip())
 
 
-def castex_wrapper(root: Path, tiny_cache: Path) -> Path:
+@pytest.fixture(scope="module")
+def prefect_server(tmp_path_factory):
+    """One real Prefect server for the module: castex's runs report there (no ephemeral server per run,
+    which costs tens of seconds on a loaded machine) and the Prefect-mode test deploys to it."""
+    from prefect_helpers import PrefectServer
+
+    root = tmp_path_factory.mktemp("addon-prefect")
+    srv = PrefectServer(root / "home", root)
+    yield srv
+    srv.stop()
+
+
+def castex_wrapper(root: Path, tiny_cache: Path, api_url: str) -> Path:
     """A `castex` executable: this test environment's CLI with this checkout on its PYTHONPATH."""
     path = root / "bin" / "castex"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(f"#!/bin/sh\nexport PYTHONPATH='{REPO}'\nexport CASTEX_CACHE='{tiny_cache}'\n"
+                    f"export PREFECT_API_URL='{api_url}'\n"
                     f"exec '{sys.executable}' -m castex.cli \"$@\"\n")
     path.chmod(0o755)
     return path
@@ -73,10 +86,10 @@ def run_session(bpy_python: Path, addon_zip: Path, root: Path, actions: list[dic
     return report
 
 
-@pytest.fixture(scope="session")
-def session(tmp_path_factory, bpy_python, addon_zip, tiny_cache) -> dict:
+@pytest.fixture(scope="module")
+def session(tmp_path_factory, bpy_python, addon_zip, tiny_cache, prefect_server) -> dict:
     root = tmp_path_factory.mktemp("blender-addon")
-    castex = castex_wrapper(root, tiny_cache)
+    castex = castex_wrapper(root, tiny_cache, prefect_server.url)
     cache = root / "jobs"
     common = {"castex": str(castex), "cache": str(cache), "overrides": FAST}
     actions = [
@@ -211,12 +224,14 @@ def test_second_press_with_same_inputs_is_served_from_castexs_cache(session):
     assert {v["status"] for v in manifest["stages"].values()} == {"cached"}, manifest["stages"]
 
 
-def test_prefect_mode_runs_on_a_server_and_worker_and_applies(tmp_path, bpy_python, addon_zip, tiny_cache):
+def test_prefect_mode_runs_on_a_server_and_worker_and_applies(tmp_path, session, bpy_python, addon_zip, tiny_cache,
+                                                             prefect_server):
     """The add-on's Prefect mode against a real `prefect server start`, prefect.yaml's texture-asset
-    deployment and a process worker: the flow run appears on the server, completes, and is applied."""
-    from prefect_helpers import PrefectServer, start, stop
+    deployment and a process worker: the flow run appears on the server, completes, and is applied.
+    It shares the session's job folders: the same cube and prompt may be served from castex's cache."""
+    from prefect_helpers import start, stop
 
-    server = PrefectServer(tmp_path / "prefect-home", tmp_path)
+    server = prefect_server
     worker = None
     try:
         env = server.client_env(CASTEX_HOME=str(REPO), CASTEX_CACHE=str(tiny_cache),
@@ -227,8 +242,9 @@ def test_prefect_mode_runs_on_a_server_and_worker_and_applies(tmp_path, bpy_pyth
             assert proc.returncode == 0, proc.stdout + proc.stderr
         worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
                        env, tmp_path / "worker.log")
-        action = {"scene": "cube", "prompt": "a wooden crate", "castex": str(castex_wrapper(tmp_path, tiny_cache)),
-                  "cache": str(tmp_path / "jobs"), "overrides": FAST, "run_via": "PREFECT",
+        action = {"scene": "cube", "prompt": "a wooden crate",
+                  "castex": str(castex_wrapper(tmp_path, tiny_cache, server.url)),
+                  "cache": str(session["root"] / "jobs"), "overrides": FAST, "run_via": "PREFECT",
                   "prefect_api_url": server.url}
         report = run_session(bpy_python, addon_zip, tmp_path, [action])
         a = report["actions"][0]
@@ -243,4 +259,3 @@ def test_prefect_mode_runs_on_a_server_and_worker_and_applies(tmp_path, bpy_pyth
     finally:
         if worker is not None:
             stop(worker)
-        server.stop()
