@@ -84,7 +84,7 @@ def build_scene(kind: str) -> list[str]:
 def snapshot() -> dict:
     """Everything the tests compare, per object (sorted by name)."""
     out = {}
-    for obj in sorted(bpy.data.objects, key=lambda o: o.name):
+    for obj in sorted((o for o in bpy.data.objects if o.type == "MESH"), key=lambda o: o.name):
         mesh = obj.data
         uv = [tuple(round(c, 6) for c in d.uv) for layer in mesh.uv_layers for d in layer.data]
         slots = []
@@ -182,7 +182,7 @@ def render(path: str, target: str) -> str:
     world.node_tree.nodes["Background"].inputs["Strength"].default_value = 0.6
     scene.world = world
     scene.render.engine = "CYCLES"
-    scene.cycles.samples = 16
+    scene.cycles.samples = 8
     scene.cycles.device = "CPU"
     scene.render.resolution_x, scene.render.resolution_y = 480, 360
     scene.render.filepath = path

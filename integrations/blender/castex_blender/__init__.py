@@ -137,8 +137,13 @@ def _settings(context) -> runner.Settings:
 
 
 def _export_selection(objects: list, path: Path) -> None:
-    """Blender's glTF exporter on exactly ``objects`` (world transforms, materials, modifiers applied);
-    the selection and active object are restored afterwards."""
+    """Blender's glTF exporter on exactly ``objects`` (world transforms, materials); the selection and
+    active object are restored afterwards.
+
+    Modifiers are not applied: castex textures each object's own mesh, whose UVs the new maps are laid
+    out on (the modifiers keep acting on top, their UVs derived from those), and the export stays
+    byte-identical from press to press — a Bevel's evaluated UVs differ in the last bit between two
+    evaluations (measured, Blender 5.0.1), which would defeat castex's cache and resume."""
     view_layer = bpy.context.view_layer
     before = [o for o in view_layer.objects if o.select_get()]
     active = view_layer.objects.active
@@ -147,7 +152,7 @@ def _export_selection(objects: list, path: Path) -> None:
             o.select_set(o in objects)
         view_layer.objects.active = objects[0]
         bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
-                                  export_apply=True, export_materials="EXPORT", export_cameras=False,
+                                  export_apply=False, export_materials="EXPORT", export_cameras=False,
                                   export_lights=False, export_extras=False, export_animations=False)
     finally:
         for o in view_layer.objects:
