@@ -187,6 +187,9 @@ def render(path: str, target: str) -> str:
     scene.render.resolution_x, scene.render.resolution_y = 480, 360
     scene.render.filepath = path
     bpy.ops.render.render(write_still=True)
+    for o in bpy.context.view_layer.objects:  # camera_add/light_add selected themselves: back to the target
+        o.select_set(o is obj)
+    bpy.context.view_layer.objects.active = obj
     return path
 
 
