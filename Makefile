@@ -4,7 +4,7 @@
 #   make test  installs everything the test suite drives (scripts/setup.sh: apt, npm, bpy),
 #              then runs it with --require-tools: a tool that set-up should have installed
 #              and that is missing FAILS its tests instead of skipping them.
-.PHONY: setup demo test
+.PHONY: setup demo test blender-addon
 
 # The active venv's interpreter when there is one, else `python`, else `python3` (Debian/Ubuntu ship only
 # python3; `make: python: No such file or directory` was a newcomer's first error).
@@ -21,3 +21,7 @@ demo:
 
 test: setup
 	$(PYTHON) -m pytest -q --require-tools
+
+# The Blender extension zip (dist/castex_blender-<version>.zip; docs/blender.md).
+blender-addon:
+	$(PYTHON) -m castex.integrations.blender build -o dist
