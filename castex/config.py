@@ -77,6 +77,10 @@ class RenderConfig(_Section):
                     "None = builtin:studio. The paper's exact light: kloofendal_28d_misty_puresky_2k.hdr (docs/render.md)",
         json_schema_extra={"cli_only": True})
     envmap_scale: float = 2.0
+    prefilter_base_res: int = Field(
+        64, ge=8, le=1024, description="specular prefilter resolution as cube-face pixels (envlight: 512): the "
+                                        "lat-long chain's sharpest level is 2·res × 4·res (same angle per texel "
+                                        "at the equator), halving per level; 64 = 128×256")
     rotate_light: bool = True
     supersample: int = Field(2, ge=1, le=8, description="render at supersample x the guidance resolution, then box-filter")
     random_background: bool = True

@@ -202,3 +202,18 @@ def test_prepare_light_stage(tmp_path, sky_hdr):
     with pytest.raises(InputError):
         prepare_light.run(tmp_path / "nope.exr", RenderConfig(), tmp_path / "c")
     assert not (tmp_path / "c" / "light" / "light.json").exists()
+    assert read_json(out["report"])["specular_levels"][0] == [128, 256, 3]  # default prefilter_base_res 64
+
+
+def test_prefilter_base_res_sets_the_chain_like_envlight(tmp_path):
+    """render.prefilter_base_res is cube-face pixels: lat-long base 2·res × 4·res, halving per level
+    (envlight's 512² cube faces → 1024×2048 … 64×128, then the roughness-1 level at 16×32)."""
+    from castex.config import RenderConfig
+    from castex.io import read_json
+    from castex.stages import prepare_light
+
+    out = prepare_light.run(None, RenderConfig(envmap="builtin:studio", prefilter_base_res=32), tmp_path)
+    report = read_json(out["report"])
+    assert [lv[:2] for lv in report["specular_levels"]] == [[64, 128], [32, 64], [16, 32], [16, 32], [16, 32],
+                                                             [16, 32]]
+    assert report["config"]["prefilter_base_res"] == 32

@@ -211,3 +211,56 @@ def test_backward_is_deterministic(uv_sphere):
         r.render(maps, cams, 24, gbuffer=gb, light_rotation_deg=torch.tensor([10.0, 50.0, 90.0])).rgb.square().sum().backward()
         grads.append(torch.cat([t.grad.reshape(-1) for t in maps.tensors().values()]))
     assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0], grads[2])
+
+
+@pytest.mark.parametrize("kd,metallic", [((1.0, 0.5, 0.0), 1.0), ((0.0, 0.0, 0.0), 0.0)],
+                         ids=["coloured_metal", "black_dielectric"])
+def test_furnace_specular_is_f0_a_plus_b(uv_sphere, furnace, kd, metallic):
+    """Uniform sky L: specular radiance = L·(F0·A + B) per channel, F0 = kd for a metal and 0.04
+    for a dielectric (diffuse kd = 0 here), A and B from an independent Monte Carlo (visible-normal
+    sampling) — a coloured F0 and the dielectric's 4 % are what white metal cannot see."""
+    from test_light import _vndf_albedo
+
+    r = Renderer(uv_sphere, furnace, RenderConfig(supersample=1))
+    cams = orbit_cameras(30.0, 20.0, 3.5)
+    gb = r.rasterize(cams, 32)
+    maps = _maps(kd=0.0, metallic=metallic, roughness=0.5)
+    maps.kd[:] = torch.tensor(kd)
+    out = r.render(maps, cams, 32, gbuffer=gb)
+    g = gb.cache["geom"]
+    nv = (g["n"] * g["v"]).sum(-1).clamp(0, 1)
+    rgb = out.rgb.reshape(-1, 3)[g["idx"]]
+    order = torch.argsort(nv)
+    picks = order[torch.linspace(0, len(order) - 1, 8).long()]
+    picks = picks[nv[picks] > 0.1]
+    gen = torch.Generator().manual_seed(11)
+    f0 = torch.tensor(kd, dtype=torch.float64) if metallic else torch.full((3,), 0.04, dtype=torch.float64)
+    for i in picks:
+        a, b = _vndf_albedo(float(nv[i]), 0.5, 100_000, gen)
+        expected = 1.5 * (f0 * a + b)
+        err = (rgb[i].double() - expected).abs().max().item()
+        assert err < 0.01 * 1.5, (float(nv[i]), rgb[i].tolist(), expected.tolist())
+
+
+def test_mirrored_uvs_keep_the_bitangent_up():
+    """A sphere whose u runs the other way (u' = 1 − u, tangent −t, handedness w = −1): the map's
+    +Y is still +v (world up at the front), so a normal tilted to +y brightens under light from +Y.
+    Ignoring w would turn the bitangent down and darken it."""
+    from conftest import make_uv_sphere
+
+    mesh = make_uv_sphere()
+    mesh.uvs[:, 0] = 1.0 - mesh.uvs[:, 0]
+    mesh.tangents[:, :3] *= -1.0
+    mesh.tangents[:, 3] = -1.0
+    r = Renderer(mesh, _one_sided_light(1), RenderConfig(supersample=1))
+    cams = orbit_cameras(0.0, 0.0, 3.5)
+    gb = r.rasterize(cams, 24)
+
+    def centre(ny):
+        maps = _maps(16, kd=0.8, metallic=0.0, roughness=0.5)
+        n = torch.tensor([0.0, ny, 1.0])
+        maps.normal[:] = n / n.norm()
+        return float(r.render(maps, cams, 24, gbuffer=gb, specular=False).rgb[0, 10:14, 10:14, 0].mean())
+
+    flat, toward, away = centre(0.0), centre(0.5), centre(-0.5)
+    assert toward > flat * 1.2 and away < flat * 0.8, (toward, flat, away)

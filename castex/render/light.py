@@ -101,9 +101,10 @@ class EnvLight:
         return light.with_scale(scale).to(device)
 
     @classmethod
-    def default(cls, scale: float = 1.0, device: torch.device | str = "cpu") -> "EnvLight":
-        """A built-in procedural studio light (no file needed), cached on disk."""
-        return _default_light().with_scale(scale).to(device)
+    def default(cls, scale: float = 1.0, device: torch.device | str = "cpu", base_height: int = 128) -> "EnvLight":
+        """A built-in procedural studio light (no file needed), cached on disk; ``base_height`` as in
+        :meth:`from_latlong` (the procedural image is drawn at least that tall)."""
+        return _default_light(base_height).with_scale(scale).to(device)
 
     @classmethod
     def uniform(cls, radiance: float = 1.0, device: torch.device | str = "cpu") -> "EnvLight":
@@ -233,9 +234,11 @@ def procedural_studio(h: int = 128) -> torch.Tensor:
     return img.to(torch.float32)
 
 
-@lru_cache(maxsize=1)
-def _default_light() -> EnvLight:
-    return cached("lights", {"builtin": "studio"}, (__name__,), suffix=".pt",
-                  compute=lambda: EnvLight.from_latlong(procedural_studio(), 1.0,
+@lru_cache(maxsize=2)
+def _default_light(base_height: int = 128) -> EnvLight:
+    params = {"builtin": "studio"} if base_height == 128 else {"builtin": "studio", "base_height": base_height}
+    return cached("lights", params, (__name__,), suffix=".pt",
+                  compute=lambda: EnvLight.from_latlong(procedural_studio(max(128, base_height)), 1.0,
+                                                        base_height=base_height,
                                                         meta={"source": "castex built-in studio"}),
                   save=lambda v, p: v.save(p), load=EnvLight.load)

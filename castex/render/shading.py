@@ -7,8 +7,12 @@ Per shaded point (all ``[P, …]``, world space, +Y up):
 - diffuse  = (1 − m) · kd · irradiance(n)          (irradiance already divided by π);
 - ``diffuse_only`` (the public code's ``--diffuse_only`` ablation): kd · irradiance(n),
   no specular lobe and no metallic weighting — a Lambertian dielectric;
-- specular = prefiltered(r, roughness) · (F0·A + B), F0 = 0.04·(1 − m) + m·kd,
-  (A, B) = DFG(n·v, roughness), r = reflect(−v, n).
+- specular = prefiltered(d, roughness) · (F0·A + B), F0 = 0.04·(1 − m) + m·kd,
+  (A, B) = DFG(n·v, roughness), r = reflect(−v, n); the prefiltered map is read in the
+  lobe's dominant direction ``d = normalize(lerp(n, r, s))``, s = (1 − α)(√(1 − α) + α),
+  α = roughness² (Lagarde & de Rousiers, "Moving Frostbite to PBR", 2014, §4.9.3): a rough
+  GGX lobe leans toward the normal, which the split sum's N = V = R prefilter ignores
+  (measured against Mitsuba, tests/test_render_mitsuba.py: rough metal 0.6 +6 dB).
 
 Light rotation θ about +Y turns the environment, so lookups use R_y(−θ)·d.
 """
@@ -70,5 +74,8 @@ def shade(
     nv = n_dot_v.clamp(1e-4, 1.0)
     dfg = lookup_dfg(light.dfg, nv[:, 0], rough[:, 0])  # [P, 2]
     f0 = 0.04 * (1.0 - metallic) + metallic * kd
-    spec = light.specular_radiance(to_light(F.normalize(r, dim=-1)), rough[:, 0]) * (f0 * dfg[:, 0:1] + dfg[:, 1:2])
+    alpha = rough * rough
+    lean = (1.0 - alpha) * (torch.sqrt((1.0 - alpha).clamp_min(1e-6)) + alpha)  # 1 for a mirror, 0 at roughness 1
+    d = F.normalize(n + lean * (r - n), dim=-1)
+    spec = light.specular_radiance(to_light(d), rough[:, 0]) * (f0 * dfg[:, 0:1] + dfg[:, 1:2])
     return diffuse + spec

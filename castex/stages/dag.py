@@ -99,7 +99,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
     Stage("encode_prompt", params=("prompt",), writes=("embeddings",), weights=_text_encoder_weights,
           config=("stage_1.enabled", *(f"stage_{i}.guidance.{f}" for i in (1, 2) for f in _TEXT_FIELDS)),
           code=("castex.guidance",)),
-    Stage("prepare_light", config=("render.envmap", "render.envmap_scale"), config_files=("render.envmap",),
+    Stage("prepare_light", config=("render.envmap", "render.envmap_scale", "render.prefilter_base_res"), config_files=("render.envmap",),
           writes=("light",)),
     Stage("stage_1", reads={"uv_mesh": _UV, "embeddings": _EMB, "light": _LIGHT}, writes=("maps",),
           config=("stage_1", "texture", "render", "seed"), config_files=("stage_1.guidance.reference_mesh",),

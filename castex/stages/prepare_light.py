@@ -23,10 +23,10 @@ def run(envmap: Path | None, cfg: RenderConfig, out_dir: Path) -> dict[str, Path
     started = start_stage(report_path)
     source = Path(envmap) if envmap is not None else resolve_envmap(cfg.envmap)
     if source is not None:
-        light = EnvLight.from_file(source, scale=cfg.envmap_scale)
+        light = EnvLight.from_file(source, scale=cfg.envmap_scale, base_height=2 * cfg.prefilter_base_res)
         inputs = {"envmap": source}
     else:
-        light = EnvLight.default(scale=cfg.envmap_scale)
+        light = EnvLight.default(scale=cfg.envmap_scale, base_height=2 * cfg.prefilter_base_res)
         inputs = {}
     light.save(light_path)
     body = {
@@ -39,7 +39,7 @@ def run(envmap: Path | None, cfg: RenderConfig, out_dir: Path) -> dict[str, Path
         "mean_irradiance": [round(float(x), 6) for x in light.irradiance.mean((0, 1)) * light.scale],
     }
     finish_stage(report_path, "prepare_light", inputs, {"light": light_path}, started, body,
-                 config={"envmap_scale": cfg.envmap_scale})
+                 config={"envmap_scale": cfg.envmap_scale, "prefilter_base_res": cfg.prefilter_base_res})
     return {"light": light_path, "report": report_path}
 
 
