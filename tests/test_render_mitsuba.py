@@ -1,15 +1,20 @@
 """Cross-checks against an independent renderer: Mitsuba 3 (``llvm_ad_rgb``, CPU path tracer).
 
 Same meshes (written to PLY with our normals and UVs), same cameras, the same
-environment map (``mud_road_puresky_1k.hdr``) in the same lat-long orientation,
-``hide_emitters`` so Mitsuba's alpha is the object mask. PSNR is measured inside
-the pixels both renderers fully cover. Mitsuba's LLVM variant needs Debian's
-``libllvm19`` (scripts/setup.sh installs it); the default LLVM crashes at render time.
+environment maps in the same lat-long orientation, ``hide_emitters`` so Mitsuba's alpha is
+the object mask. PSNR is measured inside the pixels both renderers fully cover. Scenes and
+helpers: tests/mitsuba_scenes.py.
 
-Thresholds sit ~3 dB under the values measured on the 2-core AMD EPYC CPU dev machine
-(Mitsuba 3 llvm_ad_rgb, fixed seeds; issue #14): mirror 44.9 dB (22.7 with the light turned),
-Lambert sphere 40.8, metal r = 0.3 38.1, r = 0.6 26.2 (asserted ≥ 25: 1.2 under, the old bar),
-spot Lambert 25.9 / 28.9 / 30.1 (direct-only / full GI / uniform sky).
+The sphere scenes (material × light) compare with **cached converged references**,
+tests/data/mitsuba_refs.npz, rendered by ``python bench/mitsuba_refs.py`` (2 × 2048 spp per
+pixel, two seeds: their mean is the reference, their difference its noise floor), so those
+tests need no Mitsuba and always run; each asserts its reference's floor sits ≥ 6 dB above
+its threshold, so the test measures castex, not path-tracer noise. One live test checks that
+Mitsuba still renders what the cache holds; it and the spot test need Mitsuba's LLVM
+variant and Debian's ``libllvm19`` (scripts/setup.sh installs it).
+
+Thresholds sit ≤ 1.1 dB under the values measured on the 2-core dev machine (issue #23,
+shading with the dominant-direction lookup), table in the module's THRESHOLDS.
 """
 
 from __future__ import annotations
@@ -30,10 +35,20 @@ from castex.render import Renderer
 from castex.render.encoding import srgb_to_linear
 from castex.render.light import EnvLight
 from castex.textures import PBRMaps
+from mitsuba_scenes import (CAMS, ENVMAPS, MATERIALS, RES, envmap_emitter, load_refs, mitsuba_render,
+                            noise_floor_db, psnr_in_mask, write_ply)
 
-RES = 48
-SPP = 256
 SS = 4
+
+# (material, light) → asserted PSNR (dB); measured (dev box, 2026-12-21) in the comments.
+# Rough metal under studio (25.4 dB at 0.6, 33.1 at 0.3) misses issue #23's 32 / 38 dB bar:
+# the split sum's N = V = R prefilter smears its small bright lamps (docs/render.md).
+THRESHOLDS = {
+    ("mirror", "mud_road"): 52.5, ("mirror", "studio"): 46.0, ("mirror", "venice"): 50.5,      # 53.5 46.9 54.5
+    ("lambert", "mud_road"): 43.5, ("lambert", "studio"): 34.5, ("lambert", "venice"): 40.0,   # 49.4 40.3 46.0 (floor-bound)
+    ("metal_0.3", "mud_road"): 42.3, ("metal_0.3", "studio"): 32.0, ("metal_0.3", "venice"): 38.3,  # 43.3 33.1 39.3
+    ("metal_0.6", "mud_road"): 32.5, ("metal_0.6", "studio"): 24.5, ("metal_0.6", "venice"): 31.8,  # 33.6 25.4 32.3
+}
 
 
 @pytest.fixture(scope="module")
@@ -53,136 +68,68 @@ def mi():
 
 
 @pytest.fixture(scope="module")
-def hdr(sky_hdr) -> Path:
-    path = sky_hdr
-    if not path.is_file():
-        pytest.fail(f"test data file {path} is missing", pytrace=False)
-    return path
+def refs() -> dict[str, np.ndarray]:
+    return load_refs()
 
 
 @pytest.fixture(scope="module")
-def env(hdr) -> EnvLight:
-    return EnvLight.from_file(hdr)
-
-
-def write_ply(mesh: MeshData, path: Path) -> Path:
-    """Binary PLY with positions, our vertex normals and UVs (v flipped: Mitsuba's bitmap row 0 is v = 0)."""
-    v = mesh.num_vertices
-    cols = [mesh.positions, mesh.normals]
-    names = ["x", "y", "z", "nx", "ny", "nz"]
-    if mesh.uvs is not None:
-        cols.append(np.stack([mesh.uvs[:, 0], 1.0 - mesh.uvs[:, 1]], 1))
-        names += ["u", "v"]
-    verts = np.concatenate(cols, 1).astype("<f4")
-    faces = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    faces["n"] = 3
-    faces["i"] = mesh.faces
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {v}"]
-    header += [f"property float {n}" for n in names]
-    header += [f"element face {len(mesh.faces)}", "property list uchar int vertex_indices", "end_header"]
-    with open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode())
-        f.write(verts.tobytes())
-        f.write(faces.tobytes())
-    return path
-
-
-def mitsuba_render(mi, ply: Path, bsdf: dict, cams: Cameras, emitter: dict, max_depth: int = 2,
-                   spp: int = SPP, res: int = RES) -> np.ndarray:
-    """``[B, res, res, 4]`` linear RGBA from Mitsuba's path tracer for our cameras."""
-    images = []
-    for i in range(len(cams)):
-        c = cams[i]
-        c2w = c.cam_to_world[0].double()
-        eye = c.eye[0].double()
-        sensor = {
-            "type": "perspective", "fov": float(c.fov_deg[0]), "fov_axis": "y",
-            "to_world": mi.ScalarTransform4f().look_at(origin=eye.tolist(), target=(eye - c2w[:3, 2]).tolist(),
-                                                       up=c2w[:3, 1].tolist()),
-            "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"},
-                     "pixel_format": "rgba"},
-            "sampler": {"type": "independent", "sample_count": spp, "seed": i},
-        }
-        scene = mi.load_dict({
-            "type": "scene",
-            "integrator": {"type": "path", "max_depth": max_depth, "hide_emitters": True},
-            "emitter": emitter,
-            "shape": {"type": "ply", "filename": str(ply), "bsdf": bsdf, "face_normals": False},
-            "sensor": sensor,
-        })
-        images.append(np.array(mi.render(scene)))
-    return np.stack(images)
+def lights() -> dict[str, EnvLight]:
+    return {name: EnvLight.from_file(path) for name, path in ENVMAPS.items()}
 
 
 def ours(mesh: MeshData, light: EnvLight, maps: PBRMaps, cams: Cameras, specular: bool = True,
-         res: int = RES) -> tuple[np.ndarray, np.ndarray]:
+         res: int = RES, **kw) -> tuple[np.ndarray, np.ndarray]:
     r = Renderer(mesh, light, RenderConfig(supersample=SS))
     with torch.no_grad():
-        out = r.render(maps, cams, res, specular=specular)
+        out = r.render(maps, cams, res, specular=specular, **kw)
     return out.rgb.numpy(), out.alpha[..., 0].numpy()
 
 
-def psnr_in_mask(a: np.ndarray, ref: np.ndarray, alpha_a: np.ndarray, alpha_ref: np.ndarray) -> float:
-    mask = (alpha_a > 0.999) & (alpha_ref > 0.999)
-    assert mask.sum() > 200, "the views must cover the object"
-    mse = float(((a - ref) ** 2)[mask].mean())
-    peak = float(ref[mask].max())
-    return 10 * math.log10(peak * peak / max(mse, 1e-20))
+@pytest.mark.parametrize("material,light", list(THRESHOLDS), ids=[f"{m}-{e}" for m, e in THRESHOLDS])
+def test_sphere_matches_converged_mitsuba(uv_sphere, refs, lights, material, light):
+    """castex vs a converged Mitsuba reference: mirror (roughness 0.08, pins the lat-long
+    orientation), Lambert albedo 0.8, white GGX metal at roughness 0.3 and 0.6, three lights."""
+    halves = refs[f"{material}/{light}"]
+    ref = halves.mean(0)
+    floor = noise_floor_db(halves)
+    _, maps, specular = MATERIALS[material]
+    rgb, alpha = ours(uv_sphere, lights[light], PBRMaps.constant(8, **maps), orbit_cameras(**CAMS), specular)
+    score = psnr_in_mask(rgb, ref[..., :3], alpha, ref[..., 3])
+    print(f"{material} under {light}: {score:.1f} dB (reference {2 * int(refs['spp'])} spp, noise floor {floor:.1f} dB)")
+    assert floor >= THRESHOLDS[material, light] + 6.0, "reference too noisy: rerun bench/mitsuba_refs.py with more spp"
+    assert score >= THRESHOLDS[material, light]
 
 
-def _envmap(hdr: Path) -> dict:
-    return {"type": "envmap", "filename": str(hdr)}
-
-
-@pytest.fixture(scope="module")
-def sphere_ply(uv_sphere, tmp_path_factory) -> Path:
-    return write_ply(uv_sphere, tmp_path_factory.mktemp("mi") / "sphere.ply")
-
-
-CAMS = dict(azimuth_deg=[30.0, 210.0], elevation_deg=[10.0, -25.0], radius=3.2, fov_deg=45.0)
-
-
-def test_mirror_sphere_pins_the_latlong_orientation(mi, uv_sphere, sphere_ply, env, hdr):
+def test_mirror_sphere_pins_the_latlong_orientation(uv_sphere, refs, lights):
+    ref = refs["mirror/mud_road"].mean(0)
+    maps = PBRMaps.constant(8, **MATERIALS["mirror"][1])
     cams = orbit_cameras(**CAMS)
-    ref = mitsuba_render(mi, sphere_ply, {"type": "roughconductor", "material": "none", "distribution": "ggx",
-                                          "alpha": 0.08 ** 2}, cams, _envmap(hdr), spp=64)
-    maps = PBRMaps.constant(8, kd=1.0, metallic=1.0, roughness=0.08)
-    rgb, alpha = ours(uv_sphere, env, maps, cams)
+    rgb, alpha = ours(uv_sphere, lights["mud_road"], maps, cams)
+    turned, _ = ours(uv_sphere, lights["mud_road"], maps, cams, light_rotation_deg=torch.tensor([180.0, 180.0]))
     good = psnr_in_mask(rgb, ref[..., :3], alpha, ref[..., 3])
-    r = Renderer(uv_sphere, env, RenderConfig(supersample=SS))
-    with torch.no_grad():
-        turned = r.render(maps, cams, RES, light_rotation_deg=torch.tensor([180.0, 180.0])).rgb.numpy()
     mirrored = psnr_in_mask(turned, ref[..., :3], alpha, ref[..., 3])
     print(f"mirror sphere (roughness 0.08): {good:.1f} dB; with the light turned 180°: {mirrored:.1f} dB")
-    assert good >= 41.9 and good > mirrored + 19.0
+    assert good > mirrored + 25.0
 
 
-def test_lambert_sphere_matches_mitsuba(mi, uv_sphere, sphere_ply, env, hdr):
-    cams = orbit_cameras(**CAMS)
-    ref = mitsuba_render(mi, sphere_ply, {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8] * 3}},
-                         cams, _envmap(hdr), spp=2 * SPP)  # more samples: at 256 spp path-tracer noise caps PSNR near 38 dB
-    rgb, alpha = ours(uv_sphere, env, PBRMaps.constant(8, kd=0.8, metallic=0.0), cams, specular=False)
-    score = psnr_in_mask(rgb, ref[..., :3], alpha, ref[..., 3])
-    print(f"(a) Lambert sphere, albedo 0.8: {score:.1f} dB")
-    assert score >= 37.8
+def test_cached_references_are_what_mitsuba_renders(mi, uv_sphere, refs, tmp_path):
+    """The cache is this scene: a fresh 64-spp Mitsuba render agrees with it up to its own noise."""
+    ply = write_ply(uv_sphere, tmp_path / "sphere.ply")
+    fresh = mitsuba_render(mi, ply, MATERIALS["metal_0.3"][0], orbit_cameras(**CAMS), envmap_emitter(ENVMAPS["venice"]),
+                           spp=64, seed=7)
+    ref = refs["metal_0.3/venice"].mean(0)
+    score = psnr_in_mask(fresh[..., :3], ref[..., :3], fresh[..., 3], ref[..., 3])
+    print(f"fresh 64-spp Mitsuba vs the cached reference: {score:.1f} dB")
+    assert score >= 35.0
 
 
-@pytest.mark.parametrize("roughness", [0.3, 0.6])
-def test_rough_metal_sphere_matches_mitsuba(mi, uv_sphere, sphere_ply, env, hdr, roughness):
-    cams = orbit_cameras(**CAMS)
-    ref = mitsuba_render(mi, sphere_ply, {"type": "roughconductor", "material": "none", "distribution": "ggx",
-                                          "alpha": roughness ** 2}, cams, _envmap(hdr))
-    rgb, alpha = ours(uv_sphere, env, PBRMaps.constant(8, kd=1.0, metallic=1.0, roughness=roughness), cams)
-    score = psnr_in_mask(rgb, ref[..., :3], alpha, ref[..., 3])
-    print(f"(b) white metal sphere, roughness {roughness}: {score:.1f} dB")
-    assert score >= {0.3: 35.1, 0.6: 25.0}[roughness]
-
-
-def test_spot_lambert_report(mi, spot_obj, env, hdr, tmp_path):
+def test_spot_lambert_report(mi, spot_obj, lights, tmp_path):
     """(c) spot with its albedo texture, Lambert. A rasterizer has no self-shadowing, so the
     gap is split: under a uniform sky our answer is exactly kd·L, so ours-vs-Mitsuba there is
     occlusion + interreflection alone; under the envmap the rest is shading."""
     from castex.mesh.load import load_mesh
+
+    env, hdr = lights["mud_road"], ENVMAPS["mud_road"]
     from castex.mesh.process import normalize_mesh
     from castex.render import prepare_mesh_attributes
 
@@ -195,8 +142,8 @@ def test_spot_lambert_report(mi, spot_obj, env, hdr, tmp_path):
     maps.kd.copy_(kd)
     bsdf = {"type": "diffuse", "reflectance": {"type": "bitmap", "filename": str(tex)}}
     rgb, alpha = ours(mesh, env, maps, cams, specular=False)
-    ref_direct = mitsuba_render(mi, ply, bsdf, cams, _envmap(hdr), max_depth=2, spp=128)
-    ref_gi = mitsuba_render(mi, ply, bsdf, cams, _envmap(hdr), max_depth=8, spp=128)
+    ref_direct = mitsuba_render(mi, ply, bsdf, cams, envmap_emitter(hdr), max_depth=2, spp=128)
+    ref_gi = mitsuba_render(mi, ply, bsdf, cams, envmap_emitter(hdr), max_depth=8, spp=128)
     env_direct = psnr_in_mask(rgb, ref_direct[..., :3], alpha, ref_direct[..., 3])
     env_gi = psnr_in_mask(rgb, ref_gi[..., :3], alpha, ref_gi[..., 3])
     uniform = EnvLight.uniform(1.0)
