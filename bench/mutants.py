@@ -1,5 +1,7 @@
-"""Mutation test of the SDS core: each named bug, injected into a copy of the repository,
-must make the fast known-answer subset fail (issue #14, DESIGN §7).
+"""Mutation test: each named bug, injected into a copy of the repository, must make the
+known-answer tests that cover its module fail (issues #14, #23; DESIGN §7). The SDS-core
+mutants run against the fast SDS subset; the renderer, camera, unwrap, export, import and
+eval mutants each against their own small selection (``Mutant.tests``), so a run stays short.
 
 For every mutant: copy the working tree (``shutil.copytree``, without .git and node_modules)
 into a temporary folder, replace one exact snippet of one file (the snippet must occur
@@ -46,7 +48,12 @@ class Mutant:
     old: str
     new: str
     what: str
+    tests: tuple[str, ...] = tuple(FAST_SUBSET)
 
+
+T_SHADE, T_LIGHT, T_CAM = "tests/test_render_shading.py", "tests/test_light.py", "tests/test_camera.py"
+T_MI = "tests/test_render_mitsuba.py::test_sphere_matches_converged_mitsuba"  # cached references: runs without Mitsuba
+T_UNWRAP, T_MAPS, T_METRICS = "tests/test_unwrap.py", "tests/test_export_maps.py", "tests/test_eval_metrics.py"
 
 MUTANTS = [
     Mutant("noise_coefficients_swapped", "castex/guidance/sds.py",
@@ -93,6 +100,90 @@ MUTANTS = [
            "return math.sqrt((1.0 - alpha_bar) * alpha_bar)",
            "return 1e-3 * math.sqrt((1.0 - alpha_bar) * alpha_bar)",
            "w(t) × 1e-3 (Adam is scale-invariant)"),
+    # --- renderer (issue #23): each killed by a closed form, an independent Monte Carlo or Mitsuba ---
+    Mutant("fresnel_removed", "castex/render/shading.py",
+           "* (f0 * dfg[:, 0:1] + dfg[:, 1:2])", "* (dfg[:, 0:1] + dfg[:, 1:2])",
+           "split-sum specular without F0 (every surface a white mirror)",
+           (f"{T_SHADE}::test_furnace_specular_is_f0_a_plus_b",)),
+    Mutant("dielectric_f0_zero", "castex/render/shading.py",
+           "f0 = 0.04 * (1.0 - metallic) + metallic * kd", "f0 = metallic * kd",
+           "dielectric F0 = 0 instead of 0.04", (f"{T_SHADE}::test_furnace_specular_is_f0_a_plus_b",)),
+    Mutant("tangent_handedness_ignored", "castex/render/shading.py",
+           "bitangent = sign.unsqueeze(-1) * torch.linalg.cross(n_geo, tangent)",
+           "bitangent = torch.linalg.cross(n_geo, tangent)",
+           "normal mapping ignores the tangent's handedness w", (f"{T_SHADE}::test_mirrored_uvs_keep_the_bitangent_up",)),
+    Mutant("metal_keeps_diffuse", "castex/render/shading.py",
+           "diffuse = (1.0 - metallic) * kd * light.diffuse(to_light(n))", "diffuse = kd * light.diffuse(to_light(n))",
+           "metals keep a diffuse lobe", (f"{T_SHADE}::test_white_furnace_rough_metal",)),
+    Mutant("reflection_is_view_direction", "castex/render/shading.py",
+           "r = 2.0 * n_dot_v * n - v", "r = v", "specular looked up along v, not reflect(−v, n)",
+           (f"{T_MI}[mirror-mud_road]",)),
+    Mutant("dominant_direction_dropped", "castex/render/shading.py",
+           "d = F.normalize(n + lean * (r - n), dim=-1)", "d = F.normalize(r, dim=-1)",
+           "rough lobes looked up at r (no lean toward n)", (f"{T_MI}[metal_0.6-venice]",)),
+    Mutant("dfg_fresnel_power_4", "castex/render/splitsum.py",
+           "fc = (1 - vh.clamp(0, 1)) ** 5", "fc = (1 - vh.clamp(0, 1)) ** 4",
+           "Schlick's (1 − v·h)^5 as ^4 in the DFG table", (f"{T_LIGHT}::test_dfg_table_matches_independent_monte_carlo",)),
+    Mutant("prefilter_unweighted", "castex/render/splitsum.py",
+           "out[start:start + chunk] += (val * wl[None, :, None]).sum(1)", "out[start:start + chunk] += val.sum(1)",
+           "GGX prefilter drops its n·l weights", (f"{T_LIGHT}::test_uniform_sky_prefilters_to_itself",
+                                                  f"{T_LIGHT}::test_specular_prefilter_matches_dense_convolution")),
+    Mutant("irradiance_solid_angle_dropped", "castex/render/splitsum.py",
+           "cos = (ndirs[start:start + chunk] @ ldirs.T).clamp_min(0.0) * sa",
+           "cos = (ndirs[start:start + chunk] @ ldirs.T).clamp_min(0.0)",
+           "irradiance quadrature without texel solid angles", (f"{T_LIGHT}::test_irradiance_of_a_linear_sky_is_closed_form",)),
+    Mutant("latlong_u_mirrored", "castex/render/splitsum.py",
+           "u = torch.atan2(x, -z) * (0.5 / math.pi)", "u = torch.atan2(-x, -z) * (0.5 / math.pi)",
+           "lat-long longitude runs the wrong way", (f"{T_LIGHT}::test_latlong_convention_round_trip",)),
+    Mutant("srgb_gamma_2_2", "castex/render/encoding.py",
+           "1.055 * x.clamp_min(0.0031308) ** (1.0 / 2.4) - 0.055", "1.055 * x.clamp_min(0.0031308) ** (1.0 / 2.2) - 0.055",
+           "sRGB encode with exponent 1/2.2", (f"{T_SHADE}::test_encoding",)),
+    # --- camera sampler and views ---
+    Mutant("sampler_elevation_sign", "castex/camera.py",
+           "elevation = lerp(cfg.elevation_deg, u[1])", "elevation = -lerp(cfg.elevation_deg, u[1])",
+           "training elevation sign flipped", (f"{T_CAM}::test_training_sampler_known_answer_on_asymmetric_ranges",)),
+    Mutant("sampler_azimuth_from_elevation_rn", "castex/camera.py",
+           "azimuth = lerp(cfg.azimuth_deg, u[2])", "azimuth = lerp(cfg.azimuth_deg, u[1])",
+           "azimuth drawn from the elevation's random number",
+           (f"{T_CAM}::test_training_sampler_known_answer_on_asymmetric_ranges",)),
+    Mutant("orbit_elevation_sign", "castex/camera.py",
+           "torch.sin(e), torch.cos(e) * torch.cos(a)], -1)", "-torch.sin(e), torch.cos(e) * torch.cos(a)], -1)",
+           "orbit eye below for positive elevation", (f"{T_CAM}::test_elevation_positive_is_above_and_straight_down_is_defined",)),
+    Mutant("blender_azimuth_offset_sign", "castex/camera.py",
+           "BLENDER_TO_CASTEX_AZIMUTH = 90.0", "BLENDER_TO_CASTEX_AZIMUTH = -90.0",
+           "eval views: Blender azimuth offset −90°", (f"{T_CAM}::test_eval_cameras_match_blender_positions_after_axis_change",)),
+    Mutant("eval_fov_full_sensor", "castex/camera.py",
+           "fov = math.degrees(2 * math.atan(16.0 / 35.0))", "fov = math.degrees(2 * math.atan(32.0 / 35.0))",
+           "eval fov from the full sensor width as half", (f"{T_CAM}::test_eval_cameras_match_blender_positions_after_axis_change",)),
+    # --- unwrap ---
+    Mutant("tangent_sign_flipped", "castex/mesh/unwrap.py",
+           "sign = np.where(np.einsum(\"ij,ij->i\", np.cross(n, tan), bit) < 0, -1.0, 1.0)",
+           "sign = np.where(np.einsum(\"ij,ij->i\", np.cross(n, tan), bit) > 0, -1.0, 1.0)",
+           "tangent handedness w inverted", (f"{T_UNWRAP}::test_tangents_on_a_plane_and_its_mirror",)),
+    Mutant("uv_raster_rows_not_flipped", "castex/mesh/unwrap.py",
+           "xy = np.stack([uv[:, 0] * size, (1.0 - uv[:, 1]) * size], axis=1)",
+           "xy = np.stack([uv[:, 0] * size, uv[:, 1] * size], axis=1)",
+           "UV rasterization with row 0 at v = 0", (f"{T_UNWRAP}::test_row_zero_is_top",)),
+    # --- export maps / profiles / gutter ---
+    Mutant("normal_encoding_offset_lost", "castex/export/profiles.py",
+           "enc = ((n + 1.0) * 0.5).clamp(0.0, 1.0)", "enc = (n * 0.5).clamp(0.0, 1.0)",
+           "normal map written as n/2, not (n+1)/2", (f"{T_MAPS}::test_normal_encoding_and_directx_flip",)),
+    Mutant("directx_flips_red", "castex/export/profiles.py",
+           "n = n * torch.tensor([1.0, -1.0, 1.0])", "n = n * torch.tensor([-1.0, 1.0, 1.0])",
+           "DirectX normal flips x instead of y", (f"{T_MAPS}::test_normal_encoding_and_directx_flip",)),
+    Mutant("albedo_written_linear", "castex/export/profiles.py",
+           "base = kd if linear_base else linear_to_srgb(kd)", "base = kd",
+           "base-colour PNG not sRGB-encoded", (f"{T_MAPS}::test_albedo_is_srgb_encoded",)),
+    Mutant("shrink_bilinear", "castex/export/maps.py",
+           "mode = \"area\" if size < min(h, w) else \"bilinear\"", "mode = \"bilinear\"",
+           "maps shrunk bilinearly (aliased), not area-averaged", (f"{T_MAPS}::test_resample_known_answers",)),
+    Mutant("gutter_unbounded", "castex/export/gutter.py",
+           "fill = (~mask) & (dist <= float(radius))", "fill = ~mask",
+           "gutter fills the whole background", ("tests/test_export_gutter.py::test_dilate_against_brute_force_nearest_texel",)),
+    # --- eval ---
+    Mutant("composite_on_black", "castex/eval/metrics.py",
+           "np.clip(rgb * a + 255.0 * (1.0 - a) + 0.5, 0, 255)", "np.clip(rgb * a + 0.5, 0, 255)",
+           "eval renders composited on black", (f"{T_METRICS}::test_composite_on_white_known_values",)),
 ]
 
 IGNORE = shutil.ignore_patterns(".git", "node_modules", "__pycache__", ".pytest_cache", "*.pyc", "castex-eval",
@@ -140,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
     rows, ok = [], True
     with tempfile.TemporaryDirectory(prefix="castex-mutants-") as tmp:
         base = copy_tree(Path(tmp) / "base")
-        passed, first, base_secs, tail = run_subset(base, FAST_SUBSET, args.timeout)
+        union = list(dict.fromkeys(t for m in chosen for t in m.tests))  # every selection, each test once
+        passed, first, base_secs, tail = run_subset(base, union, args.timeout)
         print(f"baseline: {'pass' if passed else 'FAIL ' + first} ({base_secs:.0f} s)", flush=True)
         if not passed:
             print(tail)
@@ -155,23 +247,24 @@ def main(argv: list[str] | None = None) -> int:
                 ok = False
                 print(exc, flush=True)
                 continue
-            passed, first, secs, _ = run_subset(root, FAST_SUBSET, args.timeout)
+            passed, first, secs, _ = run_subset(root, list(m.tests), args.timeout)
             status = "survived" if passed else "killed"
             ok &= not passed
             rows.append((m, status, first, secs))
             print(f"{m.name:<36} {status:<8} {secs:6.1f} s  {first}", flush=True)
             shutil.rmtree(root, ignore_errors=True)
     load_after = Path("/proc/loadavg").read_text().split()[:3]
-    lines = ["", "## SDS-core mutants (bench/mutants.py)", "",
+    lines = ["", "## Mutants (bench/mutants.py)", "",
              f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; command: `python bench/mutants.py"
              + (f" --only {args.only}" if args.only else "") + "`",
              f"- machine: {os.cpu_count()} CPU cores, shared; load average before/after {' '.join(load_before)} / "
              f"{' '.join(load_after)} (times are under that load)",
-             f"- fast subset, run with `pytest -x` against a mutated copy: {', '.join(f'`{s}`' for s in FAST_SUBSET)}",
-             f"- the unmutated copy passed the whole subset first, in {base_secs:.0f} s", "",
+             f"- SDS-core mutants run the fast subset ({', '.join(f'`{s}`' for s in FAST_SUBSET)}), the others their own "
+             "tests (column 'tests'), each with `pytest -x` against a mutated copy",
+             f"- the unmutated copy passed every selection first, in {base_secs:.0f} s", "",
              "| mutant | bug | result | first failing test | run time (s) |", "|---|---|---|---|---|"]
     for m, status, first, secs in rows:
-        lines.append(f"| `{m.name}` | {m.what} | {status} | `{first}` | {secs:.1f} |")
+        lines.append(f"| `{m.name}` | {m.what} (`{m.path}`) | {status} | `{first}` | {secs:.1f} |")
     lines.append(f"- every mutant killed: {'yes' if ok else 'NO'}; total wall time {time.perf_counter() - t_start:.0f} s")
     text = "\n".join(lines) + "\n"
     print(text)

@@ -98,3 +98,17 @@ def test_cameras_indexing_and_to():
     assert torch.equal(both.eye, cams.eye[[0, 2]])
     w2c = look_at(torch.tensor([[0.0, 5.0, 0.0]]), torch.zeros(1, 3))
     assert torch.isfinite(w2c).all()
+
+
+def test_training_sampler_known_answer_on_asymmetric_ranges():
+    """One-sided ranges make sign mistakes visible (a symmetric ±60° range hides an elevation sign
+    flip), and the three draws must be independent: each angle from its own random number."""
+    cfg = RenderConfig(elevation_deg=(10.0, 50.0), azimuth_deg=(20.0, 100.0), radius_scale=(1.0, 1.0))
+    cams = sample_training_cameras(3000, cfg, torch.Generator().manual_seed(5))
+    eye = cams.eye.double()
+    assert (eye[:, 1] > 0).all(), "elevation 10..50 puts every camera above the object"
+    az = torch.rad2deg(torch.atan2(eye[:, 0], eye[:, 2])) % 360
+    np.testing.assert_allclose(az.numpy(), cams.azimuth_deg.double().numpy(), atol=1e-3)
+    assert 19.99 <= float(az.min()) and float(az.max()) <= 100.01
+    corr = np.corrcoef(cams.azimuth_deg.numpy(), cams.elevation_deg.numpy())[0, 1]
+    assert abs(corr) < 0.1, f"azimuth and elevation correlate ({corr:.3f}): drawn from the same number?"

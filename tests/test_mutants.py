@@ -1,6 +1,6 @@
-"""bench/mutants.py in CI: every named SDS-core bug, injected into a copy of the repository,
-makes the fast known-answer subset fail (issue #14). Budget: ≤ 4 min on a quiet 2-core
-machine (baseline subset + one `pytest -x` per mutant, which stops at the first failure)."""
+"""bench/mutants.py in CI: every named bug (SDS core, renderer, camera, unwrap, export, import,
+eval; issues #14, #23), injected into a copy of the repository, makes the known-answer tests
+covering its module fail. Each mutant runs only its own small selection with `pytest -x`."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-def test_every_sds_mutant_is_killed_by_the_fast_subset():
+def test_every_mutant_is_killed_by_its_known_answer_tests():
     proc = subprocess.run([sys.executable, str(REPO / "bench" / "mutants.py"), "--no-write"], cwd=REPO,
                           capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
