@@ -93,3 +93,18 @@ def test_sample_maps_equals_per_map_sampling():
     uv, lod = torch.rand(10, 2, dtype=torch.float64), torch.rand(10, dtype=torch.float64) * 2
     taps = make_taps(uv, lod, (4, 4))
     assert torch.autograd.gradcheck(lambda a, b: sample_maps([a, b], taps), tuple(small))
+
+
+def test_lod_and_mips_on_a_non_square_map():
+    """An (H, W) = (64, 256) map: u scales by W and v by H (a swap gives other levels), the chain
+    halves both sides down to min side 1 (7 levels), each level the block average."""
+    dx = torch.tensor([[1 / 256, 0.0], [0.0, 0.0]])
+    dy = torch.tensor([[0.0, 1 / 256], [0.0, 4 / 64]])
+    torch.testing.assert_close(uv_lod(dx, dy, (64, 256)), torch.tensor([0.0, 2.0]))
+    tex = torch.rand(64, 256, 1, dtype=torch.float64)
+    assert max_levels((64, 256)) == 7
+    chain = build_mip_chain(tex, max_levels((64, 256)))
+    assert [tuple(c.shape[:2]) for c in chain] == [(64 >> k, 256 >> k) for k in range(7)]
+    torch.testing.assert_close(chain[3], tex.view(8, 8, 32, 8, 1).mean((1, 3)))
+    out = sample_trilinear(tex, _texel_centre_uv(8, 32), torch.full((256,), 3.0, dtype=torch.float64))
+    torch.testing.assert_close(out, chain[3].reshape(-1, 1))
