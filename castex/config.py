@@ -148,6 +148,19 @@ class GuidanceConfig(_Section):
     gmm_sigma: float = Field(0.05, gt=0, description="gmm guidance: std of each mixture component in [-1, 1] units")
 
 
+class OptimizerConfig(_Section):
+    """The texture optimizer (castex.optimize.make_texture_optimizer; issue #23). Adam with PyTorch's
+    defaults (β 0.9/0.999, ε 1e-8) in every variant, as the public code's torch.optim.Adam."""
+
+    name: Literal["texture-adam", "adam"] = Field(
+        "texture-adam", description="texture-adam: castex.texture_adam (bf16 m, fused into backward); "
+        "adam: torch.optim.Adam (the public code's; fp32 moments, one gradient per map held until the step)")
+    second_moment: Literal["texel", "block2"] = Field(
+        "texel", description="texture-adam: per-texel second moment (Adam's), or one per 2×2 block (pre-#23: -6.3 dB)")
+    second_moment_dtype: Literal["float32", "bfloat16"] = Field(
+        "bfloat16", description="texture-adam, per texel: storage of the second moment (bf16 stochastically rounded)")
+
+
 class OptimConfig(_Section):
     """Fields shared by both optimization stages."""
 
@@ -167,6 +180,7 @@ class OptimConfig(_Section):
         description="maps the optimizer updates; the others stay at their initial values",
     )
     preview_views: int = Field(4, ge=1, description="fixed views rendered into previews/")
+    optimizer: OptimizerConfig = Field(default_factory=OptimizerConfig)
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
 
 

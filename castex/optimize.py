@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from . import __version__, interrupt
-from .config import OptimConfig, RenderConfig
+from .config import OptimConfig, OptimizerConfig, RenderConfig
 from .errors import StageError
 from .log import ProgressLog
 from .textures import MAP_NAMES, PBRMaps
@@ -190,15 +190,30 @@ def _render_for_guidance(renderer, maps: PBRMaps, views: ViewBatch, resolution: 
     return to_guidance(out.rgb, rcfg.model_input, rcfg.clamp_model_input)
 
 
-def make_texture_optimizer(params: list[torch.Tensor], lr: float) -> "TextureAdam":
-    """The optimizer of every texture stage: Adam whose state stays small at 4K (castex.texture_adam).
+def make_texture_optimizer(params: list[torch.Tensor], lr: float, cfg: "OptimizerConfig | None" = None
+                           ) -> "TextureAdam | torch.optim.Adam":
+    """The optimizer of every texture stage (``cfg``: OptimConfig.optimizer; None: its defaults).
 
-    ``fused``: each map is updated as soon as backward finishes its gradient, so only one
-    map's gradient exists at a time; ``optimizer.step()`` afterwards has nothing left to do.
+    texture-adam: Adam whose state stays small at 4K (castex.texture_adam), ``fused``: each map is
+    updated as soon as backward finishes its gradient, so only one map's gradient exists at a time;
+    ``optimizer.step()`` afterwards has nothing left to do. adam: torch.optim.Adam, as the public code.
     """
     from .texture_adam import TextureAdam
 
-    return TextureAdam(params, lr=lr, fused=True)
+    cfg = cfg or OptimizerConfig()
+    if cfg.name == "adam":
+        return torch.optim.Adam(params, lr=lr)
+    return TextureAdam(params, lr=lr, fused=True, block=2 if cfg.second_moment == "block2" else 1,
+                       v_dtype=getattr(torch, cfg.second_moment_dtype) if cfg.second_moment == "texel" else torch.float32)
+
+
+def _gradients_finite(optimizer) -> bool:
+    """After backward: True unless a gradient was non-finite (TextureAdam records and skips those maps;
+    torch.optim.Adam still holds its gradients, which are checked here)."""
+    if hasattr(optimizer, "nonfinite"):
+        return not optimizer.nonfinite
+    return all(bool(torch.isfinite(p.grad).all()) for g in optimizer.param_groups for p in g["params"]
+               if p.grad is not None)
 
 
 def write_preview(renderer, maps: PBRMaps, views: ViewBatch, resolution: int, path: Path) -> Path:
@@ -250,7 +265,7 @@ def optimize_textures(
     for n in trainable:
         params[n].requires_grad_(True)
     maps = PBRMaps(**params)
-    optimizer = make_texture_optimizer([params[n] for n in trainable], cfg.lr)
+    optimizer = make_texture_optimizer([params[n] for n in trainable], cfg.lr, cfg.optimizer)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
     if condition_maps is not None:
         condition_maps = condition_maps.to(device=device, dtype=torch.float32).detach()
@@ -312,7 +327,7 @@ def optimize_textures(
         finite = bool(torch.isfinite(loss))
         if finite:
             loss.backward()  # the fused optimizer applies each finite map gradient here
-            finite = not optimizer.nonfinite
+            finite = _gradients_finite(optimizer)
         if not finite:
             bad_steps += 1
             log.warning("%s step %d: non-finite loss or gradient, step skipped (%d in a row)", stage_name, step, bad_steps)

@@ -7,11 +7,16 @@ Plain Adam keeps two fp32 moments per texel channel: at 4096² with all four map
 
 - the first moment ``exp_avg`` is stored in bfloat16 (its EMA weight 0.1 is far
   above bf16's rounding step; the update itself is computed in fp32);
-- the second moment ``exp_avg_sq`` is kept in fp32 per ``block × block`` texels
-  (the mean of g² over the block, block = 2 when both sides are even), as in
-  block-wise Adam variants (Adam-mini). Every tap at mip level ≥ 1 spreads one
-  gradient uniformly over at least a 2×2 block of level 0, so for those texels
-  the block mean *is* the per-texel value;
+- the second moment ``exp_avg_sq`` is per texel (``block = 1``, the default; issue #23)
+  and stored in ``v_dtype``: fp32, or bfloat16 written with *stochastic rounding*
+  (round-to-nearest would freeze it: β₂'s 0.1 % change per step is below bf16's
+  half-ulp of 0.2 %; rounding up with probability equal to the remainder keeps the
+  EMA unbiased). The random bits come from a generator seeded by (step, map, chunk),
+  so a resumed run repeats an uninterrupted one bit for bit;
+- ``block = 2`` (the pre-#23 default, kept for measurements) shares one fp32 second
+  moment per 2×2 block (the mean of g²): measured 6.3 dB below Adam on the gmm mesh
+  test, since a texel alone in its block takes 2× Adam's step and a neighbour of a
+  large-gradient texel 0.31×;
 - with ``fused=True`` each map is updated the moment its gradient is complete
   (``register_post_accumulate_grad_hook``) and its gradient is freed, so at most
   one map's gradient exists at a time; the update runs over row chunks, so no
@@ -26,6 +31,7 @@ earlier in the same backward keep their update).
 
 from __future__ import annotations
 
+import random
 from typing import Iterable
 
 import torch
@@ -34,17 +40,23 @@ CHUNK_ELEMENTS = 1 << 20  # ~1M values per chunk: 4 MiB fp32 temporaries
 
 
 class TextureAdam(torch.optim.Optimizer):
-    """Adam with a bf16 first moment and a block-averaged fp32 second moment (see module docstring).
+    """Adam with a bf16 first moment and a per-texel (or block-averaged) second moment (see module docstring).
 
     params: tensors ``[H, W, C]`` (texture maps, channels last) or any other shape
     (those get a per-element second moment, ``block = 1``).
+    v_dtype: ``torch.float32`` or ``torch.bfloat16`` (stochastically rounded) for ``exp_avg_sq``;
+    None: bf16 per texel, fp32 per block (blocks are only kept for comparisons).
     """
 
     def __init__(self, params: Iterable[torch.Tensor], lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8, block: int = 2, fused: bool = False):
-        if lr < 0 or eps < 0 or not (0 <= betas[0] < 1 and 0 <= betas[1] < 1) or block < 1:
-            raise ValueError(f"invalid TextureAdam settings lr={lr} betas={betas} eps={eps} block={block}")
+                 eps: float = 1e-8, block: int = 1, fused: bool = False, v_dtype: torch.dtype | None = None):
+        v_dtype = v_dtype or (torch.bfloat16 if block == 1 else torch.float32)
+        if lr < 0 or eps < 0 or not (0 <= betas[0] < 1 and 0 <= betas[1] < 1) or block < 1 \
+                or v_dtype not in (torch.float32, torch.bfloat16) or (block > 1 and v_dtype != torch.float32):
+            raise ValueError(f"invalid TextureAdam settings lr={lr} betas={betas} eps={eps} block={block} v_dtype={v_dtype}")
         super().__init__(params, dict(lr=lr, betas=tuple(betas), eps=eps, block=int(block)))
+        self.v_dtype = v_dtype
+        self._dither: torch.Tensor | None = None  # stochastic rounding's random integers (see _store_v)
         self.fused = bool(fused)
         self.nonfinite: list[int] = []  # indices (in param order) of maps skipped since the last zero_grad
         self._hooks = []
@@ -110,8 +122,34 @@ class TextureAdam(torch.optim.Optimizer):
             v_shape = (p.shape[0] // b, p.shape[1] // b, p.shape[2]) if b > 1 else tuple(p.shape)
             state["step"] = torch.zeros((), dtype=torch.float32)
             state["exp_avg"] = torch.zeros_like(p, dtype=torch.bfloat16, memory_format=torch.contiguous_format)
-            state["exp_avg_sq"] = torch.zeros(v_shape, dtype=torch.float32, device=p.device)
+            state["exp_avg_sq"] = torch.zeros(v_shape, dtype=self.v_dtype, device=p.device)
         return state
+
+    def _store_v(self, dst: torch.Tensor, v: torch.Tensor, seed: int) -> None:
+        """``dst[...] = v`` (``v``: an fp32 temporary, clobbered): exact into fp32, stochastically rounded into bf16.
+
+        bf16 is the top half of an fp32: adding a uniform 16-bit integer to the bits and truncating
+        rounds up with probability (remainder / ulp), i.e. unbiased. The integers are a fixed random
+        table (made once, seeded) rotated by an offset and XOR-ed with a constant, both drawn from
+        ``seed``: drawing fresh ones with torch.randint cost 25× the update (39 ms per 1M values on
+        the 2-core CPU, 5 s per 4K step); any fixed element still gets a uniform, step-to-step
+        independent integer, which is all the rounding needs."""
+        if dst.dtype == torch.float32:
+            dst.copy_(v)
+            return
+        n = v.numel()
+        if self._dither is None or self._dither.device != v.device:
+            gen = torch.Generator(device="cpu").manual_seed(0x5EED)
+            self._dither = torch.randint(0, 1 << 16, (CHUNK_ELEMENTS,), generator=gen, dtype=torch.int32).to(v.device)
+        rng = random.Random(seed)
+        off, xor = rng.randrange(CHUNK_ELEMENTS), rng.randrange(1 << 16)
+        table = self._dither
+        head = min(n, CHUNK_ELEMENTS - off)
+        bits = v.view(-1).view(torch.int32)
+        bits[:head].add_(table[off:off + head] ^ xor)
+        if n > head:
+            bits[head:].add_(table[:n - head] ^ xor)
+        dst.copy_(bits.bitwise_and_(-65536).view(torch.float32).view(dst.shape))
 
     @torch.no_grad()
     def _update(self, p: torch.Tensor, grad: torch.Tensor, group: dict) -> None:
@@ -129,12 +167,14 @@ class TextureAdam(torch.optim.Optimizer):
         b = self.block_of(p, group["block"])
         if b == 1:  # any shape: flat chunks
             pf, gf, mf, vf = p.view(-1), grad.reshape(-1), m_all.view(-1), v_all.view(-1)
+            seed = (int(t) * 1_000_003 + self._param_index(p)) * 65_537
             for s in range(0, pf.numel(), CHUNK_ELEMENTS):
                 sl = slice(s, s + CHUNK_ELEMENTS)
                 m = mf[sl].float().lerp_(gf[sl], 1.0 - beta1)
                 mf[sl].copy_(m)
-                vf[sl].mul_(beta2).addcmul_(gf[sl], gf[sl], value=1.0 - beta2)
-                denom = vf[sl].sqrt().div_(bc2_sqrt).add_(group["eps"])
+                v = vf[sl].float().mul_(beta2).addcmul_(gf[sl], gf[sl], value=1.0 - beta2)
+                self._store_v(vf[sl], v, seed + s // CHUNK_ELEMENTS)
+                denom = v.sqrt().div_(bc2_sqrt).add_(group["eps"])  # the update uses the unrounded fp32 v
                 pf[sl].addcdiv_(m, denom, value=-step_size)
             return
         h, w, c = p.shape
@@ -167,5 +207,5 @@ class TextureAdam(torch.optim.Optimizer):
                         tuple(state.get("exp_avg", torch.empty(0)).shape) != tuple(p.shape):
                     raise ValueError("optimizer state does not match TextureAdam's layout for these maps")
                 state["exp_avg"] = state["exp_avg"].to(torch.bfloat16)
-                state["exp_avg_sq"] = state["exp_avg_sq"].to(torch.float32)
+                state["exp_avg_sq"] = state["exp_avg_sq"].to(self.v_dtype)
                 state["step"] = torch.as_tensor(state["step"], dtype=torch.float32).cpu()

@@ -172,14 +172,10 @@ def test_unknown_prompt_and_missing_components_are_clear_errors():
 
 
 # --- SDS through the renderer: K known textures of one mesh --------------------------------------
-@pytest.mark.slow
-def test_sds_on_a_mesh_recovers_the_prompted_texture_on_protocol_views(uv_sphere, tmp_path):
-    """A UV sphere, 3 known albedo maps (make_test_maps' kd, its channels rotated, its inverse),
-    renders 48² under the built-in studio light; gmm guidance (σ 0.05, CFG 7.5) with prompt 1;
-    stage-I schedule (lr 0.02), 120 steps × 4 views, kd trained. Scored on the 20 protocol views.
-    Measured: 46.9 dB vs the prompted texture (53.2 with plain Adam before TextureAdam), 13.2 / 12.9 dB vs the others; asserted 3 dB below
-    (issue bar 35 dB) and ≤ 16.2 dB vs the others (issue bar 20 dB)."""
-    from castex.config import OptimConfig, RenderConfig
+def mesh_recovery_scores(uv_sphere, tmp_path, optimizer=None) -> list[float]:
+    """The gmm mesh known-answer fit (see the test below); → view PSNR (dB) vs each of the 3 textures.
+    ``optimizer``: an OptimizerConfig (None: castex's default); bench/optimizer_quality.py compares them."""
+    from castex.config import OptimConfig, OptimizerConfig, RenderConfig
     from castex.optimize import _render_for_guidance, optimize_textures
     from castex.recovery import score_recovery
     from castex.render import Renderer
@@ -202,7 +198,7 @@ def test_sds_on_a_mesh_recovers_the_prompted_texture_on_protocol_views(uv_sphere
         return torch.stack([_render_for_guidance(renderer, t, views, resolution, stage_1=True) for t in textures])
 
     cfg = OptimConfig(steps=120, views_per_step=4, resolution=48, lr=0.02, checkpoint_every=1000,
-                      preview_every=1000, preview_views=1, train_maps=["kd"],
+                      preview_every=1000, preview_views=1, train_maps=["kd"], optimizer=optimizer or OptimizerConfig(),
                       guidance=GuidanceConfig(name="gmm", cfg_scale=7.5, gmm_sigma=0.05, view_prompts="none"))
     guidance = plugins.get("guidance", "gmm")(cfg.guidance, 1, "cpu", components_fn=components, prompts=PROMPTS,
                                               resolution=48)
@@ -210,9 +206,20 @@ def test_sds_on_a_mesh_recovers_the_prompted_texture_on_protocol_views(uv_sphere
     result = optimize_textures(renderer=renderer, guidance=guidance, embeddings=_embeddings(PROMPTS[1]),
                                init_maps=init, cfg=cfg, render_cfg=rcfg, stage_dir=tmp_path, seed=5, run_key="k",
                                progress=False)
-    scores = [score_recovery(uv_sphere, light, rcfg, result.maps, t, 128).view_psnr for t in textures]
+    return [score_recovery(uv_sphere, light, rcfg, result.maps, t, 128).view_psnr for t in textures]
+
+
+@pytest.mark.slow
+def test_sds_on_a_mesh_recovers_the_prompted_texture_on_protocol_views(uv_sphere, tmp_path):
+    """A UV sphere, 3 known albedo maps (make_test_maps' kd, its channels rotated, its inverse),
+    renders 48² under the built-in studio light; gmm guidance (σ 0.05, CFG 7.5) with prompt 1;
+    stage-I schedule (lr 0.02), 120 steps × 4 views, kd trained, castex's default optimizer
+    (per-texel TextureAdam). Scored on the 20 protocol views. Measured: see MEASURED_MESH; asserted
+    1 dB below (the 2×2-block second moment of castex ≤ 0.5.x scored 46.9, 6.3 dB below, and fails)
+    and ≤ 16.2 dB vs the others (issue bar 20 dB)."""
+    scores = mesh_recovery_scores(uv_sphere, tmp_path)
     print("gmm mesh recovery, protocol views (dB):", [round(s, 2) for s in scores])
-    assert scores[1] >= max(35.0, MEASURED_MESH - 3.0), scores
+    assert scores[1] >= max(35.0, MEASURED_MESH - 1.0), scores
     assert scores[0] <= 16.2 and scores[2] <= 16.2, scores
 
 
