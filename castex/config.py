@@ -77,6 +77,9 @@ class RenderConfig(_Section):
                     "None = builtin:studio. The paper's exact light: kloofendal_28d_misty_puresky_2k.hdr (docs/render.md)",
         json_schema_extra={"cli_only": True})
     envmap_scale: float = 2.0
+    envmap_clip_8bit: bool = Field(
+        False, description="read the envmap file as the public CasTex loader does: clip to [0, 1] and quantise to "
+                           "8 bit before the scale and the prefilter (bug-compatible: its imageio read returns uint8)")
     rotate_light: bool = True
     supersample: int = Field(2, ge=1, le=8, description="render at supersample x the guidance resolution, then box-filter")
     random_background: bool = True
@@ -94,6 +97,9 @@ class RenderConfig(_Section):
                           "(resolution·supersample)), the same mip level as the downsample path")
     diffuse_only: bool = Field(False, description="shade kd·irradiance only: no specular lobe, no metallic weighting "
                                                    "(the public code's --diffuse_only)")
+    stage_2_resize: Literal["box", "bilinear-antialias"] = Field(
+        "box", description="stage II: render resolution·supersample and box-filter to the model resolution (castex), "
+                           "or render that size at supersample 1 and resize bilinear + antialias (public code: 512→256)")
 
     @field_validator("envmap")
     @classmethod
@@ -137,6 +143,13 @@ class GuidanceConfig(_Section):
     negative_prompt: str = ""
     view_front_deg: float = Field(45.0, gt=0, lt=90, description="front/back prompt sectors: azimuth within ± this of 0°/180°")
     view_overhead_deg: float = Field(45.0, gt=0, le=90, description="overhead/bottom prompt when |elevation| ≥ this")
+    view_prompt_turn: Literal["random", "light"] = Field(
+        "random", description="view_prompts=camera: the mesh turn behind the label azimuth: random = an independent "
+                              "uniform draw; light = the view's light rotation (public code: one turn moves the mesh "
+                              "against the light and the labels; label azimuth = camera azimuth − light rotation)")
+    vae_dtype: Literal["auto", "fp32"] = Field(
+        "auto", description="latent models: VAE dtype; auto = guidance.dtype; fp32 = the VAE encodes in fp32 while "
+                            "the UNet keeps guidance.dtype (the SD x4 upscaler's config warns against a half VAE)")
     # `reference` guidance only: the closed-form model of known target renders x*
     # (DESIGN §7). Targets are renders of this mesh with its own material, with
     # roughness/metallic set to these constants, from the same camera and light.
@@ -180,6 +193,10 @@ class OptimConfig(_Section):
         description="maps the optimizer updates; the others stay at their initial values",
     )
     preview_views: int = Field(4, ge=1, description="fixed views rendered into previews/")
+    normal_projection: Literal["clamp-normalize", "normalize-clamp"] = Field(
+        "clamp-normalize", description="normal-map constraint after each step: clamp xy to ±0.5, z to [0.5, 1] then "
+                                       "renormalise (castex: unit); normalize-clamp = the public code's order "
+                                       "(normalise, then clamp: not unit; the renderer normalises when shading)")
     optimizer: OptimizerConfig = Field(default_factory=OptimizerConfig)
     guidance: GuidanceConfig = Field(default_factory=GuidanceConfig)
 
@@ -195,6 +212,12 @@ class Stage2Config(OptimConfig):
     resolution: int = Field(256, ge=8)
     condition_resolution: int = Field(64, ge=8)
     noise_level: float = Field(0.5, ge=0, le=1, description="condition noise level as a fraction of T")
+    condition_background: Literal["shared", "own"] = Field(
+        "shared", description="background of the frozen-maps condition render: the current render's random colour "
+                              "(castex) or its own random colour (public code)")
+    condition_downsample: Literal["nearest", "area"] = Field(
+        "nearest", description="condition render → condition_resolution: nearest (public IF code) or area "
+                               "(box average, antialiased)")
     guidance: GuidanceConfig = Field(
         default_factory=lambda: GuidanceConfig(
             model_id="DeepFloyd/IF-II-L-v1.0", cfg_scale=10.0,

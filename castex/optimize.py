@@ -66,6 +66,18 @@ def sample_views(n: int, render_cfg: RenderConfig, generator: torch.Generator) -
     return ViewBatch(cameras, rotation, background)
 
 
+def condition_views(views: ViewBatch, cfg: OptimConfig, render_cfg: RenderConfig,
+                    generator: torch.Generator) -> ViewBatch:
+    """The views of stage II's frozen-maps condition render: the step's own (``condition_background:
+    shared``), or the same cameras and light with a background of its own (``own``, the public code:
+    its condition render draws a fresh random colour), drawn from ``generator`` like the step's."""
+    if getattr(cfg, "condition_background", "shared") != "own" or not render_cfg.random_background:
+        return views
+    n = len(views.cameras)
+    background = torch.rand(n, 3, generator=generator).to(views.background.device, views.background.dtype)
+    return ViewBatch(views.cameras, views.light_rotation_deg, background)
+
+
 def preview_views(n: int, render_cfg: RenderConfig, elevation_deg: float = 15.0) -> ViewBatch:
     """Fixed, evenly spaced views for previews (white background, unrotated light)."""
     from .camera import orbit_cameras
@@ -318,8 +330,10 @@ def optimize_textures(
         condition = None
         if condition_maps is not None:
             with torch.no_grad():
-                condition = _render_for_guidance(renderer, condition_maps, views, cfg.resolution, stage_1, gbuffer)
-        prompt_azimuth = label_azimuth(views.cameras.azimuth_deg, cfg.guidance.view_prompts, generator)
+                condition = _render_for_guidance(renderer, condition_maps, condition_views(views, cfg, render_cfg, generator),
+                                                 cfg.resolution, stage_1, gbuffer)
+        prompt_azimuth = label_azimuth(views.cameras.azimuth_deg, cfg.guidance.view_prompts, generator,
+                                       views.light_rotation_deg, cfg.guidance.view_prompt_turn)
         out = guidance(images, embeddings, prompt_azimuth, views.cameras.elevation_deg, frac,
                        condition=condition, views=views, generator=generator)
         optimizer.zero_grad(set_to_none=True)
@@ -342,7 +356,7 @@ def optimize_textures(
         else:
             bad_steps = 0
             optimizer.step()
-            maps.project_(trainable)  # frozen maps stay exactly as given (an asset's own normals)
+            maps.project_(trainable, cfg.normal_projection)  # frozen maps stay exactly as given (an asset's own normals)
         scheduler.step()
         record = {**{k: float(v) for k, v in (out.diagnostics or {}).items() if isinstance(v, (int, float))},
                   "step": step + 1, "loss": float(loss.detach()) if finite else math.nan}

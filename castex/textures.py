@@ -90,22 +90,30 @@ class PBRMaps:
         return PBRMaps(**self.tensors(), encoded={n: p for n, p in self.encoded.items() if n not in drop})
 
     @torch.no_grad()
-    def project_(self, names: tuple[str, ...] | list[str] | None = None) -> "PBRMaps":
+    def project_(self, names: tuple[str, ...] | list[str] | None = None,
+                 normal_order: str = "clamp-normalize") -> "PBRMaps":
         """In-place constraint step after each optimizer step (DESIGN §4), on ``names`` (all when None).
 
-        Normals: clamp n.xy to ±0.5 and n.z to [0.5, 1], then renormalize (so
-        the stored vector is unit and tilted at most ~45°); the rest to [0, 1].
-        Only the trained maps are projected: a frozen map imported from an asset
-        stays exactly as imported (its normals may tilt more than 45°).
+        Normals (``normal_order``, OptimConfig.normal_projection): ``clamp-normalize`` clamps n.xy
+        to ±0.5 and n.z to [0.5, 1], then renormalizes (so the stored vector is unit and tilted at
+        most ~45°); ``normalize-clamp`` (the public code) normalizes, then clamps (not unit: the
+        renderer normalizes when shading). The rest to [0, 1]. Only the trained maps are projected:
+        a frozen map imported from an asset stays exactly as imported (its normals may tilt more than 45°).
         """
+        if normal_order not in ("clamp-normalize", "normalize-clamp"):
+            raise ValueError(f"unknown normal_order {normal_order!r}")
         names = MAP_NAMES if names is None else tuple(names)
         for n in ("kd", "roughness", "metallic"):
             if n in names:
                 getattr(self, n).clamp_(0.0, 1.0)
         if "normal" in names:
+            unit = lambda: self.normal.div_(self.normal.norm(dim=-1, keepdim=True).clamp_min(1e-8))  # noqa: E731
+            if normal_order == "normalize-clamp":
+                unit()
             self.normal[..., :2].clamp_(-0.5, 0.5)
             self.normal[..., 2:].clamp_(0.5, 1.0)
-            self.normal.div_(self.normal.norm(dim=-1, keepdim=True).clamp_min(1e-8))
+            if normal_order == "clamp-normalize":
+                unit()
         return self
 
     # --- on-disk form (float32, exact; file pixels as ``encoded.<name>``) ---

@@ -202,3 +202,31 @@ def test_prepare_light_stage(tmp_path, sky_hdr):
     with pytest.raises(InputError):
         prepare_light.run(tmp_path / "nope.exr", RenderConfig(), tmp_path / "c")
     assert not (tmp_path / "c" / "light" / "light.json").exists()
+
+
+def test_paper_light_clip_is_the_public_loaders_8bit_read_before_scale_and_prefilter(tmp_path, monkeypatch):
+    """render.envmap_clip_8bit (issue #23): the public code's imageio read returns uint8, so a sun of
+    50.0 comes back as 1.0 before the ×2. Known answers: round(255·clip(x, 0, 1))/255 per value; a
+    uniform sky of 50 then has irradiance/π 1.0 × scale 2 = 2.0 (100 without the clip), and the
+    setting is in the stage's declared config (cache key) and report. (The prefilter is made small
+    here: the default 128-row chain costs minutes on the shared CPU and is covered above.)"""
+    from castex.config import RenderConfig
+    from castex.images import write_image
+    from castex.io import read_json
+    from castex.render.light import clip_to_8bit
+    from castex.stages import dag, prepare_light
+
+    x = np.array([[[-1.0, 0.0, 0.25], [0.2, 1.0, 50.0]]], dtype=np.float32)
+    assert np.array_equal(clip_to_8bit(x), np.array([[[0, 0, 64], [51, 255, 255]]], dtype=np.float32) / 255.0)
+    hdr = write_image(tmp_path / "sun.exr", np.full((16, 32, 3), 50.0, dtype=np.float32))
+    real = EnvLight.from_file.__func__
+    small = dict(base_height=16, num_levels=2, samples=16, cache=False)
+    monkeypatch.setattr(prepare_light.EnvLight, "from_file", classmethod(lambda cls, *a, **k: real(cls, *a, **{**k, **small})))
+    means = {}
+    for clip in (False, True):
+        out = prepare_light.run(hdr, RenderConfig(envmap_scale=2.0, envmap_clip_8bit=clip), tmp_path / str(clip))
+        light, report = EnvLight.load(out["light"]), read_json(out["report"])
+        means[clip] = float(light.irradiance.mean()) * light.scale
+        assert report["clip_8bit"] is clip and report["config"]["envmap_clip_8bit"] is clip, report
+    assert means[True] == pytest.approx(2.0, rel=1e-3) and means[False] == pytest.approx(100.0, rel=1e-3), means
+    assert "render.envmap_clip_8bit" in dag.STAGES["prepare_light"].config

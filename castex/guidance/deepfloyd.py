@@ -373,10 +373,14 @@ def _load_if_stage(model_id: str, folder: Path, stage: int, device: torch.device
 
 # --------------------------------------------------------------------------- stage II condition
 
-def upscale_condition(condition: torch.Tensor, condition_resolution: int, resolution: int) -> torch.Tensor:
-    """``[B, 3, h, w]`` in [0, 1] → ``[B, 3, R, R]`` in [−1, 1]: nearest down to the condition
-    resolution (64²: what stage I saw), nearest back up to the model resolution."""
-    c = F.interpolate(condition.float(), size=(condition_resolution, condition_resolution), mode="nearest")
+def upscale_condition(condition: torch.Tensor, condition_resolution: int, resolution: int,
+                      downsample: str = "nearest") -> torch.Tensor:
+    """``[B, 3, h, w]`` in [0, 1] → ``[B, 3, R, R]`` in [−1, 1]: ``downsample`` (nearest, as the public
+    code; or area: the box average, antialiased) to the condition resolution (64²: what stage I saw),
+    nearest back up to the model resolution."""
+    if downsample not in ("nearest", "area"):
+        raise ValueError(f"unknown condition downsample {downsample!r}")
+    c = F.interpolate(condition.float(), size=(condition_resolution, condition_resolution), mode=downsample)
     c = F.interpolate(c, size=(resolution, resolution), mode="nearest")
     return c * 2.0 - 1.0
 
@@ -455,8 +459,10 @@ class DeepFloydGuidance(CFGUNetGuidance):
 
     def __init__(self, cfg: GuidanceConfig, stage: int, device: torch.device | str = "auto", *,
                  resolution: int | None = None, condition_resolution: int = 64, noise_level: float = 0.5,
-                 model: IFStage | None = None, model_id: str | None = None, **_: Any):
+                 condition_downsample: str = "nearest", model: IFStage | None = None, model_id: str | None = None,
+                 **_: Any):
         self.stage = int(stage)
+        self.condition_downsample = condition_downsample
         self.model = model or load_if_stage(model_id or cfg.model_id, None if model_id else cfg.model_path,
                                             self.stage, device, cfg.dtype, cpu_offload=cfg.cpu_offload)
         self.device = self.model.device
@@ -477,7 +483,8 @@ class DeepFloydGuidance(CFGUNetGuidance):
 
     def prepare_condition(self, condition: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Stage-II model input for the condition: ``[B, 3, R, R]`` upscaled and noised, model space."""
-        c = upscale_condition(condition.to(self.device), self.condition_resolution, self.resolution)
+        c = upscale_condition(condition.to(self.device), self.condition_resolution, self.resolution,
+                              self.condition_downsample)
         return noise_condition(c, self.model.image_noising_scheduler, self.noise_level, generator)
 
     def model_eps(self, out: torch.Tensor, x_t: torch.Tensor, t: int) -> torch.Tensor:

@@ -49,12 +49,24 @@ def view_prompts(prompt: str, mode: str | bool = "object", wording: str = "caste
     return {v: f"{prompt}, {WORDINGS[wording][v]}" for v in VIEW_VARIANTS}
 
 
-def label_azimuth(azimuth_deg: torch.Tensor, mode: str, generator: torch.Generator | None = None) -> torch.Tensor:
+def label_azimuth(azimuth_deg: torch.Tensor, mode: str, generator: torch.Generator | None = None,
+                  light_rotation_deg: torch.Tensor | None = None, turn: str = "random") -> torch.Tensor:
     """The azimuths ``[B]`` view labels are computed from: the mesh-frame azimuth for ``object``
-    (and ``none``), the world azimuth of a randomly turned mesh for ``camera`` — mesh azimuth
-    + U(0°, 360°) per view, drawn from ``generator`` (the optimization's, so resumes agree)."""
+    (and ``none``), the world azimuth of a turned mesh for ``camera``. ``turn="random"``: mesh
+    azimuth + U(0°, 360°) per view, drawn from ``generator`` (the optimization's, so resumes agree);
+    ``turn="light"`` (``guidance.view_prompt_turn``, the public code): the turn is the view's light
+    rotation ``[B]``. castex turns the environment by ρ about +Y (castex.render.shading.rotate_y adds ρ
+    to a direction's azimuth); the public code turns the mesh instead, with its light fixed in the
+    world, so the world azimuth of a camera at mesh azimuth a is a − ρ."""
     if mode != "camera":
         return azimuth_deg
+    if turn == "light":
+        if light_rotation_deg is None:
+            raise ValueError("view_prompt_turn=light needs the views' light rotation")
+        rho = torch.as_tensor(light_rotation_deg).to(azimuth_deg.device, azimuth_deg.dtype)
+        return torch.remainder(azimuth_deg - rho, 360.0)
+    if turn != "random":
+        raise ValueError(f"unknown view_prompt_turn {turn!r}; expected 'random' or 'light'")
     turn = torch.rand(azimuth_deg.shape, generator=generator) * 360.0
     return torch.remainder(azimuth_deg + turn.to(azimuth_deg.device, azimuth_deg.dtype), 360.0)
 

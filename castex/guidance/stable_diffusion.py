@@ -145,7 +145,7 @@ def _max_noise_level(folder: Path) -> int:
 
 def load_sd_model(model_id: str, model_path: str | None, stage: int, device: torch.device | str = "auto",
                   dtype: str = "auto", *, cpu_offload: bool = False, vae_slicing: bool = False,
-                  vae_tiling: bool = False) -> SDModel:
+                  vae_tiling: bool = False, vae_dtype: str = "auto") -> SDModel:
     """Resolve and load an SD stage-I (text-to-image) or ×4-upscaler (stage II) repository.
 
     Kept resident in this process (:mod:`castex.guidance.resident`), like IF: the
@@ -159,18 +159,20 @@ def load_sd_model(model_id: str, model_path: str | None, stage: int, device: tor
     setting = f"stage_{stage}.guidance.model_path"
     folder = resolve_model_dir(model_id, model_path, components=SD_COMPONENTS[stage], setting=setting)
     torch_dtype = resolve_dtype(dtype, device)
+    vae_torch_dtype = torch.float32 if vae_dtype == "fp32" else torch_dtype
     key = ("stable-diffusion", stage, model_id, folder_identity(folder), str(torch_dtype), str(device), cpu_offload,
-           vae_slicing, vae_tiling)
+           vae_slicing, vae_tiling, str(vae_torch_dtype))
     return RESIDENT.get(key, str(device), lambda: _load_sd_model(
         model_id, folder, stage, device, torch_dtype, setting, cpu_offload=cpu_offload, vae_slicing=vae_slicing,
-        vae_tiling=vae_tiling)).model
+        vae_tiling=vae_tiling, vae_dtype=vae_torch_dtype)).model
 
 
 def _load_sd_model(model_id: str, folder: Path, stage: int, device: torch.device, torch_dtype: torch.dtype,
-                   setting: str, *, cpu_offload: bool, vae_slicing: bool, vae_tiling: bool) -> SDModel:
+                   setting: str, *, cpu_offload: bool, vae_slicing: bool, vae_tiling: bool,
+                   vae_dtype: torch.dtype | None = None) -> SDModel:
     # the UNet needs no gradient and may be streamed from RAM; the VAE encoder is in the gradient path
     unet = load_unet(folder, device, torch_dtype, cpu_offload=cpu_offload)
-    vae = load_vae(folder, device, torch_dtype, slicing=vae_slicing, tiling=vae_tiling)
+    vae = load_vae(folder, device, vae_dtype or torch_dtype, slicing=vae_slicing, tiling=vae_tiling)
     latent = int(vae.config.latent_channels)
     want_in = latent if stage == 1 else latent + 3
     c = unet.config
@@ -215,12 +217,13 @@ class StableDiffusionGuidance(CFGUNetGuidance):
     clamp_x0 = False
 
     def __init__(self, cfg: GuidanceConfig, stage: int, device: torch.device | str = "auto", *,
-                 resolution: int | None = None, condition_resolution: int | None = None, noise_level: float = 0.175,
-                 model: SDModel | None = None, **_: Any):
+                 resolution: int | None = None, condition_resolution: int | None = None, noise_level: float = 0.35,
+                 condition_downsample: str = "nearest", model: SDModel | None = None, **_: Any):
         self.stage = int(stage)
+        self.condition_downsample = condition_downsample
         self.model = model or load_sd_model(cfg.model_id, cfg.model_path, self.stage, device, cfg.dtype,
                                             cpu_offload=cfg.cpu_offload, vae_slicing=cfg.vae_slicing,
-                                            vae_tiling=cfg.vae_tiling)
+                                            vae_tiling=cfg.vae_tiling, vae_dtype=cfg.vae_dtype)
         self.device = self.model.device
         self.resolution = int(resolution or 512)
         f = self.model.vae_scale_factor
@@ -247,13 +250,14 @@ class StableDiffusionGuidance(CFGUNetGuidance):
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """``[B, 3, R, R]`` in [−1, 1] → latents ``[B, 4, R/f, R/f]`` (fp32), differentiably through the encoder."""
         vae = self.model.vae
-        z = vae.encode(x.to(self.model.dtype)).latent_dist.mean * float(vae.config.scaling_factor)
+        z = vae.encode(x.to(vae.dtype)).latent_dist.mean * float(vae.config.scaling_factor)
         return z.float() if z.dtype in (torch.float16, torch.bfloat16) else z  # (float64 stays, for gradcheck)
 
     def prepare_condition(self, condition: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """The upscaler's low-res image ``[B, 3, r, r]`` (r = latent size): nearest down to
-        ``condition_resolution``, nearest to r, [−1, 1], noised to ``noise_level`` by ``low_res_scheduler``."""
-        c = upscale_condition(condition.to(self.device), self.condition_resolution, self.latent_size)
+        """The upscaler's low-res image ``[B, 3, r, r]`` (r = latent size): ``condition_downsample`` (nearest or
+        area) down to ``condition_resolution``, nearest to r, [−1, 1], noised to ``noise_level`` by ``low_res_scheduler``."""
+        c = upscale_condition(condition.to(self.device), self.condition_resolution, self.latent_size,
+                              self.condition_downsample)
         return noise_condition(c, self.model.low_res_scheduler, self.noise_level, generator)
 
     def model_eps(self, out: torch.Tensor, x_t: torch.Tensor, t: int) -> torch.Tensor:

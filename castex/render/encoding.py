@@ -68,7 +68,9 @@ def guidance_render_settings(resolution: int, cfg: "RenderConfig", stage_1: bool
     the guidance resizes ``size`` to ``resolution``. Stage II (and stage I in
     ``direct`` mode without the bias) render ``resolution`` at ``cfg.supersample``.
     """
-    if not stage_1:
+    if not stage_1:  # stage_2_resize: bilinear-antialias renders the supersampled size, the guidance resizes it
+        if getattr(cfg, "stage_2_resize", "box") == "bilinear-antialias":
+            return int(resolution) * int(cfg.supersample), 1, 0.0
         return int(resolution), int(cfg.supersample), 0.0
     if cfg.stage_1_mode == "downsample":
         return int(max(cfg.stage_1_render_size, resolution)), 1, 0.0

@@ -81,8 +81,11 @@ class EnvLight:
 
     @classmethod
     def from_file(cls, path: str | Path, scale: float = 1.0, device: torch.device | str = "cpu",
-                  cache: bool = True, **kwargs: Any) -> "EnvLight":
+                  cache: bool = True, clip_8bit: bool = False, **kwargs: Any) -> "EnvLight":
         """Read an HDR/EXR lat-long map with OpenImageIO and prefilter it.
+
+        ``clip_8bit``: read it as the public CasTex loader does (:func:`clip_to_8bit`) before the
+        prefilter and before ``scale`` (``render.envmap_clip_8bit``); part of the cache key.
 
         With ``cache`` the prefiltered light is kept under the cache folder
         (:func:`castex.io.cache_root`, ``$CASTEX_CACHE`` or ``~/.cache/castex``), keyed by the file's content and
@@ -92,10 +95,14 @@ class EnvLight:
 
         path = Path(path)
         image = read_envmap(path)  # validates the file even when cached
+        if clip_8bit:
+            image = clip_to_8bit(image)
         compute = lambda: cls.from_latlong(image, 1.0, meta={"source": str(path)}, **kwargs)  # noqa: E731
         if not cache:
             return compute().with_scale(scale).to(device)
         params = {"envmap_sha256": sha256_file(path), "settings": sorted((k, repr(v)) for k, v in kwargs.items())}
+        if clip_8bit:  # only when on: keys of lights cached before the setting existed stay valid
+            params["clip_8bit"] = True
         light = cached("lights", params, (__name__,), suffix=".pt", compute=compute, save=lambda v, p: v.save(p),
                        load=cls.load)
         return light.with_scale(scale).to(device)
@@ -209,6 +216,14 @@ def read_envmap(path: str | Path) -> np.ndarray:
     if not np.isfinite(img).all():
         img = np.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0)
     return img
+
+
+def clip_to_8bit(image: np.ndarray) -> np.ndarray:
+    """``[H, W, 3]`` radiance as the public CasTex code reads an HDRI: clipped to [0, 1] and quantised
+    to 8 bit, ``round(255·clip(x, 0, 1)) / 255`` (its ``imageio.imread`` returns uint8 under the pinned
+    environment: a 50.0 sun comes back as 1.0; issue #23). Bug-compatible by choice
+    (``render.envmap_clip_8bit``): the paper's training light has no highlight above 1 before ×scale."""
+    return (np.rint(np.clip(np.asarray(image, dtype=np.float32), 0.0, 1.0) * 255.0) / 255.0).astype(np.float32)
 
 
 def procedural_studio(h: int = 128) -> torch.Tensor:

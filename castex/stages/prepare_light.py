@@ -23,7 +23,7 @@ def run(envmap: Path | None, cfg: RenderConfig, out_dir: Path) -> dict[str, Path
     started = start_stage(report_path)
     source = Path(envmap) if envmap is not None else resolve_envmap(cfg.envmap)
     if source is not None:
-        light = EnvLight.from_file(source, scale=cfg.envmap_scale)
+        light = EnvLight.from_file(source, scale=cfg.envmap_scale, clip_8bit=cfg.envmap_clip_8bit)
         inputs = {"envmap": source}
     else:
         light = EnvLight.default(scale=cfg.envmap_scale)
@@ -32,6 +32,7 @@ def run(envmap: Path | None, cfg: RenderConfig, out_dir: Path) -> dict[str, Path
     body = {
         "source": str(source) if source is not None else "builtin:studio",
         "scale": light.scale,
+        "clip_8bit": bool(cfg.envmap_clip_8bit and source is not None),
         "specular_levels": [list(s.shape) for s in light.specular],
         "specular_roughness": light.meta.get("spec_roughness"),
         "irradiance_shape": list(light.irradiance.shape),
@@ -39,7 +40,7 @@ def run(envmap: Path | None, cfg: RenderConfig, out_dir: Path) -> dict[str, Path
         "mean_irradiance": [round(float(x), 6) for x in light.irradiance.mean((0, 1)) * light.scale],
     }
     finish_stage(report_path, "prepare_light", inputs, {"light": light_path}, started, body,
-                 config={"envmap_scale": cfg.envmap_scale})
+                 config={"envmap_scale": cfg.envmap_scale, "envmap_clip_8bit": cfg.envmap_clip_8bit})
     return {"light": light_path, "report": report_path}
 
 

@@ -95,7 +95,8 @@ def build_guidance(opt_cfg: OptimConfig, stage: int, device: torch.device, *, me
     factory = plugins.get("guidance", gcfg.name)
     kwargs: dict[str, Any] = {"resolution": opt_cfg.resolution}
     if stage == 2:
-        kwargs.update(condition_resolution=opt_cfg.condition_resolution, noise_level=opt_cfg.noise_level)
+        kwargs.update(condition_resolution=opt_cfg.condition_resolution, noise_level=opt_cfg.noise_level,
+                      condition_downsample=opt_cfg.condition_downsample)
     if gcfg.name == "reference":
         kwargs = {"resolution": opt_cfg.resolution,
                   "target_fn": reference_target_fn(gcfg, mesh, render_cfg, light, device, stage)}
