@@ -17,7 +17,7 @@ from castex import plugins
 from castex.config import GuidanceConfig, load_config
 from castex.errors import ConfigError, ModelError
 from castex.guidance.base import PromptEmbeddings, to_model_space
-from castex.guidance.deepfloyd import upscale_condition
+from castex.guidance.deepfloyd import noise_condition, upscale_condition
 from castex.guidance.sds import sample_timestep
 from castex.guidance.stable_diffusion import (StableDiffusionGuidance, encode_texts_clip, load_clip_text_encoder,
                                               load_sd_model)
@@ -342,3 +342,47 @@ def test_gpu_check_sd_dry_run_prints_one_markdown_section(capsys):
     assert out.count("\n## ") + out.startswith("## ") == 1
     rows = [ln for ln in out.splitlines() if ln.startswith("| sd21-base ") or ln.startswith("| x4-upscaler ")]
     assert len(rows) == 2 and "64² → 8²" in rows[0] and "64² → 16²" in rows[1]
+
+
+def test_x4_area_condition_and_fp32_vae(sd_env, smoke):
+    """sd+x4's ×4 settings (issue #23): the condition goes to the latent size by area averaging (exactly
+    avg_pool2d, antialiased; nearest picks one texel per 4×4 block), then is noised as configured;
+    vae_dtype=fp32 loads the VAE in fp32 while the UNet keeps guidance.dtype, and encodes in fp32."""
+    import torch.nn.functional as F
+
+    cfg = smoke.stage_2.guidance.model_copy(update={"dtype": "bf16", "vae_dtype": "fp32"})
+    g = StableDiffusionGuidance(cfg, 2, CPU, resolution=128, condition_resolution=32, noise_level=0.35,
+                                condition_downsample="area")
+    assert g.model.vae.dtype == torch.float32 and g.model.unet.dtype == torch.bfloat16 and g.noise_level == 350
+    condition = torch.rand(2, 3, 128, 128, generator=torch.Generator().manual_seed(9))
+    got = g.prepare_condition(condition, torch.Generator().manual_seed(4))
+    area = F.avg_pool2d(condition, 4) * 2 - 1
+    expect = noise_condition(area, g.model.low_res_scheduler, 350, torch.Generator().manual_seed(4))
+    assert torch.allclose(got, expect, atol=1e-6)
+    nearest = noise_condition(upscale_condition(condition, 32, 32), g.model.low_res_scheduler, 350,
+                              torch.Generator().manual_seed(4))
+    assert (got - nearest).abs().max() > 0.1
+    z = g.encode(torch.rand(1, 3, 128, 128) * 2 - 1)
+    assert z.dtype == torch.float32 and z.shape == (1, 4, 32, 32)
+
+
+def test_sd_presets_follow_threestudio_and_match_castex_condition_strength():
+    """`castex config show --preset sd+x4` values (issue #23): renders clamped to [0, 1] before the VAE,
+    object-frame view prompts with overhead above 60°; ×4 noise level 350, whose low_res_scheduler
+    noise std √(1−ᾱ) is 0.600 — the closest the upscaler (max_noise_level 350) gets to CasTex's IF-II
+    level 500 (std 0.713, squaredcos); 175 gave 0.292."""
+    from diffusers import DDPMScheduler
+
+    for name in ("sd", "sd+x4"):
+        c = load_config(name)
+        assert c.render.clamp_model_input is True
+        stages = [c.stage_1] + ([c.stage_2] if c.stage_2.enabled else [])
+        for st in stages:
+            assert (st.guidance.view_prompts, st.guidance.view_overhead_deg) == ("object", 60.0)
+    x4 = load_config("sd+x4").stage_2
+    assert (x4.noise_level, x4.condition_downsample, x4.guidance.vae_dtype) == (0.35, "area", "fp32")
+    low_res = DDPMScheduler(beta_schedule="scaled_linear", beta_start=0.0001, beta_end=0.02, num_train_timesteps=1000)
+    if_noise = DDPMScheduler(beta_schedule="squaredcos_cap_v2", num_train_timesteps=1000)
+    std = lambda s, t: float((1 - s.alphas_cumprod[t]).sqrt())  # noqa: E731
+    assert std(low_res, 350) == pytest.approx(0.600, abs=1e-3) and std(if_noise, 500) == pytest.approx(0.713, abs=1e-3)
+    assert std(low_res, 175) == pytest.approx(0.292, abs=1e-3)

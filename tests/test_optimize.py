@@ -171,3 +171,66 @@ def test_nan_steps_are_skipped_and_k_in_a_row_stop_the_stage(setup, tmp_path, ca
     assert "non-finite" in caplog.text
     with pytest.raises(StageError, match="3 consecutive steps"):
         _run(setup, tmp_path / "stop", cfg, guidance=NaNEvery(inner, {5, 6, 7}))
+
+
+# --- public-code details as options (issue #23) ---------------------------------------------------
+def test_normalize_then_clamp_is_the_public_codes_order():
+    """OptimConfig.normal_projection. Known answers on n = (0.9, 0, 0.3): public (F.normalize, then
+    clamp xy to ±0.5 and z to [0.5, 1]) → (0.5, 0, 0.5), not unit; castex (clamp, then normalise) →
+    (1/√2, 0, 1/√2)."""
+    import torch.nn.functional as F
+
+    n = torch.tensor([[[0.9, 0.0, 0.3], [-0.2, 0.1, 0.9]]])
+    public = F.normalize(n, dim=-1)
+    public[..., :2].clamp_(-0.5, 0.5)
+    public[..., 2:].clamp_(0.5, 1.0)
+    maps = PBRMaps.constant((1, 2))
+    maps.normal.copy_(n)
+    assert torch.equal(maps.project_(["normal"], "normalize-clamp").normal, public)
+    assert torch.allclose(public[0, 0], torch.tensor([0.5, 0.0, 0.5]))
+    maps.normal.copy_(n)
+    assert torch.allclose(maps.project_(["normal"]).normal[0, 0], torch.tensor([0.5 ** 0.5, 0.0, 0.5 ** 0.5]))
+
+
+def test_condition_render_gets_its_own_background_drawn_from_the_run_generator():
+    """Stage2Config.condition_background=own (public code: its condition render draws its own random
+    background): same cameras and light, a background that is the generator's next draw."""
+    from castex.config import Stage2Config
+    from castex.optimize import condition_views, sample_views
+
+    g = torch.Generator().manual_seed(3)
+    views = sample_views(4, RENDER, g)
+    state = g.get_state()
+    own = condition_views(views, Stage2Config(condition_background="own"), RENDER, g)
+    expect = torch.rand(4, 3, generator=torch.Generator().set_state(state))
+    assert own.cameras is views.cameras and torch.equal(own.light_rotation_deg, views.light_rotation_deg)
+    assert torch.equal(own.background, expect) and not torch.equal(own.background, views.background)
+    assert condition_views(views, Stage2Config(), RENDER, g) is views
+
+
+def test_stage_2_bilinear_antialias_resize_equals_torch_interpolate(setup):
+    """render.stage_2_resize=bilinear-antialias (public code: 512² render → 256² by bilinear +
+    antialias): the stage-II render is resolution·supersample at supersample 1, and what the
+    model sees equals F.interpolate(render, bilinear, antialias=True) of that fixed image exactly;
+    the box path (castex) differs from it."""
+    import torch.nn.functional as F
+
+    from castex.guidance.base import to_model_space
+    from castex.optimize import _render_for_guidance, sample_views
+    from castex.render.encoding import guidance_render_settings
+
+    renderer, _ = setup
+    cfg = RenderConfig(device="cpu", supersample=2, stage_2_resize="bilinear-antialias")
+    assert guidance_render_settings(256, cfg, stage_1=False) == (512, 1, 0.0)
+    assert guidance_render_settings(256, RenderConfig(device="cpu", supersample=2), stage_1=False) == (256, 2, 0.0)
+    views = sample_views(2, cfg, torch.Generator().manual_seed(1))
+    renderer.cfg = cfg
+    try:
+        big = _render_for_guidance(renderer, make_test_maps(32), views, 32)  # [2, 3, 64, 64]
+    finally:
+        renderer.cfg = RENDER
+    assert big.shape == (2, 3, 64, 64)
+    expect = F.interpolate(big, size=(32, 32), mode="bilinear", antialias=True, align_corners=False) * 2 - 1
+    assert torch.equal(to_model_space(big, 32), expect)
+    box = F.avg_pool2d(big, 2) * 2 - 1
+    assert (box - expect).abs().max() > 0.01

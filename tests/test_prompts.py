@@ -100,3 +100,31 @@ def test_if_style_sentencepiece_tokenizer_loads(tmp_path):
     sp = spm.SentencePieceProcessor(model_file=str(tmp_path / "tokenizer" / "spiece.model"))
     ids = tok("a cow, front view").input_ids
     assert ids == sp.encode("a cow, front view") + [1]  # SentencePiece ids + EOS, as T5 does
+
+
+def test_light_coupled_view_labels_are_camera_azimuth_minus_light_rotation():
+    """guidance.view_prompt_turn=light (the public code, issue #23): castex turns the environment by ρ
+    (castex.render.shading.rotate_y adds ρ to a direction's azimuth), the public code turns the mesh
+    by −ρ under a fixed light, so a camera at mesh azimuth a sits at world azimuth a − ρ. Known
+    answer: rotate the camera direction by −ρ with rotate_y and read its azimuth back."""
+    import math
+
+    from castex.guidance.prompts import label_azimuth
+    from castex.render.shading import rotate_y
+
+    az = torch.tensor([10.0, 100.0, 200.0, 350.0])
+    rho = torch.tensor([30.0, 250.0, 90.0, 5.0])
+    got = label_azimuth(az, "camera", None, rho, "light")
+    assert torch.allclose(got, torch.tensor([340.0, 210.0, 110.0, 345.0]))
+    a, r = torch.deg2rad(az), torch.deg2rad(rho)
+    d = torch.stack([torch.sin(a), torch.zeros(4), torch.cos(a)], -1)  # castex: (sin az, ·, cos az)
+    world = rotate_y(d, torch.cos(-r), torch.sin(-r))
+    world_az = torch.remainder(torch.rad2deg(torch.atan2(world[:, 0], world[:, 2])), 360.0)
+    assert torch.allclose(world_az, got, atol=1e-4)
+    # the random turn draws from the generator; the light turn does not, and object mode ignores both
+    g = torch.Generator().manual_seed(0)
+    assert not torch.allclose(label_azimuth(az, "camera", g), got)
+    assert torch.equal(label_azimuth(az, "object", None, rho, "light"), az)
+    with pytest.raises(ValueError, match="light rotation"):
+        label_azimuth(az, "camera", None, None, "light")
+    assert math.isclose(float(got[0]), 340.0)
