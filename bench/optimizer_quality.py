@@ -45,11 +45,11 @@ def gmm_mesh(fields: dict) -> float:
         return mesh_recovery_scores(make_uv_sphere(), Path(tmp), OptimizerConfig(**fields))[1]
 
 
-def spot(fields: dict) -> float:
+def spot(fields: dict, overrides: list[str]) -> float:
     sys.path.insert(0, str(REPO / "bench"))
     from recovery import recover
 
-    sets = [f"{st}.optimizer.{k}={v}" for st in ("stage_1", "stage_2") for k, v in fields.items()]
+    sets = [*overrides, *(f"{st}.optimizer.{k}={v}" for st in ("stage_1", "stage_2") for k, v in fields.items())]
     with tempfile.TemporaryDirectory() as tmp:
         return recover("spot", sets, Path(tmp))["stage_2"]["at_256"]["view_psnr_db"]
 
@@ -58,6 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--skip-spot", action="store_true")
+    ap.add_argument("--skip-gmm", action="store_true")
+    ap.add_argument("--variants", default="0,1,2,3", help="indices into VARIANTS (0 Adam, 1 block, 2 bf16, 3 fp32)")
+    ap.add_argument("--spot-set", dest="spot_overrides", action="append", default=[],
+                    help="config override for the spot run, e.g. stage_2.steps=30")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
     import torch
@@ -66,20 +70,24 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     load_before = Path("/proc/loadavg").read_text().split()[:3]
     rows = {}
-    for label, fields in VARIANTS.items():
-        rows[label] = {"gmm": gmm_mesh(fields), "spot": None if args.skip_spot else spot(fields)}
+    chosen = [list(VARIANTS)[int(i)] for i in args.variants.split(",")]
+    for label in chosen:
+        fields = VARIANTS[label]
+        rows[label] = {"gmm": None if args.skip_gmm else gmm_mesh(fields),
+                       "spot": None if args.skip_spot else spot(fields, args.spot_overrides)}
         print(json.dumps({label: rows[label]}), flush=True)
     load_after = Path("/proc/loadavg").read_text().split()[:3]
-    adam = rows[next(iter(VARIANTS))]
+    adam = rows.get(next(iter(VARIANTS)), {"gmm": None, "spot": None})
     fmt = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
     lines = ["", "## Texture optimizer quality, side by side (bench/optimizer_quality.py, issue #23)", "",
              f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; commit `{commit()}`",
              f"- machine: {machine('cpu')}; load average before/after {' '.join(load_before)} / {' '.join(load_after)}",
              "- gmm mesh: tests/test_guidance_gmm.py's fit (view PSNR vs the prompted texture, 20 protocol views);"
-             " spot: bench/recovery.py's `bake` spot run (1024² maps, 150 + 60 steps), stage II view PSNR @256",
+             " spot: bench/recovery.py's `bake` spot run (1024² maps, 150 + 60 steps unless overridden:"
+             f" {' '.join(args.spot_overrides) or 'none'}), stage II view PSNR @256",
              "", "| optimizer | gmm mesh (dB) | Δ vs Adam | spot stage II @256 (dB) | Δ vs Adam |", "|---|---|---|---|---|"]
     for label, r in rows.items():
-        d = lambda k: "–" if r[k] is None else f"{r[k] - adam[k]:+.2f}"  # noqa: E731
+        d = lambda k: "–" if r[k] is None or adam[k] is None else f"{r[k] - adam[k]:+.2f}"  # noqa: E731
         lines.append(f"| {label} | {fmt(r['gmm'])} | {d('gmm')} | {fmt(r['spot'])} | {d('spot')} |")
     lines.append(f"- wall time {time.perf_counter() - t0:.0f} s")
     text = "\n".join(lines) + "\n"
