@@ -133,8 +133,10 @@ def test_peak_memory_of_a_full_step_grows_at_most_1536_mib_from_1k_to_4k_maps():
 
     The acceptance itself, one measured step per size (the reduced 512² → 2048² variant does
     not scale: at 2K glibc keeps more freed heap per texel, 412 MiB measured vs a scaled bound
-    of 384). Measured on the 2-core CPU (peak RSS): 1418 and 1452 MiB in two runs (RSS peaks move by a few
-    tens of MiB between runs of the same code); plain Adam before: 2399 MiB."""
+    of 384). Measured on the 2-core CPU (peak RSS): 1418 and 1452 MiB in two runs with the 2×2-block second
+    moment (RSS peaks move by a few tens of MiB between runs of the same code); 1405 MiB with the per-texel
+    bf16 one (issue #23, 2026-12-21, load ~13); plain Adam before: 2399 MiB. Issue #23's goal, 1024 MiB, is
+    not met: the step's own transients (mip-level gradients, one full map gradient) dominate."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run([sys.executable, str(REPO / "bench" / "perf.py"), "--memory", "--sizes", "1024,4096",
                            "--steps", "1", "--json"], capture_output=True, text=True, env=env, timeout=1500)
