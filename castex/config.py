@@ -80,6 +80,10 @@ class RenderConfig(_Section):
     envmap_clip_8bit: bool = Field(
         False, description="read the envmap file as the public CasTex loader does: clip to [0, 1] and quantise to "
                            "8 bit before the scale and the prefilter (bug-compatible: its imageio read returns uint8)")
+    prefilter_base_res: int = Field(
+        64, ge=8, le=1024, description="specular prefilter resolution as cube-face pixels (envlight: 512): the "
+                                        "lat-long chain's sharpest level is 2·res × 4·res (same angle per texel "
+                                        "at the equator), halving per level; 64 = 128×256")
     rotate_light: bool = True
     supersample: int = Field(2, ge=1, le=8, description="render at supersample x the guidance resolution, then box-filter")
     random_background: bool = True

@@ -4,7 +4,8 @@
 #   mud-road puresky (same family); the paper's exact light is Poly Haven's
 #   kloofendal_28d_misty_puresky_2k.hdr (--envmap kloofendal_28d_misty_puresky_2k.hdr). The public
 #   loader reads the HDRI as 8-bit (clipped to [0, 1] before the ×2: a sun of 50 becomes 1), and so
-#   does this preset (render.envmap_clip_8bit, bug-compatible by choice);
+#   does this preset (render.envmap_clip_8bit, bug-compatible by choice), prefiltered at envlight's
+#   resolution (render.prefilter_base_res: 512, its cube faces);
 # - the model sees linear radiance, unclamped (x = 2·rgb − 1);
 # - stage I renders 512² and resizes bilinear + antialias to 64² (render.stage_1_mode: direct is
 #   castex's faster path at the same texture mip level);
@@ -23,6 +24,7 @@ render:
   stage_1_render_size: 512
   diffuse_only: false
   envmap_clip_8bit: true
+  prefilter_base_res: 512
   stage_2_resize: bilinear-antialias
 stage_1:
   steps: 500
