@@ -223,4 +223,4 @@ def test_sds_on_a_mesh_recovers_the_prompted_texture_on_protocol_views(uv_sphere
     assert scores[0] <= 16.2 and scores[2] <= 16.2, scores
 
 
-MEASURED_MESH = 46.9  # dB, prompted texture, with castex.texture_adam.TextureAdam (plain Adam: 53.2); others 13.2 / 12.9 dB (2-core CPU)
+MEASURED_MESH = 53.2  # dB, prompted texture, per-texel TextureAdam (53.20; torch Adam 53.20, 2×2-block 46.89; 2-core CPU)
