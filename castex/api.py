@@ -252,12 +252,13 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
 
 def batch(manifest: str | Path, out: str | Path, preset: str | Path = "paper", *, concurrency: int = 1,
           runner: str = "threads", address: str | None = None, resume: bool = True, allow_outside: bool = False,
-          verbose: bool = False, **overrides: Any) -> BatchResult:
+          verbose: bool = False, rerun: str | None = None, **overrides: Any) -> BatchResult:
     """Texture every asset of a CSV/JSON/YAML manifest; a failed asset is a row, not an exception.
 
     ``runner``: ``threads`` or ``dask`` (``address``: an existing Dask scheduler).
     Manifest rows' own overrides apply after ``overrides``; ``allow_outside`` lets relative mesh paths
-    leave the manifest's folder (docs/errors.md).
+    leave the manifest's folder (docs/errors.md). ``rerun="rejected"``: re-texture exactly the rows a
+    review rejected (castex/review.py), the rest from the cache, the approved ones untouched.
     """
     from .interrupt import guarded_run
     from .validate import validate_batch_job
@@ -265,9 +266,13 @@ def batch(manifest: str | Path, out: str | Path, preset: str | Path = "paper", *
     cfg = resolve_config(preset, **overrides)  # validate the preset and overrides before starting anything
     check_device(cfg)
     validate_batch_job(manifest, out, str(preset), override_strings(overrides), concurrency, runner, allow_outside)
+    if rerun is not None:
+        from .review import apply_decisions, read_decisions
+
+        apply_decisions([], read_decisions(manifest), rerun, lambda a: 0)  # refuses a bad choice or file now
     summary = guarded_run(out, lambda: _flows(out, verbose).library.texture_library(
         str(manifest), str(out), preset=str(preset), overrides=override_strings(overrides), concurrency=concurrency,
-        runner=runner, address=address, resume=resume, allow_outside=allow_outside))
+        runner=runner, address=address, resume=resume, allow_outside=allow_outside, rerun=rerun))
     library = Path(summary["out"])
     return BatchResult(out=library, index=library / "index.html", assets=list(summary["assets"]),
                        ok=int(summary["ok"]), failed=int(summary["failed"]))

@@ -130,6 +130,63 @@ def inspect(
     typer.echo(json.dumps(report, indent=2) if as_json else format_report(report))
 
 
+@app.command("qa")
+@friendly_errors
+def qa_cmd(
+    asset: Path = typer.Argument(..., help="a textured GLB/glTF (castex's or another tool's), OBJ or PLY"),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="folder for qa.json and the diagnostic images "
+                                                                 "(default: ./<asset name>-qa)"),
+    preset: str = typer.Option("paper", "--preset", help="preset whose camera distribution, light and qa thresholds apply"),
+    envmap: Optional[Path] = typer.Option(None, "--envmap", help="the light the asset was textured under (default: the preset's)"),
+    overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. qa.views=128"),
+    strict: bool = typer.Option(False, "--strict", help="exit 1 when any flag is fail (default: exit 0, read the JSON)"),
+) -> None:
+    """Reference-free quality flags of a textured asset (unseen texels, seams, baked lighting, PBR ranges,
+    effective resolution); prints qa.json (docs/qa.md)."""
+    from .errors import InputError
+    from .mesh.load import check_mesh_file
+
+    if not asset.is_file():
+        raise InputError("asset not found (or not a regular file)", path=asset, hint="pass a .glb/.gltf/.obj/.ply file")
+    check_mesh_file(asset)  # refuses a malformed file before any heavy import
+    cfg = _build_config(preset, overrides, {"render.envmap": _envmap_flag(envmap)})
+    out = out if out is not None else Path.cwd() / f"{asset.stem}-qa"
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise InputError("output is not a folder", path=out, hint="pass -o with a new or existing folder")
+    from .qa import check_asset
+    from .render.light import EnvLight, resolve_envmap
+
+    source = resolve_envmap(cfg.render.envmap)
+    light = (EnvLight.from_file(source, scale=cfg.render.envmap_scale) if source is not None
+             else EnvLight.default(scale=cfg.render.envmap_scale))
+    report = check_asset(asset, light, cfg.qa, cfg.render, out, cfg.mesh.target_extent)
+    typer.echo(json.dumps(report, indent=2))
+    if strict and report["overall"] == "fail":
+        raise typer.Exit(code=1)
+
+
+@app.command()
+@friendly_errors
+def review(
+    library: Path = typer.Argument(..., help="a `castex batch` output folder (with library.json and index.html)"),
+    port: int = typer.Option(8765, "--port", help="local port (0 = any free one)"),
+) -> None:
+    """Serve the library's index.html on 127.0.0.1 so approve/reject decisions are saved next to the
+    manifest (<manifest>.review.json); then `castex batch MANIFEST -o LIBRARY --rerun rejected`."""
+    from .review import decisions_path, library_manifest, make_server
+
+    manifest, _ = library_manifest(library)
+    server = make_server(library, port)
+    typer.echo(f"review {library} at http://127.0.0.1:{server.server_address[1]}/index.html "
+               f"(decisions: {decisions_path(manifest)}); Ctrl-C to stop", err=False)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+
+
 @app.command()
 @friendly_errors
 def plugins() -> None:
@@ -276,6 +333,8 @@ def batch(
     device: Optional[str] = typer.Option(None, "--device", help=DEVICE_HELP),
     merge_materials: bool = typer.Option(False, "--merge-materials", help=MERGE_HELP),
     export_profile: Optional[str] = typer.Option(None, "--export-profile", help=EXPORT_PROFILE_HELP),
+    rerun: Optional[str] = typer.Option(None, "--rerun", help="rejected: re-texture exactly the rows a review "
+                                                              "rejected (new prompt or next seed); the rest from the cache"),
 ) -> None:
     """Texture every asset of a manifest; failures are reported, not fatal.
 
@@ -284,7 +343,7 @@ def batch(
     from . import api
 
     summary = api.batch(manifest, out, preset, verbose=_VERBOSE[0], concurrency=concurrency, runner=runner,
-                        address=address, resume=resume, allow_outside=allow_outside,
+                        address=address, resume=resume, allow_outside=allow_outside, rerun=rerun,
                         **_api_overrides(overrides, {"device": device, "merge_materials": merge_materials or None,
                                                      "export_profile": export_profile}))
     for row in summary.assets:

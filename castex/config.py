@@ -287,6 +287,41 @@ class EvalConfig(_Section):
     metric_device: str = Field("auto", description="device for feature extraction: auto, cpu, cuda")
 
 
+Band = tuple[float, float]
+
+
+class QAConfig(_Section):
+    """Reference-free quality flags after export (qa stage, castex/qa, docs/qa.md). Each ``(warn, fail)`` pair:
+    the value at which a flag turns ``warn`` and ``fail``; below the first it is ``ok``."""
+
+    enabled: bool = Field(True, description="run the qa stage after export (qa.json and diagnostic images)")
+    views: int = Field(64, ge=64, le=4096, description="views drawn from the training camera distribution (render.*) for coverage")
+    resolution: int = Field(128, ge=16, le=2048, description="render size of the coverage views")
+    seen_weight: float = Field(0.01, gt=0, lt=1, description="a texel is seen when the views sample it with at least this "
+                                                             "share of the median sampled texel's weight (docs/qa.md)")
+    seed: int = Field(0, ge=0, description="seed of the coverage views and ambient-occlusion rays")
+    seam_points: int = Field(8, ge=1, le=64, description="matched samples per UV-cut edge")
+    ao_rays: int = Field(16, ge=1, le=256, description="ambient-occlusion rays per texel (embreex)")
+    max_texels: int = Field(20000, ge=100, description="texels sampled for the baked-lighting correlation")
+    unseen_fraction: Band = Field((0.02, 0.10), description="share of UV-covered texels no coverage view samples")
+    seam_delta_e: Band = Field((5.0, 10.0), description="90th percentile over UV-cut edges of the CIEDE2000 albedo "
+                                                        "difference across the cut (1-2 ≈ just noticeable)")
+    baked_lighting: Band = Field((0.3, 0.5), description="correlation of albedo luminance with irradiance × ambient occlusion")
+    albedo_srgb_range: tuple[int, int] = Field((30, 240), description="plausible non-metal albedo, sRGB 0-255 luminance "
+                                                                      "(Substance PBR Guide: 30-50 darkest, 240 brightest)")
+    metal_min_srgb: int = Field(180, ge=0, le=255, description="darkest plausible metal albedo, sRGB (Substance PBR Guide: 70-100 % reflectance = 180-255)")
+    albedo_out_of_range: Band = Field((0.05, 0.20), description="share of non-metal texels outside albedo_srgb_range")
+    metal_too_dark: Band = Field((0.05, 0.20), description="share of metal texels (metallic ≥ 0.5) darker than metal_min_srgb")
+    metallic_margin: float = Field(0.1, gt=0, lt=0.5, description="metallic values farther than this from 0 and 1 count as in between")
+    metallic_in_between: Band = Field((0.10, 0.30), description="share of texels with metallic in (margin, 1 − margin)")
+    normal_tolerance: float = Field(0.1, gt=0, lt=1, description="a normal-map texel is bad when | |n| − 1 | exceeds this or it points inward (z < 0)")
+    normal_bad: Band = Field((0.01, 0.05), description="share of bad normal-map texels")
+    detail_threshold: float = Field(0.02, gt=0, lt=1, description="effective resolution: halve while less than this share "
+                                                                  "of the albedo's variance lies above half-Nyquist")
+    resolution_ratio: Band = Field((0.25, 0.125), description="effective / stored size at or below which the flag warns / fails "
+                                                              "(lower is worse)")
+
+
 class CastexConfig(_Section):
     """Everything a run needs besides its inputs."""
 
@@ -300,6 +335,7 @@ class CastexConfig(_Section):
     stage_2: Stage2Config = Field(default_factory=Stage2Config)
     export: ExportConfig = Field(default_factory=ExportConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
+    qa: QAConfig = Field(default_factory=QAConfig)
 
     @model_validator(mode="after")
     def _check(self) -> "CastexConfig":

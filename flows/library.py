@@ -35,6 +35,7 @@ from castex import manifest as castex_manifest
 from castex.config import load_config
 from castex.errors import CastexError
 from castex.io import write_json_atomic
+from castex.qa import FLAGS as QA_FLAGS
 
 from . import runs
 
@@ -76,7 +77,10 @@ def texture_one_asset(asset: dict, preset: str, overrides: list[str], library_di
     if status != "ok":  # the subflow may have failed before it could say so (bad config, missing mesh)
         runs.publish_asset_summary(asset["id"], out, {}, status, error)
     report = out / "report.html"
+    from castex.qa import read_flags
+
     return {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": status,
+            "qa": read_flags(out) if status == "ok" else None,
             "seconds": round(time.perf_counter() - started, 2), "output": str(out), "error": error,
             "worker": runs.worker_identity(), "report": str(report) if status == "ok" and report.is_file() else ""}
 
@@ -154,24 +158,47 @@ def failure_message(rows: list[dict]) -> str:
     return f"{len(failed)} of {len(rows)} assets failed: {first}{more}"
 
 
+def _previous_rows(library_dir: Path) -> dict[str, dict]:
+    """The rows of the library's earlier ``library.json`` by id (approved rows are kept as they were)."""
+    import json
+
+    path = library_dir / "library.json"
+    try:
+        return {str(r["id"]): r for r in json.loads(path.read_text(encoding="utf-8"))["assets"]} if path.is_file() else {}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
 def _library_flow(manifest: str, out: str, preset: str = "paper", overrides: list[str] | None = None,
-                  resume: bool = True, allow_outside: bool = False):
+                  resume: bool = True, allow_outside: bool = False, rerun: str | None = None):
     from castex.export.report import write_library_index
+
+    from castex import review
 
     runs.ensure_castex_logs()
     assets = read_manifest(manifest, allow_outside)
     library_dir = Path(out).resolve()
     library_dir.mkdir(parents=True, exist_ok=True)
-    futures = [texture_one_asset.submit(a, preset, list(overrides or []), str(library_dir), resume) for a in assets]
-    rows = [f.result() for f in futures]
+    # review decisions (castex/review.py): earlier reruns' prompt/seed apply; --rerun rejected changes the
+    # rejected rows and leaves the approved ones untouched (their earlier row is kept)
+    assets, rerun_ids, untouched = review.apply_decisions(
+        assets, review.read_decisions(manifest), rerun,
+        lambda a: load_config(preset, list(overrides or []) + a["overrides"]).seed)
+    previous = _previous_rows(library_dir)
+    futures = {a["id"]: texture_one_asset.submit(a, preset, list(overrides or []), str(library_dir), resume)
+               for a in assets if a["id"] not in untouched or a["id"] not in previous}
+    rows = [futures[a["id"]].result() if a["id"] in futures else previous[a["id"]] for a in assets]
+    if rerun_ids:
+        review.mark_rerun(manifest, assets, rerun_ids)
     create_table_artifact(
         key=runs.artifact_key(Path(manifest).stem, "library"),
         table=[{"id": r["id"], "status": r["status"], "seconds": r["seconds"], "worker": r["worker"],
                 "report": Path(r["report"]).as_uri() if r["report"] else "",
+                **{f"qa_{k}": (r.get("qa") or {}).get(k, "") for k in ("overall", *QA_FLAGS)},
                 "error": (r["error"] or "").strip().splitlines()[0][:200] if r["error"] else ""} for r in rows],
         description=f"castex library {Path(manifest).name}: {sum(r['status'] == 'ok' for r in rows)} of {len(rows)} ok")
     write_json_atomic(library_dir / "library.json", {"manifest": str(Path(manifest).resolve()), "assets": rows})
-    write_library_index(library_dir, rows)
+    write_library_index(library_dir, rows, review.read_decisions(manifest))
     summary = {"out": str(library_dir), "assets": rows,
                "failed": sum(r["status"] != "ok" for r in rows), "ok": sum(r["status"] == "ok" for r in rows)}
     if summary["failed"]:
@@ -185,14 +212,15 @@ LIBRARY_FLOW = dict(name="texture_library", log_prints=True, flow_run_name=runs.
 
 def texture_library(manifest: str, out: str, preset: str = "paper", overrides: list[str] | None = None,
                     concurrency: int = 1, runner: str = "threads", address: str | None = None,
-                    resume: bool = True, devices: list[str] | None = None, allow_outside: bool = False) -> dict:
+                    resume: bool = True, devices: list[str] | None = None, allow_outside: bool = False,
+                    rerun: str | None = None) -> dict:
     """Run the library flow with the chosen task runner; returns the summary even when assets failed.
 
     The manifest is validated first (a bad one raises InputError before any run starts).
     """
     read_manifest(manifest, allow_outside)
     flow_fn = flow(task_runner=make_task_runner(runner, concurrency, address, devices), **LIBRARY_FLOW)(_library_flow)
-    state = flow_fn(manifest, out, preset, list(overrides or []), resume, allow_outside, return_state=True)
+    state = flow_fn(manifest, out, preset, list(overrides or []), resume, allow_outside, rerun, return_state=True)
     summary = state.result(raise_on_failure=False)
     if isinstance(summary, dict) and "assets" in summary:
         return summary

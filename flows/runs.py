@@ -97,6 +97,9 @@ def asset_summary_markdown(asset_id: str, out_dir: Path, stages: dict[str, dict]
         lines += [f"[report.html]({report.resolve().as_uri()}) · run folder `{Path(out_dir).resolve()}`", ""]
     if error:
         lines += ["```", error.strip()[:2000], "```", ""]
+    from castex.qa import flags_markdown, read_flags
+
+    lines += flags_markdown(read_flags(out_dir))
     lines += ["| stage | status | seconds | worker |", "|---|---|---|---|"]
     for name, s in stages.items():
         lines.append(f"| {name} | {s.get('status', '')} | {float(s.get('seconds') or 0):.1f} | {s.get('worker', '')} |")

@@ -90,6 +90,8 @@ def run_pipeline(pipeline: str, cfg: CastexConfig, out_dir: Path, run_files: dic
         _write_failed_run(out_dir, rec, cfg, run_files, prompt, exc)
         raise
     outputs = {**produced.get("export", {}), **produced.get("evaluate", {})}
+    if "qa" in produced:  # the qa stage's report under its own name (both others call theirs "report")
+        outputs["qa"] = produced["qa"]["report"]
     return rec, outputs
 
 

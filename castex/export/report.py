@@ -311,15 +311,40 @@ def _rel(path: str | Path | None, base: Path) -> str | None:
         return p.resolve().as_uri()
 
 
-def write_library_index(library_dir: Path, assets: list[dict]) -> Path:
+def _qa_cells(run: Path | None, library_dir: Path) -> dict[str, Any]:
+    """The qa flags of a run folder, its worst-first sort score and its diagnostic images (castex/qa)."""
+    from ..qa import FLAGS, LEVELS, QA_REPORT, read_flags
+
+    flags = read_flags(run) if run is not None else None
+    if not flags:
+        return {"qa": None, "severity": 0, "qa_images": []}
+    images = []
+    try:
+        mat = (_read(run / QA_REPORT).get("materials") or [{}])[0]
+        for key in ("unseen_image", "seam_image", "shading_image"):
+            name = mat.get(key)
+            if isinstance(name, str) and "/" not in name and (run / "qa" / name).is_file():
+                images.append({"src": _rel(run / "qa" / name, library_dir), "label": key.split("_")[0]})
+    except (OSError, ValueError, TypeError, AttributeError):
+        images = []
+    levels = [flags[f] for f in FLAGS]
+    severity = 100 * LEVELS.index(flags["overall"]) + 10 * levels.count("fail") + levels.count("warn")
+    return {"qa": flags, "severity": severity, "qa_images": images}
+
+
+def write_library_index(library_dir: Path, assets: list[dict], decisions: dict[str, dict] | None = None) -> Path:
     """Write ``library_dir/index.html`` listing every asset with its status; return its path.
 
     Each asset dict: ``name`` (or ``id``); ``status`` (``"ok"`` / ``"failed"`` / other);
     optional ``reason`` (or ``error``: why it failed), ``prompt``, ``seconds``,
     ``run_dir`` (or ``output``: its run folder; the report link, thumbnail and GLB
     link are found there) or ``report`` (a report path). Paths may be absolute or
-    relative to ``library_dir``.
+    relative to ``library_dir``. ``decisions``: the review's ``{id: record}`` (castex/review.py); rows are
+    sorted worst first (failed runs, then qa fail, warn, ok) and carry their qa flags and images.
     """
+    from ..qa import FLAGS
+
+    decisions = decisions or {}
     library_dir = Path(library_dir)
     rows = []
     for a in assets:
@@ -344,8 +369,15 @@ def write_library_index(library_dir: Path, assets: list[dict]) -> Path:
             "report": _rel(report, library_dir),
             "thumbnail": _rel(thumb, library_dir),
             "glb": _rel(glb, library_dir),
+            "id": str(a.get("id") or a.get("name") or ""),
+            "decision": (decisions.get(str(a.get("id"))) or {}).get("decision", "pending"),
+            "note": (decisions.get(str(a.get("id"))) or {}).get("note", ""),
+            **_qa_cells(run if run is not None and run.is_dir() else None, library_dir),
         })
-    page = _env().get_template("index.html").render(
+        if status == "failed":
+            rows[-1]["severity"] = 1000
+    rows.sort(key=lambda r: -r["severity"])  # stable: manifest order among equals
+    page = _env().get_template("index.html").render(qa_flags=FLAGS,
         title=library_dir.name, castex_version=__version__, assets=rows,
         created=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         n_ok=sum(r["status"] == "ok" for r in rows), n_failed=sum(r["status"] == "failed" for r in rows),

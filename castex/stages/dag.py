@@ -117,15 +117,18 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
           plugin_fields=(("export_profile", "export.profile"),)),  # glb: if in formats
     Stage("evaluate", reads={"glb": "export.glb"}, config=tuple(f"eval.{f}" for f in _EVAL_RENDER_FIELDS),
           config_files=("eval.hdri", "eval.views_file"), impl_field="eval.impl", enabled_field="eval.enabled"),
+    Stage("qa", reads={"glb": "export.glb", "light": _LIGHT}, enabled_field="qa.enabled", code=("castex.qa",),
+          config=("qa", "mesh.target_extent", "render.rasterizer", "render.rotate_light",
+                  *(f"render.{f}" for f in ("fov_deg", "radius", "radius_scale", "elevation_deg", "azimuth_deg")))),
 )}
 
 PIPELINES: dict[str, tuple[str, ...]] = {
     "texture_asset": ("load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "stage_1", "stage_2",
-                      "export", "evaluate"),
+                      "export", "qa", "evaluate"),
     "refine_texture": ("load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "import_diffuse",
-                       "stage_2", "export", "evaluate"),
+                       "stage_2", "export", "qa", "evaluate"),
     "refine_asset": ("load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "import_asset",
-                     "stage_2", "export", "evaluate"),
+                     "stage_2", "export", "qa", "evaluate"),
 }
 
 # Config fields no DAG stage reads, and who reads them instead (checked by tests/test_dag.py).
