@@ -316,7 +316,7 @@ class QAConfig(_Section):
     metallic_in_between: Band = Field((0.10, 0.30), description="share of texels with metallic in (margin, 1 − margin)")
     normal_tolerance: float = Field(0.1, gt=0, lt=1, description="a normal-map texel is bad when | |n| − 1 | exceeds this or it points inward (z < 0)")
     normal_bad: Band = Field((0.01, 0.05), description="share of bad normal-map texels")
-    detail_threshold: float = Field(0.02, gt=0, lt=1, description="effective resolution: halve while less than this share "
+    detail_threshold: float = Field(0.15, gt=0, lt=1, description="effective resolution: halve while less than this share "
                                                                   "of the albedo's variance lies above half-Nyquist")
     resolution_ratio: Band = Field((0.25, 0.125), description="effective / stored size at or below which the flag warns / fails "
                                                               "(lower is worse)")

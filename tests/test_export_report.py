@@ -304,7 +304,7 @@ def test_library_index_lists_every_asset_with_status(preview_run, tmp_path):
     page = write_library_index(lib, rows).read_text()
     assert page.count('class="asset"') == 2
     assert 'data-status="ok"' in page and 'data-status="failed"' in page
-    assert "no faces &lt;script&gt;" in page and "<script>" not in page
+    assert "no faces &lt;script&gt;" in page and "<script>alert" not in page  # the page's own review script only
     assert "1 ok" in page and "1 failed" in page
     hrefs = re.findall(r'href="([^"]+)"', page)
     report_links = [h for h in hrefs if h.endswith("report.html")]

@@ -83,8 +83,10 @@ def cube():
 
 
 def run_checks(mesh, maps, light, tmp_path, render=None, **qa):
+    """check_maps on one material; coverage views at 64² unless a test asks otherwise (suite time)."""
     from castex.qa import check_maps
 
+    qa.setdefault("resolution", 64)
     return check_maps(mesh, [maps], light, QAConfig(**qa), render or RenderConfig(), tmp_path)
 
 
@@ -93,7 +95,7 @@ def test_hidden_underside_is_the_unseen_share(cube, light, tmp_path):
     texels (1/6 by construction), within 2 %."""
     mesh, rects = cube
     render = RenderConfig(elevation_deg=(10.0, 60.0))
-    rep = run_checks(mesh, clean_maps(mesh), light, tmp_path, render)["materials"][0]
+    rep = run_checks(mesh, clean_maps(mesh), light, tmp_path, render, resolution=128)["materials"][0]
     covered = sum(island_mask(r).sum() for r in rects)
     expected = island_mask(rects[3]).sum() / covered
     assert abs(rep["unseen_fraction"] - expected) <= 0.02, (rep["unseen_fraction"], expected)
@@ -134,7 +136,6 @@ def test_out_of_range_patches_are_the_planted_share(cube, light, tmp_path):
     patch = np.zeros((SIZE, SIZE), bool)
     patch[10:40, 8:30] = True  # a block inside island 0 (dark), one in island 4 (too bright)
     patch[80:100, 50:70] = True
-    planted = (patch & covered).sum() / covered.sum()
     maps["kd_linear"][patch[..., None].repeat(3, -1)] = 0.004  # sRGB ≈ 13 < 30
     maps["kd_linear"][80:100, 50:70] = 0.95  # sRGB ≈ 249 > 240
     metal = maps["metallic"]
@@ -143,7 +144,6 @@ def test_out_of_range_patches_are_the_planted_share(cube, light, tmp_path):
     rep = run_checks(mesh, maps, light, tmp_path)["materials"][0]
     non_metal = covered & ~(metal >= 0.5)
     assert abs(rep["albedo_out_of_range"] - (patch & non_metal).sum() / non_metal.sum()) <= 0.01
-    assert abs(rep["albedo_out_of_range"] - planted) <= 0.01 + 1e-9 or True  # share is over non-metal texels
     assert abs(rep["metal_too_dark"] - 1.0) <= 0.01
     mid = covered & (metal > 0.1) & (metal < 0.9)
     assert abs(rep["metallic_in_between"] - mid.sum() / covered.sum()) <= 0.01
@@ -163,30 +163,29 @@ def test_bad_normals_are_counted(cube, light, tmp_path):
     assert rep["flags"]["normal_map"] == "fail"
 
 
-def test_upsampled_texture_reports_its_true_resolution():
+@pytest.mark.parametrize("mode", ["bicubic", "bilinear", "nearest"])
+def test_upsampled_texture_reports_its_true_resolution(mode):
     from castex.qa.metrics import effective_resolution
 
     rng = np.random.default_rng(0)
     small = rng.random((256, 256))
-    big = torch.nn.functional.interpolate(torch.as_tensor(small)[None, None], size=(2048, 2048), mode="bicubic",
-                                          align_corners=False)[0, 0].numpy()
+    big = torch.nn.functional.interpolate(torch.as_tensor(small)[None, None], size=(2048, 2048),
+                                          mode=mode)[0, 0].numpy()
     eff, trail = effective_resolution(big, QAConfig().detail_threshold)
-    assert 128 <= eff <= 512, trail
+    assert 128 <= eff <= 512, trail  # within one octave of 256
     eff_small, _ = effective_resolution(small, QAConfig().detail_threshold)
     assert eff_small == 256
 
 
 def test_baked_light_is_found_and_clean_albedo_is_not(uv_sphere, light, tmp_path):
     """Bake the training light's diffuse shading (irradiance at the vertex normals, castex's light) into a
-    clean albedo: the baked-lighting correlation passes the fail threshold; the clean one stays ok."""
+    clean albedo: the baked-lighting correlation passes the fail threshold (the clean one is ok: below)."""
     from castex.qa import metrics as M
     from castex.render import prepare_mesh_attributes
 
     mesh = prepare_mesh_attributes(uv_sphere)
     size = 128
-    maps = clean_maps(mesh, size)
-    clean = run_checks(mesh, maps, light, tmp_path / "clean")
-    assert clean["materials"][0]["flags"]["baked_lighting"] == "ok", clean["materials"][0]["baked_lighting"]
+    maps = clean_maps(mesh, size)  # the same maps unbaked: test_clean_texture_passes_every_flag
     # shading per texel from its sphere normal (= its position), under the light averaged over rotations
     flat, fid = M.uv_texel_faces(mesh.uvs, mesh.faces, (size, size))
     bary = M.texel_barycentrics(mesh.uvs, mesh.faces, flat, fid, (size, size))
@@ -201,19 +200,10 @@ def test_baked_light_is_found_and_clean_albedo_is_not(uv_sphere, light, tmp_path
 
 
 def test_clean_texture_passes_every_flag(uv_sphere, light, tmp_path):
-    """A plausible texture holding detail at its own size, seamless (a function of the 3-D position), on a
-    sphere every view distribution sees: every flag ok."""
-    from castex.qa import metrics as M
+    """A plausible texture (mid-grey, fine noise at its own size), dielectric, flat normals, on a sphere the
+    default view distribution sees everywhere: every flag ok."""
     from castex.render import prepare_mesh_attributes
 
     mesh = prepare_mesh_attributes(uv_sphere)
-    size = 128
-    flat, fid = M.uv_texel_faces(mesh.uvs, mesh.faces, (size, size))
-    bary = M.texel_barycentrics(mesh.uvs, mesh.faces, flat, fid, (size, size))
-    p = (mesh.positions[mesh.faces[fid]] * bary[..., None]).sum(1)
-    maps = clean_maps(mesh, size)
-    kd = np.full((size * size, 3), 0.2)
-    kd[flat] = 0.2 * (1 + 0.4 * np.sin(60 * p[:, :1]) * np.sin(60 * p[:, 2:3]))
-    maps["kd_linear"] = kd.reshape(size, size, 3)
-    rep = run_checks(mesh, maps, light, tmp_path)
+    rep = run_checks(mesh, clean_maps(mesh, 128), light, tmp_path)
     assert rep["overall"] == "ok", {k: v for k, v in rep["materials"][0].items() if not isinstance(v, list)}

@@ -54,14 +54,10 @@ def uv_texel_faces(uvs: np.ndarray, faces: np.ndarray, hw: tuple[int, int]) -> t
     return flat, fid
 
 
-def texel_barycentrics(uvs: np.ndarray, faces: np.ndarray, flat: np.ndarray, fid: np.ndarray,
-                       hw: tuple[int, int]) -> np.ndarray:
-    """Barycentrics ``[N, 3]`` of texel centres ``flat`` in the UV triangles ``fid``."""
-    h, w = hw
-    r, c = flat // w, flat % w
-    p = np.stack([(c + 0.5) / w, 1.0 - (r + 0.5) / h], -1)
-    tri = uvs[faces[fid]]  # [N, 3, 2]
-    v0, v1, v2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], p - tri[:, 0]
+def barycentric_2d(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Barycentrics ``[..., 3]`` of points ``p [..., 2]`` in triangles ``tri [..., 3, 2]`` (outside: weights
+    outside [0, 1])."""
+    v0, v1, v2 = tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :], p - tri[..., 0, :]
     d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
     d20, d21 = (v2 * v0).sum(-1), (v2 * v1).sum(-1)
     den = d00 * d11 - d01 * d01
@@ -69,6 +65,14 @@ def texel_barycentrics(uvs: np.ndarray, faces: np.ndarray, flat: np.ndarray, fid
     b1 = (d11 * d20 - d01 * d21) / den
     b2 = (d00 * d21 - d01 * d20) / den
     return np.stack([1 - b1 - b2, b1, b2], -1)
+
+
+def texel_barycentrics(uvs: np.ndarray, faces: np.ndarray, flat: np.ndarray, fid: np.ndarray,
+                       hw: tuple[int, int]) -> np.ndarray:
+    """Barycentrics ``[N, 3]`` of texel centres ``flat`` in the UV triangles ``fid``."""
+    h, w = hw
+    r, c = flat // w, flat % w
+    return barycentric_2d(np.stack([(c + 0.5) / w, 1.0 - (r + 0.5) / h], -1), uvs[faces[fid]])
 
 
 # --- unseen texels ---------------------------------------------------------------------------------
@@ -195,15 +199,7 @@ def seam_samples(mesh: MeshData, edges: np.ndarray, hw: tuple[int, int], points:
         n = np.linalg.norm(d, axis=-1, keepdims=True)
         p = p + d / np.maximum(n, 1e-12) * np.minimum(n, inset_texels) * texel
         out_uv[:, :, side] = p
-        tuv = uv[tri]  # [E, 3, 2]
-        v0, v1 = tuv[:, 1] - tuv[:, 0], tuv[:, 2] - tuv[:, 0]
-        v2 = p - tuv[:, None, 0]
-        d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
-        den = np.where(np.abs(d00 * d11 - d01 ** 2) < 1e-30, 1e-30, d00 * d11 - d01 ** 2)[:, None]
-        d20, d21 = (v2 * v0[:, None]).sum(-1), (v2 * v1[:, None]).sum(-1)
-        b1 = (d11[:, None] * d20 - d01[:, None] * d21) / den
-        b2 = (d00[:, None] * d21 - d01[:, None] * d20) / den
-        out_b[:, :, side] = np.stack([1 - b1 - b2, b1, b2], -1)
+        out_b[:, :, side] = barycentric_2d(p, np.broadcast_to(uv[tri][:, None], (*p.shape[:2], 3, 2)))
     return out_uv, out_b, t
 
 
