@@ -156,7 +156,7 @@ def test_bad_normals_are_counted(cube, light, tmp_path):
     for r in rects:
         covered |= island_mask(r)
     bad = np.zeros((SIZE, SIZE), bool)
-    bad[20:50, 20:36] = True
+    bad[15:50, 5:38] = True  # inside island 3 (rows 8-56, columns 4-38): about 10 % of the covered texels
     maps["normal_raw"][bad] = (0.0, 0.0, -1.0)  # pointing inward
     rep = run_checks(mesh, maps, light, tmp_path)["materials"][0]
     assert abs(rep["normal_bad"] - (bad & covered).sum() / covered.sum()) <= 0.01
