@@ -176,7 +176,7 @@ def test_a_stage_sees_only_the_fields_it_declares():
     ("castex.stages.unwrap", {"unwrap", "stage_1", "stage_2", "export", "qa"}),
     ("castex.stages.prepare_light", {"prepare_light", "stage_1", "stage_2", "export", "qa"}),
     ("castex.stages.export", {"export", "qa"}),
-    ("castex.qa.metrics", {"qa"}),
+    ("castex.qa", {"qa"}),
 ])
 def test_editing_one_stages_code_reruns_it_and_downstream_only(spot_obj, monkeypatch, edited, expected):
     from castex import cache
