@@ -34,7 +34,7 @@ def library(spot_obj, tmp_path_factory):
     manifest.write_text("id,mesh,prompt\n" f"cow,{spot_obj},a cow\n" f"red,{spot_obj},a red cow\n"
                         f"blue,{spot_obj},a blue cow\n")
     out = root / "lib"
-    proc = castex_cli("batch", str(manifest), "-o", str(out), *FAST)
+    proc = castex_cli("batch", str(manifest), "-o", str(out), *FAST, timeout=1800)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return manifest, out
 
@@ -82,7 +82,7 @@ def test_review_in_chromium_then_rerun_only_the_rejected(library, node_js_dir, t
     assert decisions_path(manifest).parent == manifest.parent
 
     approved_manifest = (out / "cow" / "manifest.json").stat().st_mtime_ns
-    proc = castex_cli("batch", str(manifest), "-o", str(out), *FAST, "--rerun", "rejected")
+    proc = castex_cli("batch", str(manifest), "-o", str(out), *FAST, "--rerun", "rejected", timeout=1800)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     red = stages(out / "red")
     for stage in ("encode_prompt", "stage_1", "stage_2", "export", "qa"):
