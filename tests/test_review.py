@@ -141,3 +141,33 @@ def test_castex_qa_on_a_glb_castex_did_not_make(spot3_glb, tmp_path):
     assert (tmp_path / "qa" / "qa.json").is_file()
     bad = castex_cli("qa", str(tmp_path / "missing.glb"))
     assert bad.returncode == 2 and bad.stderr.startswith("error:") and "Traceback" not in bad.stderr
+
+
+def test_rerun_plan_changes_only_the_rejected_rows(tmp_path):
+    """apply_decisions / mark_rerun without Prefect: rejected → new prompt or next seed, approved → untouched,
+    undecided → as it was; after the rerun the row is pending and later batches keep what was applied."""
+    from castex.review import apply_decisions, mark_rerun, read_decisions, record_decision
+
+    manifest = tmp_path / "assets.csv"
+    assets = [{"id": i, "mesh": "m.obj", "prompt": f"a {i}", "overrides": []} for i in ("a", "b", "c", "d")]
+    record_decision(manifest, "a", {"decision": "approved", "note": "", "prompt": ""})
+    record_decision(manifest, "b", {"decision": "rejected", "note": "too dark", "prompt": ""})
+    record_decision(manifest, "c", {"decision": "rejected", "note": "", "prompt": "a green c"})
+    rows, rerun, skip = apply_decisions(assets, read_decisions(manifest), "rejected", lambda a: 7)
+    by_id = {r["id"]: r for r in rows}
+    assert skip == {"a"} and rerun == ["b", "c"]
+    assert by_id["b"]["overrides"] == ["seed=8"] and by_id["b"]["prompt"] == "a b"
+    assert by_id["c"]["prompt"] == "a green c" and by_id["c"]["overrides"] == []
+    assert by_id["d"] == assets[3]
+    mark_rerun(manifest, rows, rerun)
+    saved = read_decisions(manifest)
+    assert saved["b"]["decision"] == "pending" and saved["b"]["reruns"] == 1 and saved["b"]["applied"] == {"seed": 8}
+    # a plain batch later applies the rerun's seed/prompt (so its result stays cached) and reruns nothing
+    rows, rerun, skip = apply_decisions(assets, read_decisions(manifest), None, lambda a: 7)
+    assert rerun == [] and skip == set()
+    assert {r["id"]: (r["prompt"], r["overrides"]) for r in rows} == {
+        "a": ("a a", []), "b": ("a b", ["seed=8"]), "c": ("a green c", []), "d": ("a d", [])}
+    # rejected again: the seed moves on from the applied one
+    record_decision(manifest, "b", {"decision": "rejected", "note": "", "prompt": ""})
+    rows, rerun, _ = apply_decisions(assets, read_decisions(manifest), "rejected", lambda a: 7)
+    assert rerun == ["b"] and {r["id"]: r for r in rows}["b"]["overrides"] == ["seed=9"]
