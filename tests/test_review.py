@@ -90,7 +90,7 @@ def test_review_in_chromium_then_rerun_only_the_rejected(library, node_js_dir, t
     assert red["load"] == "cached"  # the mesh did not change
     assert set(stages(out / "blue").values()) == {"cached"}
     assert (out / "cow" / "manifest.json").stat().st_mtime_ns == approved_manifest  # never touched again
-    assert json.loads((out / "red" / "manifest.json").read_text())["prompt"] == "a green cow"
+    assert json.loads((out / "red" / "manifest.json").read_text())["inputs"]["prompt"]["text"] == "a green cow"
     rec = json.loads(decisions_path(manifest).read_text())["decisions"]["red"]
     assert rec["decision"] == "pending" and rec["reruns"] == 1 and rec["applied"] == {"prompt": "a green cow"}
     assert {r["id"] for r in json.loads((out / "library.json").read_text())["assets"]} == {"cow", "red", "blue"}
