@@ -1,6 +1,6 @@
 """gpu_check section `oom`: the CUDA out-of-memory fallback, exercised for real.
 
-flows.tasks._halving_views_on_oom reruns a stage with half the views per step when
+castex_flows.tasks._halving_views_on_oom reruns a stage with half the views per step when
 CUDA runs out of memory. Here the stage is real SDS steps with an IF-I-M-shaped
 fp16 UNet on 1024² maps; the process is limited with
 ``torch.cuda.set_per_process_memory_fraction`` to a quarter of the way from the
@@ -34,7 +34,7 @@ def main() -> int:
 
     from castex.config import load_config
     from castex.optimize import make_texture_optimizer, sample_views
-    from flows import tasks
+    from castex_flows import tasks
 
     dev = device(args.dry)
     records = _Records()

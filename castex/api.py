@@ -171,11 +171,11 @@ def _flows(out: str | Path, verbose: bool = False):
     ``verbose``: DEBUG castex logs and Prefect/Dask INFO lines on the terminal."""
     from .errors import quiet_prefect_user_errors
 
-    importlib.import_module("flows.env").configure(out, verbose=verbose)
-    importlib.import_module("flows.texture_asset")
-    importlib.import_module("flows.library")
+    importlib.import_module("castex_flows.env").configure(out, verbose=verbose)
+    importlib.import_module("castex_flows.texture_asset")
+    importlib.import_module("castex_flows.library")
     quiet_prefect_user_errors()  # castex's errors are one line, not Prefect's tracebacks (docs/errors.md)
-    return importlib.import_module("flows")
+    return importlib.import_module("castex_flows")
 
 
 # --------------------------------------------------------------------------- the API

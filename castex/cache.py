@@ -38,7 +38,7 @@ T = TypeVar("T")
 # run computing stage keys) raised "SystemError: AST constructor recursion depth mismatch" here.
 _AST_LOCK = threading.Lock()
 
-OWN_PACKAGES = ("castex", "flows")
+OWN_PACKAGES = ("castex", "castex_flows")
 
 
 def digest(obj: Any) -> str:
@@ -52,6 +52,8 @@ def _package_root(top: str) -> Path | None:
     spec = importlib.util.find_spec(top)
     if spec is None or not spec.submodule_search_locations:
         return None
+    if top == "castex_flows":  # a checkout's castex_flows/ only points at flows/ (its __path__); importing it is cheap
+        return Path(list(importlib.import_module(top).__path__)[0])
     return Path(list(spec.submodule_search_locations)[0])
 
 

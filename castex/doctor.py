@@ -336,11 +336,11 @@ def check_blender(ctx: Context) -> list[Line]:
 
 
 def check_prefect(ctx: Context) -> list[Line]:
-    """Where runs go: the user's Prefect server / Cloud, or castex's embedded server (flows.env decides;
+    """Where runs go: the user's Prefect server / Cloud, or castex's embedded server (castex_flows.env decides;
     reading the settings imports no Prefect)."""
     import importlib
 
-    mode = importlib.import_module("flows.env").prefect_mode()
+    mode = importlib.import_module("castex_flows.env").prefect_mode()
     if mode["mode"] == "embedded":
         return [Line("prefect", "ok", f"embedded server, home {mode['home']}",
                      "runs stay on this machine; set PREFECT_API_URL (or a profile) to use your Prefect server")]

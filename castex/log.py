@@ -1,7 +1,7 @@
 """castex's logging: stdlib loggers under ``castex.*``, levels set in one place, and
 rate-limited progress lines for long stages.
 
-No Prefect here (castex/ stays Prefect-free): :mod:`flows.env` asks Prefect to
+No Prefect here (castex/ stays Prefect-free): :mod:`castex_flows.env` asks Prefect to
 attach its API handler to the ``castex`` logger, so these records also reach the
 Prefect UI when a stage runs inside a flow.
 """

@@ -1,28 +1,24 @@
-"""Which Prefect castex talks to: the user's own (server or Cloud), else one embedded home per user.
+"""Which Prefect castex talks to: whatever Prefect's own settings name, else one embedded home per user.
 
-Resolution, before ``import prefect`` (Prefect freezes its settings on import):
+Prefect decides (:func:`prefect.settings.get_current_settings`), from every source it reads:
+the environment, ``./.env``, ``./prefect.toml``, ``./pyproject.toml [tool.prefect]`` and the
+active profile of ``profiles.toml`` (``prefect config set`` / ``prefect profile use``):
 
-1. ``PREFECT_API_URL`` in the environment, else in ``./prefect.toml`` (``[api] url``),
-   else in the *active profile* of the user's ``profiles.toml`` (what
-   ``prefect config set PREFECT_API_URL=...`` / ``prefect profile use`` write) —
-   then runs go there (a Prefect server, or Prefect Cloud when the URL is
-   ``api.prefect.cloud``), and Prefect's own result settings apply; castex keeps
-   only its own stage results in the run folder.
-2. Nothing configured: the *embedded* mode — one Prefect home per user,
-   ``$CASTEX_PREFECT_HOME`` or ``castex.io.cache_root()/prefect``
-   (``~/.cache/castex/prefect``), with castex's own embedded server (flows.server) on its SQLite
-   database. A ``PREFECT_HOME`` the user set themselves (with no API in its
-   profile) is respected as that home.
+1. Those settings name an API (``api.url``): runs go there (a Prefect server, or Prefect
+   Cloud when the URL is ``api.prefect.cloud``), and Prefect's own result settings apply;
+   castex keeps only its own stage results in the run folder.
+2. They name none — Prefect itself would start an ephemeral server: castex starts its
+   *embedded* one instead (castex_flows.server: it survives a Ctrl-C long enough to write
+   the checkpoint), with one Prefect home per user, ``$CASTEX_PREFECT_HOME`` or
+   ``castex.io.cache_root()/prefect`` (``~/.cache/castex/prefect``). A ``PREFECT_HOME`` the
+   user exported themselves is respected as that home.
 
 :func:`prefect_mode` reports the decision (``castex doctor`` prints it).
 """
 
 from __future__ import annotations
 
-import logging
 import os
-import sys
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +31,7 @@ DEFAULTS = {
     "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
     "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "90",
     "PREFECT_RESULTS_PERSIST_BY_DEFAULT": "true",
-    # castex's stdlib loggers also go to the API (run logs in the UI), see flows.logs
+    # castex's stdlib loggers also go to the API (run logs in the UI); flows attach it themselves too (castex_flows.runs.ensure_castex_logs)
     "PREFECT_LOGGING_EXTRA_LOGGERS": "castex",
     "PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW": "ignore",
 }
@@ -47,36 +43,30 @@ QUIET = {
 }
 
 
-def _profiles_path(env: dict[str, str]) -> Path:
-    if env.get("PREFECT_PROFILES_PATH"):
-        return Path(env["PREFECT_PROFILES_PATH"]).expanduser()
-    home = Path(env.get("PREFECT_HOME") or Path.home() / ".prefect").expanduser()
-    return home / "profiles.toml"
+def prefect_settings():
+    """Prefect's settings as Prefect resolves them *now* (a fresh read of every source, not the copy
+    Prefect froze when it was imported)."""
+    from prefect.settings import Settings
+
+    return Settings()
 
 
-def _read_toml(path: Path) -> dict[str, Any]:
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+def configured_api() -> tuple[str | None, str]:
+    """``(api_url, where it came from)`` from Prefect's own settings, or ``(None, "")``."""
+    settings = prefect_settings()
+    url = settings.api.url
+    if not url:
+        return None, ""
+    if os.environ.get("PREFECT_API_URL"):
+        return str(url), "environment (PREFECT_API_URL)"
+    import tomllib
+
+    try:  # only to name it in the message: Prefect has already resolved the URL
+        active = tomllib.loads(Path(settings.profiles_path).read_text(encoding="utf-8")).get("active")
     except (OSError, tomllib.TOMLDecodeError):
-        return {}  # Prefect itself reports a broken profile file; castex only reads it
-
-
-def configured_api(env: dict[str, str] | None = None, cwd: Path | None = None) -> tuple[str | None, str]:
-    """``(api_url, where it was set)`` from the user's Prefect settings, or ``(None, "")``."""
-    env = dict(os.environ if env is None else env)
-    if env.get("PREFECT_API_URL"):
-        return env["PREFECT_API_URL"], "environment (PREFECT_API_URL)"
-    toml_file = Path(cwd or Path.cwd()) / "prefect.toml"
-    url = (_read_toml(toml_file).get("api") or {}).get("url")
-    if url:
-        return str(url), f"{toml_file}"
-    path = _profiles_path(env)
-    profiles = _read_toml(path)
-    active = env.get("PREFECT_PROFILE") or profiles.get("active") or "ephemeral"
-    url = ((profiles.get("profiles") or {}).get(active) or {}).get("PREFECT_API_URL")
-    if url:
-        return str(url), f"profile {active!r} ({path})"
-    return None, ""
+        active = None
+    profile = os.environ.get("PREFECT_PROFILE") or active or "ephemeral"
+    return str(url), f"Prefect settings (.env, prefect.toml, pyproject.toml [tool.prefect] or profile {profile!r})"
 
 
 def embedded_home(env: dict[str, str] | None = None) -> Path:
@@ -89,25 +79,25 @@ def embedded_home(env: dict[str, str] | None = None) -> Path:
     return cache_root() / "prefect"
 
 
-def prefect_mode(env: dict[str, str] | None = None, cwd: Path | None = None) -> dict[str, Any]:
+def prefect_mode() -> dict[str, Any]:
     """Which Prefect runs go to: ``{"mode": "embedded" | "server" | "cloud", "api_url", "source", "home"}``."""
-    url, source = configured_api(env, cwd)
+    url, source = configured_api()
     if url:
         mode = "cloud" if CLOUD_HOST in url else "server"
         return {"mode": mode, "api_url": url, "source": source, "home": None}
     return {"mode": "embedded", "api_url": None, "source": "nothing configured: castex's embedded server",
-            "home": str(embedded_home(env))}
+            "home": str(embedded_home())}
 
 
 def start_embedded(home: Path) -> str:
     """Start castex's own embedded Prefect server on ``home`` and return its API URL.
 
     Not Prefect's ephemeral child process: that one sits in castex's process group
-    and dies first on Ctrl-C. :mod:`flows.server` runs it in its own session with
+    and dies first on Ctrl-C. :mod:`castex_flows.server` runs it in its own session with
     a parent-death signal, so it outlives a Ctrl-C long enough for castex to
     write its checkpoint and manifest, and never outlives castex.
     """
-    from .server import start_embedded_server
+    from castex_flows.server import start_embedded_server
 
     return start_embedded_server(home)
 
@@ -115,7 +105,7 @@ def start_embedded(home: Path) -> str:
 def configure(root: str | Path | None = None, *, verbose: bool = False) -> dict[str, Any]:
     """Set Prefect's environment for this process (and the workers it spawns); returns :func:`prefect_mode`.
 
-    Must run before ``import prefect`` in this process to take effect. ``root``
+    Call it before ``import prefect``: castex's defaults (DEFAULTS) are read when Prefect is imported. ``root``
     (a run or library folder) is created; castex's stage results live under it
     whatever the mode. ``verbose``: DEBUG castex logs and Prefect/Dask INFO on
     the terminal.
@@ -133,11 +123,18 @@ def configure(root: str | Path | None = None, *, verbose: bool = False) -> dict[
         home.mkdir(parents=True, exist_ok=True)
         os.environ["PREFECT_HOME"] = str(home)
         url = start_embedded(home)
-        os.environ["PREFECT_API_URL"] = url
+        os.environ["PREFECT_API_URL"] = url  # for this process's children (workers) as well
+        _reload_prefect_settings()
         mode["api_url"] = url
     from castex.log import configure_logging
 
     configure_logging(verbose=verbose)
-    if "prefect" in sys.modules and mode["mode"] == "embedded":
-        logging.getLogger(__name__).debug("prefect was imported before flows.env.configure: settings may be stale")
     return mode
+
+
+def _reload_prefect_settings() -> None:
+    """Make this process's Prefect use the embedded server: Prefect built its root settings context
+    when it was imported (before the server existed); rebuild it the way its import does."""
+    import prefect.context
+
+    prefect.context.GLOBAL_SETTINGS_CONTEXT = prefect.context.root_settings_context()

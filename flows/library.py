@@ -36,7 +36,7 @@ from castex.config import load_config
 from castex.errors import CastexError
 from castex.io import write_json_atomic
 
-from . import runs
+from castex_flows import runs
 
 # pymeshlab must first be imported on the main thread: imported first from a worker
 # thread (the thread task runner runs each asset in one), it corrupts the heap at
@@ -59,7 +59,7 @@ def _asset_task_name() -> str:
 @task(name="texture_one_asset", retries=0, task_run_name=_asset_task_name)
 def texture_one_asset(asset: dict, preset: str, overrides: list[str], library_dir: str, resume: bool) -> dict:
     """One asset's whole pipeline (a ``texture_asset`` subflow); never raises, returns its status row."""
-    from .texture_asset import texture_asset
+    from castex_flows.texture_asset import texture_asset
 
     runs.ensure_castex_logs()
     out = Path(library_dir) / asset["id"]

@@ -12,7 +12,7 @@ uvicorn app itself:
   the server too — no orphan;
 - on a free localhost port, stopped by ``atexit``.
 
-``flows.env.configure`` calls :func:`start_embedded_server` when the user has
+``castex_flows.env.configure`` calls :func:`start_embedded_server` when the user has
 no Prefect API configured (``PREFECT_API_URL`` unset).
 """
 

@@ -5,7 +5,7 @@
     encode_prompt ────────────────┤
     prepare_light ────────────────┘   (refine: import_diffuse or import_asset replaces stage_1)
 
-Every node runs through the one task :func:`flows.tasks.run_stage` (cached by
+Every node runs through the one task :func:`castex_flows.tasks.run_stage` (cached by
 its key). The flow records, per stage, whether it ran or came from the cache
 and how long it took, writes ``manifest.json`` and ``report.html``, and
 publishes Prefect artifacts. Runs are named ``<asset id> · <prompt>``, stage
@@ -27,7 +27,7 @@ from castex.errors import CastexError, InputError
 from castex.io import write_text_atomic
 from castex.stages import dag
 
-from . import runs, tasks
+from castex_flows import runs, tasks
 
 log = logging.getLogger("castex.flows")
 

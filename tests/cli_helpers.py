@@ -9,7 +9,7 @@ import sys
 
 def cli_env() -> dict[str, str]:
     """The test environment: the session's private PREFECT_HOME is the embedded Prefect home of every
-    CLI run, as a user's one embedded home is (flows.env)."""
+    CLI run, as a user's one embedded home is (castex_flows.env)."""
     return dict(os.environ)
 
 

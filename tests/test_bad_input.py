@@ -425,7 +425,7 @@ def test_lock_is_exclusive_and_stale_locks_are_taken_over(tmp_path):
 def test_retry_only_transient_errors():
 
     from castex.errors import InputError
-    from flows.tasks import _retry_unless_user_error
+    from castex_flows.tasks import _retry_unless_user_error
 
     class State:
         def __init__(self, exc):

@@ -195,8 +195,8 @@ def test_editing_one_stages_code_reruns_it_and_downstream_only(spot_obj, monkeyp
 def test_code_version_follows_imports_into_castex_and_flows():
     from castex.cache import module_closure
 
-    own, third = module_closure(("castex.stages.unwrap", "flows.tasks"))
-    assert {"castex.mesh.unwrap", "castex.io", "flows.tasks", "castex.stages.dag"} <= set(own)
+    own, third = module_closure(("castex.stages.unwrap", "castex_flows.tasks"))
+    assert {"castex.mesh.unwrap", "castex.io", "castex_flows.tasks", "castex.stages.dag"} <= set(own)
     assert "castex.render.light" not in own  # unwrap does not use the renderer
     assert {"xatlas", "numpy", "prefect"} <= set(third)
 

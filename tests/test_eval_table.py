@@ -95,8 +95,8 @@ def test_objaverse_manifest_errors(tmp_path, objaverse_subset_csv):
 
 
 def test_objaverse_manifest_is_read_by_castex_batch(tmp_path, objaverse_subset_csv):
-    """The manifest is the input of `castex batch` (flows.library.read_manifest)."""
-    from flows import library
+    """The manifest is the input of `castex batch` (castex_flows.library.read_manifest)."""
+    from castex_flows import library
     subset = objaverse_subset_csv
     rows = objaverse.read_subset(subset)[:2]
     for r in rows:

@@ -24,7 +24,7 @@ from prefect_helpers import MINI, free_port, start, stop
 
 
 def test_worker_envs_one_gpu_each_unless_asked():
-    from flows.library import worker_envs
+    from castex_flows.library import worker_envs
 
     assert worker_envs(["0", "1"]) == [{"CUDA_VISIBLE_DEVICES": "0"}, {"CUDA_VISIBLE_DEVICES": "1"}]
     # more workers than GPUs only when asked (concurrency), round robin
@@ -33,7 +33,7 @@ def test_worker_envs_one_gpu_each_unless_asked():
 
 
 def test_visible_gpus_follows_cuda_visible_devices(monkeypatch):
-    from flows.library import visible_gpus
+    from castex_flows.library import visible_gpus
 
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "3,GPU-8d1e,5")
     assert visible_gpus() == ["3", "GPU-8d1e", "5"]
@@ -45,7 +45,7 @@ def test_four_fake_gpus_give_four_worker_processes_each_seeing_one():
     """A real local cluster from four fake GPU ids: every worker process reports its own single id."""
     from distributed import Client
 
-    from flows.library import local_cluster
+    from castex_flows.library import local_cluster
 
     with local_cluster(devices=["0", "1", "2", "3"]) as cluster, Client(cluster) as client:
         client.wait_for_workers(4, timeout=180)

@@ -1,8 +1,9 @@
 """Which Prefect castex uses, run names and artifact keys, and the rate of progress log lines.
 
-Known answers: Prefect's documented settings precedence (environment, then
-./prefect.toml, then the active profile of profiles.toml) and its artifact-key
-alphabet (lowercase letters, digits, dashes).
+Known answers: Prefect's own settings sources (environment, ./.env, ./prefect.toml,
+./pyproject.toml [tool.prefect], the active profile of profiles.toml) — castex must
+follow each of them, because it asks Prefect — and its artifact-key alphabet
+(lowercase letters, digits, dashes).
 """
 
 from __future__ import annotations
@@ -11,44 +12,61 @@ import logging
 from datetime import datetime, timezone
 from pathlib import Path
 
+import pytest
 
-from flows.env import configured_api, embedded_home, prefect_mode
-from flows.runs import artifact_key, asset_run_name, library_run_name, stage_run_name
+from castex_flows.env import embedded_home, prefect_mode
+from castex_flows.runs import artifact_key, asset_run_name, library_run_name, stage_run_name
 
 URL = "http://127.0.0.1:4200/api"
 
 
-def _profiles(home: Path, active: str, url: str | None) -> None:
-    home.mkdir(parents=True, exist_ok=True)
-    body = f'active = "{active}"\n\n[profiles.{active}]\n'
-    if url:
-        body += f'PREFECT_API_URL = "{url}"\n'
-    body += '\n[profiles.other]\nPREFECT_API_URL = "http://other:4200/api"\n'
-    (home / "profiles.toml").write_text(body)
+@pytest.fixture
+def user(tmp_path, monkeypatch):
+    """A user folder with no Prefect setting anywhere: its own Prefect home, the cwd an empty project."""
+    for key in ("PREFECT_API_URL", "PREFECT_PROFILE", "PREFECT_PROFILES_PATH"):
+        monkeypatch.delenv(key, raising=False)
+    home = tmp_path / "home"
+    home.mkdir()
+    monkeypatch.setenv("PREFECT_HOME", str(home))
+    project = tmp_path / "project"
+    project.mkdir()
+    monkeypatch.chdir(project)
+    return home, project
 
 
-def test_the_active_profile_names_the_server(tmp_path):
-    _profiles(tmp_path / "home", "mine", URL)
-    mode = prefect_mode({"PREFECT_HOME": str(tmp_path / "home")}, cwd=tmp_path)
-    assert mode["mode"] == "server" and mode["api_url"] == URL and "'mine'" in mode["source"]
-    # PREFECT_PROFILE selects another profile of the same file
-    assert configured_api({"PREFECT_HOME": str(tmp_path / "home"), "PREFECT_PROFILE": "other"},
-                          cwd=tmp_path)[0] == "http://other:4200/api"
+@pytest.mark.parametrize("source", ["env", ".env", "prefect.toml", "pyproject", "profile"])
+def test_every_prefect_settings_source_names_the_server(user, monkeypatch, source):
+    home, project = user
+    assert prefect_mode()["mode"] == "embedded"  # nothing configured yet
+    if source == "env":
+        monkeypatch.setenv("PREFECT_API_URL", URL)
+    elif source == ".env":
+        (project / ".env").write_text(f"PREFECT_API_URL={URL}\n")
+    elif source == "prefect.toml":
+        (project / "prefect.toml").write_text(f'[api]\nurl = "{URL}"\n')
+    elif source == "pyproject":
+        (project / "pyproject.toml").write_text(f'[project]\nname = "mine"\n\n[tool.prefect.api]\nurl = "{URL}"\n')
+    else:
+        (home / "profiles.toml").write_text(f'active = "mine"\n\n[profiles.mine]\nPREFECT_API_URL = "{URL}"\n')
+    mode = prefect_mode()
+    assert mode["mode"] == "server" and mode["api_url"] == URL and mode["home"] is None, mode
+    if source == "profile":
+        assert "'mine'" in mode["source"]
 
 
-def test_environment_beats_prefect_toml_beats_profile(tmp_path):
-    _profiles(tmp_path / "home", "mine", URL)
-    (tmp_path / "prefect.toml").write_text('[api]\nurl = "https://api.prefect.cloud/api/accounts/a/workspaces/w"\n')
-    env = {"PREFECT_HOME": str(tmp_path / "home")}
-    assert prefect_mode(env, cwd=tmp_path)["mode"] == "cloud"
-    env["PREFECT_API_URL"] = "http://env:4200/api"
-    assert configured_api(env, cwd=tmp_path) == ("http://env:4200/api", "environment (PREFECT_API_URL)")
+def test_the_environment_beats_the_profile_and_cloud_is_named(user, monkeypatch):
+    home, project = user
+    (home / "profiles.toml").write_text(
+        'active = "c"\n\n[profiles.c]\nPREFECT_API_URL = "https://api.prefect.cloud/api/accounts/a/workspaces/w"\n')
+    assert prefect_mode()["mode"] == "cloud"
+    monkeypatch.setenv("PREFECT_API_URL", URL)
+    assert prefect_mode()["api_url"] == URL and prefect_mode()["source"] == "environment (PREFECT_API_URL)"
 
 
-def test_nothing_configured_is_one_embedded_home_per_user(tmp_path, monkeypatch):
-    _profiles(tmp_path / "home", "ephemeral", None)  # Prefect's default profile names no API
+def test_nothing_configured_is_one_embedded_home_per_user(user, tmp_path, monkeypatch):
+    monkeypatch.delenv("PREFECT_HOME")
     monkeypatch.setenv("CASTEX_CACHE", str(tmp_path / "cache"))
-    mode = prefect_mode({"PREFECT_PROFILES_PATH": str(tmp_path / "home" / "profiles.toml")}, cwd=tmp_path)
+    mode = prefect_mode()
     assert mode == {"mode": "embedded", "api_url": None, "source": mode["source"],
                     "home": str(tmp_path / "cache" / "prefect")}
     assert embedded_home({"CASTEX_PREFECT_HOME": str(tmp_path / "x")}) == tmp_path / "x"

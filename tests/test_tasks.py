@@ -1,4 +1,4 @@
-"""flows.tasks pieces that need no Prefect server: cache keys and the OOM fallback."""
+"""castex_flows.tasks pieces that need no Prefect server: cache keys and the OOM fallback."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from castex.config import load_config
-from flows import tasks
+from castex_flows import tasks
 
 
 def test_cuda_oom_retries_with_half_the_views_and_says_so(caplog):

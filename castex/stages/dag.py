@@ -39,7 +39,7 @@ from ..config import CastexConfig
 from ..errors import CastexError
 
 BUILTIN_IMPL = "castex"
-WRAPPER_MODULES = ("flows.tasks", "castex.stages.dag")  # the code every node runs through
+WRAPPER_MODULES = ("castex_flows.tasks", "castex.stages.dag")  # the code every node runs through
 
 
 @dataclass(frozen=True)
