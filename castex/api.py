@@ -125,6 +125,16 @@ def override_strings(overrides: Mapping[str, Any]) -> list[str]:
     return [f"{_dotted(k)}={json.dumps(v)}" for k, v in overrides.items()]
 
 
+def preset_parameter(preset: str | Path) -> str:
+    """A preset as a flow parameter: its name, or the absolute path of a preset YAML file (rerunnable
+    from the Prefect UI whatever the worker's working directory)."""
+    return str(Path(preset).resolve()) if Path(preset).suffix in (".yaml", ".yml") else str(preset)
+
+
+def _abs(path: str | Path) -> str:
+    return str(Path(path).expanduser().resolve())
+
+
 def resolve_config(preset: str | Path = "paper", **overrides: Any) -> CastexConfig:
     """The validated config of a run: ``preset`` then ``overrides`` (see the module docstring)."""
     return load_config(preset, nested_overrides(overrides))
@@ -194,7 +204,7 @@ def texture(mesh: str | Path, prompt: str, out: str | Path, preset: str | Path =
     check_device(cfg)
     prompt = validate_texture_job(mesh, prompt, out, cfg)  # before Prefect starts; writes nothing on failure
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.texture_asset(
-        str(mesh), prompt, str(out), cfg.model_dump(mode="json"), resume=resume))
+        _abs(mesh), prompt, _abs(out), preset_parameter(preset), override_strings(overrides), resume=resume))
     return RunResult.from_run(result["out"])
 
 
@@ -245,8 +255,8 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
     check_device(cfg)
     prompt = validate_refine_job(mesh, prompt, diffuse, out, cfg)
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.refine_texture(
-        str(mesh), prompt, None if diffuse is None else str(diffuse), str(out), cfg.model_dump(mode="json"),
-        resume=resume))
+        _abs(mesh), prompt, None if diffuse is None else _abs(diffuse), _abs(out), preset_parameter(preset),
+        override_strings({**overrides, **fixed}), resume=resume))
     return RunResult.from_run(result["out"])
 
 

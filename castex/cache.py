@@ -173,11 +173,28 @@ def object_version(obj: Any) -> dict[str, str]:
     if module.split(".")[0] in OWN_PACKAGES and module_file(module) is not None:
         return {"module": module, "code": code_version((module,))}
     top = module.split(".")[0]
+    code_file = getattr(getattr(obj, "__code__", None), "co_filename", None)
+    if top == "__main__" or (code_file is not None and not Path(code_file).is_file()):  # a script, notebook, exec
+        return {"module": module, "source": _defined_in_script(obj)}
     out = {"module": module, **package_versions([top])}
     spec = importlib.util.find_spec(top) if top else None
     if spec is not None and spec.origin and Path(spec.origin).is_file():  # a plugin edited in place
         out["source"] = sha256_file(spec.origin)
     return out
+
+
+def _defined_in_script(obj: Any) -> str:
+    """Hash of the source of a plugin defined in a script or notebook (``__main__``, no module file to hash)."""
+    import inspect
+
+    from .errors import ConfigError
+
+    try:
+        return hashlib.sha256(inspect.getsource(obj).encode()).hexdigest()[:20]
+    except (OSError, TypeError):
+        raise ConfigError(f"plugin {getattr(obj, '__qualname__', obj)!r} was defined where Python keeps no source "
+                          "(an interactive prompt or exec), so castex cannot tell when it changes",
+                          hint="define it in a .py file or a notebook cell, or in a module you import") from None
 
 
 # --- model weights -------------------------------------------------------------------

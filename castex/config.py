@@ -287,6 +287,15 @@ class EvalConfig(_Section):
     metric_device: str = Field("auto", description="device for feature extraction: auto, cpu, cuda")
 
 
+class OrchestrationConfig(_Section):
+    """How the Prefect flows (castex_flows) run the stages; read by no stage, so it changes no cache key."""
+    stage_timeout_s: dict[str, float] = Field(
+        default_factory=dict, description="Prefect task timeout per stage name, seconds (e.g. {stage_1: 7200}); "
+                                          "a stage not named has none")
+    gpu_tag: str = Field("castex-gpu", description="Prefect tag on the stages that hold GPU models (encode_prompt, "
+                                                  "stage_1, stage_2): `prefect concurrency-limit create castex-gpu 1`")
+
+
 class CastexConfig(_Section):
     """Everything a run needs besides its inputs."""
 
@@ -300,6 +309,7 @@ class CastexConfig(_Section):
     stage_2: Stage2Config = Field(default_factory=Stage2Config)
     export: ExportConfig = Field(default_factory=ExportConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
+    orchestration: OrchestrationConfig = Field(default_factory=OrchestrationConfig)
 
     @model_validator(mode="after")
     def _check(self) -> "CastexConfig":

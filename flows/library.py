@@ -32,16 +32,12 @@ from prefect.artifacts import create_table_artifact
 from prefect.states import Failed
 
 from castex import manifest as castex_manifest
-from castex.config import load_config
 from castex.errors import CastexError
 from castex.io import write_json_atomic
 
 from castex_flows import runs
 
-# pymeshlab must first be imported on the main thread: imported first from a worker
-# thread (the thread task runner runs each asset in one), it corrupts the heap at
-# interpreter exit ("malloc_consolidate(): unaligned fastbin chunk detected", exit 134)
-# even when every asset succeeded. Importing it here, before any worker exists, avoids that.
+# pymeshlab on the main thread before any worker thread exists: see castex_flows.tasks.
 
 
 def read_manifest(path: str | Path, allow_outside: bool = False) -> list[dict[str, Any]]:
@@ -56,29 +52,65 @@ def _asset_task_name() -> str:
     return f"asset · {asset.get('id', '?')}"
 
 
+class AssetFailed(Exception):
+    """An asset's subflow did not complete: the task run fails (a red row, as its subflow) and carries its row."""
+
+    def __init__(self, row: dict):
+        super().__init__(f"{row['id']}: {(row['error'] or row['status']).strip().splitlines()[0][:300]}")
+        self.row = row
+
+    def __reduce__(self):  # pickled by the Dask runner
+        return AssetFailed, (self.row,)
+
+
+class LibraryFailed(Exception):
+    """The library flow's Failed data (an exception, as Prefect expects of a failed state): the summary."""
+
+    def __init__(self, message: str, summary: dict):
+        super().__init__(message)
+        self.summary = summary
+
+    def __reduce__(self):
+        return LibraryFailed, (str(self), self.summary)
+
+
 @task(name="texture_one_asset", retries=0, task_run_name=_asset_task_name)
 def texture_one_asset(asset: dict, preset: str, overrides: list[str], library_dir: str, resume: bool) -> dict:
-    """One asset's whole pipeline (a ``texture_asset`` subflow); never raises, returns its status row."""
+    """One asset's whole pipeline (a ``texture_asset`` subflow) → its status row; raises :class:`AssetFailed`
+    (carrying the row) when the subflow did not complete, so the task's state is the subflow's. The subflow
+    publishes the asset's one summary artifact, failed or not."""
     from castex_flows.texture_asset import texture_asset
 
     runs.ensure_castex_logs()
     out = Path(library_dir) / asset["id"]
     started = time.perf_counter()
-    try:
-        cfg = load_config(preset, list(overrides) + asset["overrides"])
-        texture_asset(asset["mesh"], asset["prompt"], str(out), cfg.model_dump(mode="json"), resume=resume,
-                      asset_id=asset["id"])
-        status, error = "ok", ""
-    except CastexError as exc:
-        status, error = "failed", str(exc)
-    except Exception as exc:  # a crash in one asset must not take the library down
-        status, error = "failed", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"
-    if status != "ok":  # the subflow may have failed before it could say so (bad config, missing mesh)
-        runs.publish_asset_summary(asset["id"], out, {}, status, error)
+    state = texture_asset(asset["mesh"], asset["prompt"], str(out), preset, list(overrides) + asset["overrides"],
+                          resume=resume, asset_id=asset["id"], return_state=True)
+    status, error = "ok", ""
+    if not state.is_completed():
+        status = "cancelled" if state.is_cancelled() else "failed"
+        exc = state.result(raise_on_failure=False)
+        error = str(exc) if isinstance(exc, CastexError) else (
+            "".join(traceback.format_exception(exc, limit=3)) if isinstance(exc, BaseException) else state.message)
     report = out / "report.html"
-    return {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": status,
-            "seconds": round(time.perf_counter() - started, 2), "output": str(out), "error": error,
-            "worker": runs.worker_identity(), "report": str(report) if status == "ok" and report.is_file() else ""}
+    row = {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": status,
+           "seconds": round(time.perf_counter() - started, 2), "output": str(out), "error": error or "",
+           "worker": runs.worker_identity(), "report": str(report) if status == "ok" and report.is_file() else ""}
+    if status != "ok":
+        raise AssetFailed(row)
+    return row
+
+
+def asset_row(future: Any, asset: dict, library_dir: Path) -> dict:
+    """The row of a finished asset task (its result, or the row its AssetFailed carries)."""
+    try:
+        return future.result()
+    except AssetFailed as exc:
+        return exc.row
+    except Exception as exc:  # the task itself crashed (a lost Dask worker): still one row
+        return {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": "failed",
+                "seconds": 0.0, "output": str(library_dir / asset["id"]), "error": f"{type(exc).__name__}: {exc}",
+                "worker": "", "report": ""}
 
 
 # --- Dask: one worker per GPU --------------------------------------------------------------
@@ -163,11 +195,11 @@ def _library_flow(manifest: str, out: str, preset: str = "paper", overrides: lis
     library_dir = Path(out).resolve()
     library_dir.mkdir(parents=True, exist_ok=True)
     futures = [texture_one_asset.submit(a, preset, list(overrides or []), str(library_dir), resume) for a in assets]
-    rows = [f.result() for f in futures]
+    rows = [asset_row(f, a, library_dir) for f, a in zip(futures, assets)]
     create_table_artifact(
         key=runs.artifact_key(Path(manifest).stem, "library"),
         table=[{"id": r["id"], "status": r["status"], "seconds": r["seconds"], "worker": r["worker"],
-                "report": Path(r["report"]).as_uri() if r["report"] else "",
+                "report": r["report"],  # a path on the worker's machine: a file:// link opens nothing in a remote UI
                 "error": (r["error"] or "").strip().splitlines()[0][:200] if r["error"] else ""} for r in rows],
         description=f"castex library {Path(manifest).name}: {sum(r['status'] == 'ok' for r in rows)} of {len(rows)} ok")
     write_json_atomic(library_dir / "library.json", {"manifest": str(Path(manifest).resolve()), "assets": rows})
@@ -176,11 +208,13 @@ def _library_flow(manifest: str, out: str, preset: str = "paper", overrides: lis
                "failed": sum(r["status"] != "ok" for r in rows), "ok": sum(r["status"] == "ok" for r in rows)}
     if summary["failed"]:
         # everything is written; now say the truth to Prefect (automations on Failed fire)
-        return Failed(message=failure_message(rows), data=summary)
+        message = failure_message(rows)
+        return Failed(message=message, data=LibraryFailed(message, summary))
     return summary
 
 
-LIBRARY_FLOW = dict(name="texture_library", log_prints=True, flow_run_name=runs.library_flow_run_name)
+LIBRARY_FLOW = dict(name="texture_library", log_prints=True, flow_run_name=runs.library_flow_run_name,
+                    persist_result=False)
 
 
 def texture_library(manifest: str, out: str, preset: str = "paper", overrides: list[str] | None = None,
@@ -194,10 +228,14 @@ def texture_library(manifest: str, out: str, preset: str = "paper", overrides: l
     flow_fn = flow(task_runner=make_task_runner(runner, concurrency, address, devices), **LIBRARY_FLOW)(_library_flow)
     state = flow_fn(manifest, out, preset, list(overrides or []), resume, allow_outside, return_state=True)
     summary = state.result(raise_on_failure=False)
+    if isinstance(summary, LibraryFailed):
+        return summary.summary
     if isinstance(summary, dict) and "assets" in summary:
         return summary
     return state.result()  # the flow itself failed: raise its exception
 
 
-# A module-level flow object for deployments (prefect.yaml): threads, concurrency 2.
-texture_library_flow = flow(task_runner=make_task_runner("threads", 2), **LIBRARY_FLOW)(_library_flow)
+# A module-level flow object for deployments (prefect.yaml): threads, $CASTEX_CONCURRENCY assets at a time
+# (default 2; set it in the work pool's job variables, e.g. `job_variables: {env: {CASTEX_CONCURRENCY: "4"}}`).
+texture_library_flow = flow(task_runner=make_task_runner("threads", int(os.environ.get("CASTEX_CONCURRENCY", "2"))),
+                            **LIBRARY_FLOW)(_library_flow)

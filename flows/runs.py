@@ -94,7 +94,8 @@ def asset_summary_markdown(asset_id: str, out_dir: Path, stages: dict[str, dict]
     report = Path(out_dir) / "report.html"
     lines = [f"# castex · {asset_id}: {status}", ""]
     if report.is_file():
-        lines += [f"[report.html]({report.resolve().as_uri()}) · run folder `{Path(out_dir).resolve()}`", ""]
+        # plain paths: they are on the worker's machine, where a file:// link from a remote UI opens nothing
+        lines += [f"report `{report.resolve()}` · run folder `{Path(out_dir).resolve()}`", ""]
     if error:
         lines += ["```", error.strip()[:2000], "```", ""]
     lines += ["| stage | status | seconds | worker |", "|---|---|---|---|"]
@@ -113,9 +114,19 @@ def publish_asset_summary(asset_id: str, out_dir: Path, stages: dict[str, dict],
                              description=f"castex asset {asset_id}: {status}")
 
 
+def publish_config(asset_id: str, cfg: Any) -> None:
+    """Markdown artifact ``castex-<id>-config``: the resolved config of the run (the flow's parameters
+    are only the preset name and overrides it was built from)."""
+    from prefect.artifacts import create_markdown_artifact
+
+    create_markdown_artifact(key=artifact_key(asset_id, "config"), markdown=f"```yaml\n{cfg.to_yaml()}```\n",
+                             description=f"castex asset {asset_id}: resolved config (preset {cfg.preset})")
+
+
 def ensure_castex_logs() -> None:
-    """Make ``castex.*`` records reach the API from this process (a Dask worker started without
-    ``PREFECT_LOGGING_EXTRA_LOGGERS=castex`` has no API handler on the castex logger)."""
+    """Make ``castex.*`` records reach the API from this process: every castex flow calls it first, so a
+    deployment run, a user's own flow calling castex's, or a Dask worker (started without
+    ``PREFECT_LOGGING_EXTRA_LOGGERS=castex``) logs as the CLI does."""
     from prefect.logging.handlers import APILogHandler
 
     from castex.log import configure_logging

@@ -1,4 +1,10 @@
-"""ONE Prefect task wraps every declared stage (castex.stages.dag).
+"""ONE Prefect task function wraps every declared stage (castex.stages.dag); :func:`stage_task`
+gives each stage its own task name and key (``load``, ``stage_1``…: the UI's rows and graph).
+
+The flow submits every node at once, each with the *futures* of the nodes it reads
+(``upstream``): Prefect records them as the task run's inputs (the UI draws the
+edges) and starts a node as soon as its upstream ones finished, so independent
+nodes (``encode_prompt``, ``prepare_light`` and ``load``) run concurrently.
 
 Caching (DESIGN §2): the node's key (:func:`castex.stages.dag.plan` +
 :func:`~castex.stages.dag.runtime_key`) covers its implementation, code
@@ -17,9 +23,11 @@ from __future__ import annotations
 
 import errno
 import logging
+import time
 from pathlib import Path
 from typing import Any, Callable
 
+import pymeshlab  # noqa: F401  (see below)
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 from prefect.states import Completed
@@ -31,6 +39,9 @@ from castex.errors import CastexError
 from castex.stages import dag
 
 log = logging.getLogger("castex.flows")
+# pymeshlab must first be imported on the main thread: imported first from a worker thread (stages
+# run in the flow's thread pool), it corrupts the heap at interpreter exit ("malloc_consolidate():
+# unaligned fastbin chunk detected", exit 134). Importing it here, before any worker exists, avoids that.
 
 def _retry_unless_user_error(task_, task_run, state) -> bool:
     """Retry only transient failures (an allow-list): I/O errors and CUDA out-of-memory.
@@ -75,18 +86,23 @@ def _halving_views_on_oom(run: Callable[[CastexConfig], dict], cfg: CastexConfig
 @task(name="stage", task_run_name="{stage} · {asset_id}", cache_policy=NO_CACHE, persist_result=False,
       result_serializer="json", retries=2, retry_delay_seconds=exponential_backoff(backoff_factor=2),
       retry_condition_fn=_retry_unless_user_error)
-def run_stage(stage: str, asset_id: str, static_key: str, sources: dict[str, str], inputs: dict[str, str],
-              config: dict, out_dir: str, params: dict[str, Any], resume: bool = True) -> Any:
+def run_stage(stage: str, asset_id: str, static_key: str, sources: dict[str, str], upstream: dict[str, Any],
+              run_files: dict[str, str], config: dict, out_dir: str, params: dict[str, Any],
+              resume: bool = True) -> Any:
     """Run declared stage ``stage`` (or return its recorded outputs when its key is unchanged).
 
-    → ``{"outputs": {name: path}, "key": key}``; a cache hit is a Completed state named ``Cached``.
+    ``upstream``: ``{stage name: that node's result}`` for every node it reads from (the flow passes
+    their futures; Prefect hands the results). ``run_files``: the user's files (``run.<name>``).
+    → ``{"outputs": {name: path}, "key": key, "seconds": s}``; a cache hit is a Completed state named ``Cached``.
     """
+    started = time.perf_counter()
     decl = dag.STAGES[stage]
+    inputs = stage_inputs(stage, sources, upstream, run_files)
     key = dag.runtime_key(dag.Node(decl, sources, static_key), inputs)
     out = Path(out_dir)
     if resume and (outputs := read_record(out, stage, key)) is not None:
         return Completed(name="Cached", message=f"{stage}: unchanged (key {key[:12]})",
-                         data={"outputs": outputs, "key": key})
+                         data={"outputs": outputs, "key": key, "seconds": round(time.perf_counter() - started, 3)})
     record_path(out, stage).unlink(missing_ok=True)  # not finished until the stage returns
     full = CastexConfig.model_validate(config)
     impl = dag.implementation(decl, full)
@@ -100,4 +116,31 @@ def run_stage(stage: str, asset_id: str, static_key: str, sources: dict[str, str
         raise CastexError(f"stage {stage} (impl {dag.impl_name(decl, full)}) did not return {', '.join(missing)}",
                           hint="a stage implementation returns {output name: path} for every declared output")
     write_record(out, stage, key, outputs)
-    return {"outputs": outputs, "key": key}
+    return {"outputs": outputs, "key": key, "seconds": round(time.perf_counter() - started, 3)}
+
+
+def stage_inputs(stage: str, sources: dict[str, str], upstream: dict[str, Any],
+                 run_files: dict[str, str]) -> dict[str, str]:
+    """``{role: path}`` of a node from its sources (``"<stage>.<output>"`` / ``"run.<name>"``)."""
+    inputs = {}
+    for role, src in sources.items():
+        name, _, output = src.partition(".")
+        path = run_files.get(output) if name == "run" else (upstream.get(name) or {}).get("outputs", {}).get(output)
+        if path is None:
+            raise CastexError(f"stage {stage} needs {src}, which stage {name} did not write",
+                              hint="for evaluate, keep glb in export.formats")
+        inputs[role] = str(path)
+    return inputs
+
+
+def stage_task(stage: str, asset_id: str, cfg: CastexConfig):
+    """The task of one stage: its own name and task key (one row, one colour per stage in the UI),
+    run name ``<stage> · <asset id>``, tags (asset, and ``orchestration.gpu_tag`` on the stages that
+    load model weights, i.e. hold the GPU: a Prefect tag concurrency limit on it is "one GPU slot"),
+    and the stage's timeout from ``orchestration.stage_timeout_s``."""
+    decl = dag.STAGES[stage]
+    tags = [f"stage:{stage}", *([cfg.orchestration.gpu_tag] if decl.weights is not None else [])]
+    task_ = run_stage.with_options(name=stage, task_run_name=f"{stage} · {asset_id}", tags=tags,
+                                   timeout_seconds=cfg.orchestration.stage_timeout_s.get(stage))
+    task_.task_key = f"castex-{stage}-{run_stage.task_key.rsplit('-', 1)[-1]}"  # with_options keeps the fn's key
+    return task_

@@ -137,6 +137,8 @@ READ_OUTSIDE_THE_DAG = {
     "eval.kid_subset_size": "castex eval (KID)",
     "eval.metric_device": "castex eval (FID/KID features)",
     "eval.inception_preprocess": "castex eval (FID/KID features)",
+    "orchestration.stage_timeout_s": "castex_flows (Prefect task timeouts)",
+    "orchestration.gpu_tag": "castex_flows (Prefect tag of the GPU stages)",
 }
 
 
