@@ -1,14 +1,18 @@
 # Prefect deployments for castex: a nightly library run, one asset on demand, and
 # the evaluation of a finished library. Nothing here is needed for `castex texture`
 # / `castex batch`. How to run them with a server and a process worker: README
-# ("Running a library on a Prefect server") and docs/prefect.md.
+# ("Running a library on a Prefect server") and docs/prefect.md. Deployment names
+# (texture_library/nightly-library, texture_asset/texture-asset,
+# evaluate_library/evaluate-library) are stable: other tools (the Blender add-on) call them.
 #
-# Environment read by `prefect deploy` (templated once, at deploy time):
+# Environment read by `prefect deploy` (templated once, at deploy time; each deployment's
+# build step refuses to deploy, naming the variable, when one it needs is unset):
 #   CASTEX_HOME         the castex checkout on the worker's machine (`pip install -e .` there)
 #   CASTEX_MANIFEST     the nightly library's manifest (CSV/JSON/YAML)
 #   CASTEX_LIBRARY_OUT  the nightly library's output folder (also what evaluate-library reads)
 # evaluate-library's ground truth is a run-time parameter, not deploy-time:
 #   prefect deployment run evaluate_library/evaluate-library -p reference=/path/to/gt_glbs
+# Code from git instead of a checkout on the worker: prefect.git.yaml (a git_clone pull step).
 name: castex
 prefect-version: 3.9.4
 
@@ -19,8 +23,12 @@ pull:
 
 deployments:
   - name: nightly-library
-    description: Texture every asset of a manifest every night at 02:00 UTC (threads, 2 at a time); Failed when any asset failed.
+    description: Texture every asset of a manifest every night at 02:00 UTC (threads, $CASTEX_CONCURRENCY at a time, default 2); Failed when any asset failed.
     entrypoint: flows/library.py:texture_library_flow
+    tags: [castex, "pipeline:texture_library"]
+    build:
+      - prefect.deployments.steps.run_shell_script:
+          script: python -m castex_flows.deploy_check CASTEX_HOME CASTEX_MANIFEST CASTEX_LIBRARY_OUT
     parameters:
       manifest: "{{ $CASTEX_MANIFEST }}"
       out: "{{ $CASTEX_LIBRARY_OUT }}"
@@ -37,8 +45,12 @@ deployments:
     concurrency_limit: 1
 
   - name: texture-asset
-    description: Texture one mesh on demand (`prefect deployment run texture_asset/texture-asset -p mesh=... -p prompt=... -p out=...`).
+    description: Texture one mesh on demand (`prefect deployment run texture_asset/texture-asset -p mesh=/abs/mesh.obj -p prompt=... -p out=/abs/out [-p preset=smoke] [-p 'overrides=["stage_1.steps=200"]']`).
     entrypoint: flows/texture_asset.py:texture_asset
+    tags: [castex, "pipeline:texture_asset"]
+    build:
+      - prefect.deployments.steps.run_shell_script:
+          script: python -m castex_flows.deploy_check CASTEX_HOME
     parameters:
       resume: true
     work_pool:
@@ -48,6 +60,10 @@ deployments:
   - name: evaluate-library
     description: Blender Cycles protocol renders + FID/KID over finished runs (after the nightly library; -p reference=DIR for FID/KID).
     entrypoint: flows/evaluate.py:evaluate_library
+    tags: [castex, "pipeline:evaluate_library"]
+    build:
+      - prefect.deployments.steps.run_shell_script:
+          script: python -m castex_flows.deploy_check CASTEX_HOME CASTEX_LIBRARY_OUT
     parameters:
       runs: ["{{ $CASTEX_LIBRARY_OUT }}"]
       out: "{{ $CASTEX_LIBRARY_OUT }}/eval"

@@ -355,3 +355,14 @@ def make_spot3_glb(spot_obj: Path, path: Path) -> dict:
 def spot3_glb(tmp_path_factory, spot_obj: Path) -> dict:
     """The 3-material Spot GLB (:func:`make_spot3_glb`)."""
     return make_spot3_glb(spot_obj, tmp_path_factory.mktemp("spot3") / "spot3.glb")
+
+
+@pytest.fixture(scope="session")
+def prefect_server(tmp_path_factory):
+    """ONE real ``prefect server start`` (free localhost port, stopped by PID) for the whole session."""
+    from prefect_helpers import PrefectServer
+
+    root = tmp_path_factory.mktemp("prefect-server")
+    srv = PrefectServer(root / "home", root)
+    yield srv
+    srv.stop()

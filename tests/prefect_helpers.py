@@ -122,3 +122,22 @@ class PrefectServer:
 
     def stop(self) -> None:
         stop(self.proc)
+
+
+def upstream_names(task_runs: list[dict]) -> dict[str, set[str]]:
+    """``{task name: names of the task runs its inputs name}`` — the run graph the Prefect UI draws."""
+    by_id = {t["id"]: t["task_key"].split("-")[1] if t["task_key"].startswith("castex-") else t["name"]
+             for t in task_runs}
+    return {by_id[t["id"]]: {by_id[i["id"]] for inputs in t["task_inputs"].values() for i in inputs
+                             if i.get("input_type") == "task_run" and i["id"] in by_id} for t in task_runs}
+
+
+def overlaps(a: dict, b: dict) -> bool:
+    """Whether two finished runs' [start_time, end_time] intervals overlap (ISO timestamps from the API)."""
+    from datetime import datetime
+
+    def span(r):
+        return datetime.fromisoformat(r["start_time"]), datetime.fromisoformat(r["end_time"])
+
+    (a0, a1), (b0, b1) = span(a), span(b)
+    return a0 < b1 and b0 < a1

@@ -92,6 +92,8 @@ def other_values(leaf: str, value):
         return [x for x in literals if x != value] + [value + "-changed"]
     if value is None:
         return [512, 1, 2.0, "changed.file", *literals]
+    if isinstance(value, dict):  # orchestration.stage_timeout_s
+        return [{**value, "stage_1": 60.0}]
     return []
 
 

@@ -16,19 +16,17 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 
-from prefect_helpers import MINI, REPO, PrefectServer, start, stop
+from prefect_helpers import MINI, REPO, PrefectServer, overlaps, start, stop, upstream_names
 
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    root = tmp_path_factory.mktemp("prefect-server")
-    srv = PrefectServer(root / "home", root)
-    yield srv
-    srv.stop()
+@pytest.fixture
+def server(prefect_server):
+    return prefect_server  # one server per test session (tests/conftest.py)
 
 
 def _sets(values: list[str]) -> list[str]:
@@ -75,6 +73,36 @@ def test_texture_runs_on_the_server_named_in_the_users_profile(server, spot_obj,
     assert len(progress) == 10, [entry["message"] for entry in castex_logs]
     assert len(castex_logs) >= 12
     assert "ETA" in progress[0]["message"] and "loss" in progress[0]["message"]
+    print(f"API evidence (CLI): {len(castex_logs)} castex log lines")
+
+    # the parameters are the user's inputs (small, rerunnable from the UI), not the resolved config
+    params = run["parameters"]
+    assert params["mesh"] == str(spot_obj.resolve()) and params["preset"] == "smoke" and params["prompt"] == "a cow"
+    # the CLI's --set list, a repeated key once with its last value (castex.api.overrides_from_strings)
+    assert params["overrides"] == [o for o in MINI if not o.startswith("stage_1.steps=")] + ["stage_1.steps=10"]
+    assert "config" not in params and len(json.dumps(params)) < 1024, params
+    assert {"asset:spot", "preset:smoke", "pipeline:texture_asset", "device:cpu"} <= set(run["tags"]), run["tags"]
+    config_art = [a for a in server.artifacts() if a["key"] == "castex-spot-config"]
+    assert len(config_art) == 1 and "preset: smoke" in config_art[0]["data"] and "steps: 10" in config_art[0]["data"]
+    assert [a["key"] for a in server.artifacts() if a["flow_run_id"] == run["id"]].count("castex-spot-summary") == 1
+
+    # the run graph is castex.stages.dag's: every task run's inputs name exactly the runs of its upstream nodes
+    from castex.config import load_config
+    from castex.stages import dag
+
+    task_runs = server.task_runs([run["id"]])
+    nodes = dag.plan("texture_asset", load_config("smoke", steps), {"prompt": "a cow"}, {"mesh": spot_obj})
+    expected = {n.stage.name: {src.split(".")[0] for src in n.sources.values() if not src.startswith("run.")}
+                for n in nodes}
+    assert upstream_names(task_runs) == expected, upstream_names(task_runs)
+    assert len({t["task_key"] for t in task_runs}) == len(nodes)  # one task key per stage
+    by = {t["name"].split(" · ")[0]: t for t in task_runs}
+    assert overlaps(by["encode_prompt"], by["prepare_light"]), (by["encode_prompt"]["start_time"],
+                                                                by["encode_prompt"]["end_time"],
+                                                                by["prepare_light"]["start_time"],
+                                                                by["prepare_light"]["end_time"])
+    assert "castex-gpu" in by["stage_1"]["tags"] and "castex-gpu" not in by["load"]["tags"]
+    print("API evidence (CLI): task-run inputs", {k: sorted(v) for k, v in upstream_names(task_runs).items()})
 
 
 def test_a_terminated_asset_run_ends_crashed_not_running(server, spot_obj, tiny_cache, tmp_path):
@@ -99,7 +127,9 @@ def test_a_terminated_asset_run_ends_crashed_not_running(server, spot_obj, tiny_
 
 def _deploy_env(server: PrefectServer, tiny_cache: Path, manifest: Path, out: Path) -> dict[str, str]:
     return server.client_env(CASTEX_HOME=str(REPO), CASTEX_MANIFEST=str(manifest), CASTEX_LIBRARY_OUT=str(out),
-                             CASTEX_CACHE=str(tiny_cache))
+                             CASTEX_CACHE=str(tiny_cache), PREFECT_WORKER_QUERY_SECONDS="2",
+                             PREFECT_TASK_RUN_TAG_CONCURRENCY_SLOT_WAIT_SECONDS="1",
+                             PATH=os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")]))
 
 
 def _wait_final(server: PrefectServer, run_id: str, timeout: float, watch: list[subprocess.Popen]) -> dict:
@@ -124,17 +154,9 @@ def test_prefect_yaml_deploys_and_a_worker_runs_the_library(server, spot_obj, ti
     env = _deploy_env(server, tiny_cache, manifest, out)
     prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
 
-    pool = subprocess.run([*prefect, "work-pool", "create", "castex-pool", "--type", "process"], env=env, cwd=REPO,
-                          capture_output=True, text=True, timeout=300)
-    assert pool.returncode == 0, pool.stdout + pool.stderr
-    deploy = subprocess.run([*prefect, "deploy", "--all"], env=env, cwd=REPO, capture_output=True, text=True,
-                            timeout=300)
-    assert deploy.returncode == 0, deploy.stdout + deploy.stderr
-    text = deploy.stdout + deploy.stderr
-    assert "CASTEX_REFERENCE" not in text and "Warning" not in text, text
-    deployments = {d["name"] for d in server.post("/deployments/filter", {"limit": 50})}
-    assert deployments == {"nightly-library", "texture-asset", "evaluate-library"}, deployments
-
+    _deploy_all(server, env)
+    # "one GPU slot": the documented tag concurrency limit (docs/prefect.md), here with two assets at a time
+    server.post("/concurrency_limits/", {"tag": "castex-gpu", "concurrency_limit": 1})
     worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
                    env, tmp_path / "worker.log")
     try:
@@ -144,8 +166,10 @@ def test_prefect_yaml_deploys_and_a_worker_runs_the_library(server, spot_obj, ti
         final = _wait_final(server, run["id"], 900, [worker])
     finally:
         stop(worker)
+        httpx.delete(f"{server.url}/concurrency_limits/tag/castex-gpu", timeout=30)
     worker_log = (tmp_path / "worker.log").read_text(errors="replace")
     assert final["state_type"] == "FAILED", (final["state"], worker_log[-3000:])
+    assert "TypeError" not in worker_log and "Unexpected result" not in worker_log, worker_log[-3000:]
     assert final["state"]["message"].startswith("1 of 3 assets failed: broken:"), final["state"]["message"]
     assert final["name"].startswith("nightly · "), final["name"]
 
@@ -161,8 +185,25 @@ def test_prefect_yaml_deploys_and_a_worker_runs_the_library(server, spot_obj, ti
     assert runs["cow · a cow"]["state_type"] == "COMPLETED"
     assert runs["cow_red · a red cow"]["state_type"] == "COMPLETED"
     assert runs["broken · a broken thing"]["state_type"] == "FAILED"
-    keys = {a["key"] for a in server.artifacts()}
-    assert {"castex-nightly-library", "castex-cow-summary", "castex-cow-red-summary", "castex-broken-summary"} <= keys
+    keys = [a["key"] for a in server.artifacts() if a["flow_run_id"] in {r["id"] for r in runs.values()}]
+    for asset in ("cow", "cow-red", "broken"):
+        assert keys.count(f"castex-{asset}-summary") == 1, keys  # one summary per asset, failed or not
+    broken = next(a for a in server.artifacts() if a["key"] == "castex-broken-summary")
+    assert "| load | failed |" in broken["data"] and ": failed" in broken["data"], broken["data"]
+    # the failed asset's task row is red like its subflow, the others green
+    asset_tasks = {t["name"]: t for t in server.task_runs([run["id"]])}
+    assert asset_tasks["asset · broken"]["state_type"] == "FAILED", asset_tasks["asset · broken"]["state"]
+    assert asset_tasks["asset · cow"]["state_type"] == "COMPLETED"
+    # castex-gpu limit 1: no two GPU-tagged stage runs of the two assets ever ran at the same time
+    gpu = [t for t in server.task_runs([runs["cow · a cow"]["id"], runs["cow_red · a red cow"]["id"]])
+           if "castex-gpu" in t["tags"] and t["state_type"] == "COMPLETED"]
+    assert len(gpu) == 6, [t["name"] for t in gpu]  # encode_prompt, stage_1, stage_2 of each
+    clashes = [(a["name"], b["name"]) for i, a in enumerate(gpu) for b in gpu[i + 1:] if overlaps(a, b)]
+    assert not clashes, clashes
+    library_runs = [runs["cow · a cow"], runs["cow_red · a red cow"]]
+    assert overlaps(*library_runs), "the two assets did not run concurrently: the limit was not what kept them apart"
+    print("API evidence (deployment): states", {n: r["state_type"] for n, r in runs.items()},
+          "artifacts per asset", {a: keys.count(f"castex-{a}-summary") for a in ("cow", "cow-red", "broken")})
     table = next(a for a in server.artifacts() if a["key"] == "castex-nightly-library")
     rows = json.loads(table["data"]) if isinstance(table["data"], str) else table["data"]
     assert {r["id"]: r["status"] for r in rows} == status
@@ -170,3 +211,121 @@ def test_prefect_yaml_deploys_and_a_worker_runs_the_library(server, spot_obj, ti
     ids = [r["id"] for r in runs.values()]
     messages = [entry["message"] for entry in server.logs(ids) if entry["name"].startswith("castex")]
     assert any("stage_1 step 3/3" in m for m in messages), messages[:20]
+    print(f"API evidence (deployment): {len(messages)} castex log lines")
+
+
+def _deploy_all(server: PrefectServer, env: dict[str, str]) -> None:
+    """The castex-pool work pool and every deployment of prefect.yaml (once per server)."""
+    if {d["name"] for d in server.post("/deployments/filter", {"limit": 50})} >= {"nightly-library"}:
+        return
+    prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
+    pool = subprocess.run([*prefect, "work-pool", "create", "castex-pool", "--type", "process"], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+    assert pool.returncode == 0, pool.stdout + pool.stderr
+    deploy = subprocess.run([*prefect, "deploy", "--all"], env=env, cwd=REPO, capture_output=True, text=True,
+                            timeout=300)
+    assert deploy.returncode == 0, deploy.stdout + deploy.stderr
+    text = deploy.stdout + deploy.stderr
+    assert "CASTEX_REFERENCE" not in text and "Warning" not in text, text
+    deployments = {d["name"] for d in server.post("/deployments/filter", {"limit": 50})}
+    assert deployments == {"nightly-library", "texture-asset", "evaluate-library"}, deployments
+
+
+def _seconds(run: dict) -> float:
+    from datetime import datetime
+
+    return (datetime.fromisoformat(run["end_time"]) - datetime.fromisoformat(run["start_time"])).total_seconds()
+
+
+def test_deploy_refuses_unset_variables_and_a_git_clone_deployment_runs_the_preflight(server, spot_obj, tiny_cache,
+                                                                                      tmp_path):
+    """`prefect deploy` names the unset variable; code cloned from a (local, bare) git repository runs;
+    the default paper preset on a CPU worker is refused by the pre-flight: Failed, one line, < 5 s."""
+    env = _deploy_env(server, tiny_cache, tmp_path / "m.csv", tmp_path / "lib")
+    prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
+    unset = {k: v for k, v in env.items() if k != "CASTEX_MANIFEST"}
+    refused = subprocess.run([*prefect, "deploy", "--name", "nightly-library"], env=unset, cwd=REPO,
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode != 0 and "error: CASTEX_MANIFEST: not set" in refused.stdout + refused.stderr, \
+        refused.stdout + refused.stderr
+    refused = subprocess.run([*prefect, "deploy", "--prefect-file", "prefect.git.yaml", "--all"], env=env, cwd=REPO,
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode != 0 and "error: CASTEX_GIT_URL: not set" in refused.stdout + refused.stderr
+
+    bare = tmp_path / "castex.git"
+    subprocess.run(["git", "clone", "--quiet", "--bare", str(REPO), str(bare)], check=True, timeout=300)
+    env["CASTEX_GIT_URL"] = bare.as_uri()
+    _deploy_all(server, env)
+    deploy = subprocess.run([*prefect, "deploy", "--prefect-file", "prefect.git.yaml", "--all"], env=env, cwd=REPO,
+                            capture_output=True, text=True, timeout=300)
+    assert deploy.returncode == 0, deploy.stdout + deploy.stderr
+    dep = server.get("/deployments/name/texture_asset/texture-asset-git")
+    assert dep["pull_steps"][0]["prefect.deployments.steps.git_clone"]["repository"] == bare.as_uri()
+
+    work = tmp_path / "worker-cwd"
+    work.mkdir()
+    worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
+                   env, tmp_path / "worker.log", cwd=work)
+    try:
+        run = server.post(f"/deployments/{dep['id']}/create_flow_run",
+                          {"parameters": {"mesh": str(spot_obj), "prompt": "a cow", "out": str(tmp_path / "paper")}})
+        final = _wait_final(server, run["id"], 600, [worker])
+    finally:
+        stop(worker)
+    log = (tmp_path / "worker.log").read_text(errors="replace")
+    assert final["state_type"] == "FAILED", (final["state"], log[-3000:])
+    message = final["state"]["message"]
+    assert message.startswith("error: render.device: no CUDA device") and "\n" not in message, message
+    assert _seconds(final) < 5.0, f"pre-flight took {_seconds(final):.1f} s"
+    assert server.task_runs([run["id"]]) == [], "no stage may start after a refused pre-flight"
+    assert list(work.glob("castex*")), "the worker did not clone the repository into its working directory"
+    print(f"API evidence (pre-flight): {final['state_type']} in {_seconds(final):.2f} s: {message}")
+
+
+def test_a_prefect_cancel_checkpoints_at_the_next_step_and_the_rerun_resumes(server, spot_obj, tiny_cache, tmp_path):
+    """Cancel from the API during stage I: the worker's SIGTERM stops it at the next step boundary with a
+    checkpoint (not the last checkpoint_every one), manifest status `cancelled`, and the rerun resumes."""
+    env = _deploy_env(server, tiny_cache, tmp_path / "m.csv", tmp_path / "lib")
+    _deploy_all(server, env)
+    prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
+    out = tmp_path / "cancelled"
+    steps = MINI + ["stage_1.steps=150"]  # checkpoint_every stays 50: a cancel at step 20 must still keep step 20
+    params = {"mesh": str(spot_obj), "prompt": "a cow", "out": str(out), "preset": "smoke", "overrides": steps}
+    worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
+                   env, tmp_path / "worker.log")
+    try:
+        dep = server.get("/deployments/name/texture_asset/texture-asset")
+        run = server.post(f"/deployments/{dep['id']}/create_flow_run", {"parameters": params})
+        deadline = time.time() + 600
+        while time.time() < deadline:
+            subflows = [run["id"]]
+            if any("stage_1 step" in e["message"] for e in server.logs(subflows)):
+                break
+            assert worker.poll() is None
+            time.sleep(0.5)
+        server.post(f"/flow_runs/{run['id']}/set_state", {"state": {"type": "CANCELLING", "name": "Cancelling"},
+                                                          "force": True})
+        final = _wait_final(server, run["id"], 300, [worker])
+    finally:
+        stop(worker)
+    log = (tmp_path / "worker.log").read_text(errors="replace")
+    assert final["state_type"] == "CANCELLED", (final["state"], log[-3000:])
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "cancelled", manifest
+    ckpts = sorted(int(p.stem.split("_")[1]) for p in (out / "stage_1" / "checkpoints").glob("step_*.json"))
+    assert ckpts and ckpts[-1] % 50 != 0 and 15 <= ckpts[-1] < 150, ckpts
+
+    user = tmp_path / "user-prefect"
+    user.mkdir()
+    (user / "profiles.toml").write_text(f'active = "t"\n\n[profiles.t]\nPREFECT_API_URL = "{server.url}"\n')
+    from prefect_helpers import base_env
+
+    again = subprocess.run([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
+                            "--preset", "smoke", *_sets(steps)], env=base_env(PREFECT_HOME=str(user),
+                                                                            CASTEX_CACHE=str(tiny_cache)),
+                           capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stdout + again.stderr
+    report = json.loads((out / "stage_1" / "stage_1.json").read_text())
+    assert report.get("resumed_from_step") == ckpts[-1], report.get("resumed_from_step")
+    assert json.loads((out / "manifest.json").read_text())["status"] != "cancelled"
+    print(f"API evidence (cancel): {final['state_type']}, checkpoint at step {ckpts[-1]}, resumed from it")
