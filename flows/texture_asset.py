@@ -93,9 +93,11 @@ def run_pipeline(pipeline: str, cfg: CastexConfig, out_dir: Path, run_files: dic
     names = {future.task_run_id: name for name, future in futures.items()}
     try:
         _collect(futures, names, rec, errors, started)
-    except KeyboardInterrupt as exc:  # no safe point within the grace time (castex.interrupt)
-        errors["interrupt"] = exc
-        futures["interrupt"] = None
+    except KeyboardInterrupt:
+        # castex.interrupt's grace timer woke this (main) thread; the stages run in worker threads and
+        # stop at their next step boundary (the stop flag stays set until this flow returns), so wait
+        # for them: the process must not exit while a stage thread still writes. A second signal ends it.
+        _collect(futures, names, rec, errors, started)
     if errors:
         exc = errors[next(n for n in futures if n in errors)]  # the first failed node in pipeline order
         _write_failed_run(out_dir, rec, cfg, run_files, prompt, exc)

@@ -105,8 +105,9 @@ def test_texture_runs_on_the_server_named_in_the_users_profile(server, spot_obj,
     print("API evidence (CLI): task-run inputs", {k: sorted(v) for k, v in upstream_names(task_runs).items()})
 
 
-def test_a_terminated_asset_run_ends_crashed_not_running(server, spot_obj, tiny_cache, tmp_path):
-    """SIGTERM (a preempted machine, `kill`) during stage I: the server says Crashed, not Running forever."""
+def test_a_terminated_asset_run_ends_cancelled_not_running(server, spot_obj, tiny_cache, tmp_path):
+    """SIGTERM (a preempted machine, `kill`) during stage I: castex stops at the next step boundary and the
+    server says Cancelled (not Running forever); the CLI exits 130 and the manifest says interrupted."""
     env, _ = _profile_env(server, tiny_cache, tmp_path)
     out = tmp_path / "killed"
     child = start([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
@@ -121,8 +122,10 @@ def test_a_terminated_asset_run_ends_crashed_not_running(server, spot_obj, tiny_
         child.wait(120)
     finally:
         stop(child)
+    assert child.returncode == 130, (tmp_path / "killed.log").read_text()[-3000:]
     run = next(r for r in server.flow_runs() if r["name"] == "killed · a cow")
-    assert run["state_type"] == "CRASHED", run["state"]
+    assert run["state_type"] == "CANCELLED", run["state"]
+    assert json.loads((out / "manifest.json").read_text())["status"] == "interrupted"
 
 
 def _deploy_env(server: PrefectServer, tiny_cache: Path, manifest: Path, out: Path) -> dict[str, str]:
