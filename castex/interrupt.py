@@ -23,6 +23,7 @@ T = TypeVar("T")
 
 _requested = threading.Event()
 _signal_name: list[str] = []
+_timers: list[threading.Timer] = []  # the pending grace-time KeyboardInterrupts
 
 
 def requested() -> bool:
@@ -31,7 +32,13 @@ def requested() -> bool:
 
 
 def interrupted(stage: str, step: int, total: int, checkpoint) -> Interrupted:
-    """The error a stage raises at its safe point (after writing ``checkpoint``)."""
+    """The error a stage raises at its safe point (after writing ``checkpoint``).
+
+    The safe point is reached: the grace-time KeyboardInterrupt is no longer needed (stages run in
+    worker threads under Prefect; forcing it into the main thread would cut the manifest/API writes
+    that record the stop)."""
+    for timer in _timers:
+        timer.cancel()
     name = _signal_name[0] if _signal_name else "a signal"
     return Interrupted(f"{stage} stopped by {name} after step {step} of {total}; checkpoint {checkpoint}",
                        setting=stage, hint="run the same command again to resume from there")
@@ -44,7 +51,7 @@ def handling_signals(grace_s: float = 2.0) -> Iterator[None]:
         yield
         return
     main_id = threading.main_thread().ident
-    timers: list[threading.Timer] = []
+    timers = _timers
 
     def handler(signum, frame):
         if _requested.is_set():
@@ -65,6 +72,7 @@ def handling_signals(grace_s: float = 2.0) -> Iterator[None]:
     finally:
         for timer in timers:
             timer.cancel()
+        timers.clear()
         for s, h in saved.items():
             signal.signal(s, h)
         _requested.clear()
