@@ -192,7 +192,9 @@ def test_prefect_yaml_deploys_and_a_worker_runs_the_library(server, spot_obj, ti
     for asset in ("cow", "cow-red", "broken"):
         assert keys.count(f"castex-{asset}-summary") == 1, keys  # one summary per asset, failed or not
     broken = next(a for a in server.artifacts() if a["key"] == "castex-broken-summary")
-    assert "| load | failed |" in broken["data"] and ": failed" in broken["data"], broken["data"]
+    # refused by the pre-flight (castex.validate) before any stage: the error, and an empty stage table
+    assert "castex · broken: failed" in broken["data"] and "could not read the file as OBJ" in broken["data"]
+    assert "| stage | status |" in broken["data"], broken["data"]
     # the failed asset's task row is red like its subflow, the others green
     asset_tasks = {t["name"]: t for t in server.task_runs([run["id"]])}
     assert asset_tasks["asset · broken"]["state_type"] == "FAILED", asset_tasks["asset · broken"]["state"]
