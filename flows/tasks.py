@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import pymeshlab  # noqa: F401  (see below)
+import torch  # noqa: F401  imported with the flow (before a deployment's run starts): the pre-flight's device check is instant
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 from prefect.states import Completed
