@@ -126,6 +126,16 @@ def override_strings(overrides: Mapping[str, Any]) -> list[str]:
     return [f"{_dotted(k)}={json.dumps(v)}" for k, v in overrides.items()]
 
 
+def preset_parameter(preset: str | Path) -> str:
+    """A preset as a flow parameter: its name, or the absolute path of a preset YAML file (rerunnable
+    from the Prefect UI whatever the worker's working directory)."""
+    return str(Path(preset).resolve()) if Path(preset).suffix in (".yaml", ".yml") else str(preset)
+
+
+def _abs(path: str | Path) -> str:
+    return str(Path(path).expanduser().resolve())
+
+
 def resolve_config(preset: str | Path = "paper", **overrides: Any) -> CastexConfig:
     """The validated config of a run: ``preset`` then ``overrides`` (see the module docstring)."""
     return load_config(preset, nested_overrides(overrides))
@@ -172,11 +182,11 @@ def _flows(out: str | Path, verbose: bool = False):
     ``verbose``: DEBUG castex logs and Prefect/Dask INFO lines on the terminal."""
     from .errors import quiet_prefect_user_errors
 
-    importlib.import_module("flows.env").configure(out, verbose=verbose)
-    importlib.import_module("flows.texture_asset")
-    importlib.import_module("flows.library")
+    importlib.import_module("castex_flows.env").configure(out, verbose=verbose)
+    importlib.import_module("castex_flows.texture_asset")
+    importlib.import_module("castex_flows.library")
     quiet_prefect_user_errors()  # castex's errors are one line, not Prefect's tracebacks (docs/errors.md)
-    return importlib.import_module("flows")
+    return importlib.import_module("castex_flows")
 
 
 # --------------------------------------------------------------------------- the API
@@ -198,7 +208,7 @@ def texture(mesh: str | Path, prompt: str, out: str | Path, preset: str | Path =
     prompt = validate_texture_job(mesh, prompt, out, cfg)  # before torch and Prefect load; writes nothing on failure
     check_device(cfg)  # the one check that needs torch, last
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.texture_asset(
-        str(mesh), prompt, str(out), cfg.model_dump(mode="json"), resume=resume,
+        _abs(mesh), prompt, _abs(out), preset_parameter(preset), override_strings(overrides), resume=resume,
         asset_id=asset_id or source_asset_id(mesh)))
     return RunResult.from_run(result["out"])
 
@@ -256,8 +266,8 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
     prompt = validate_refine_job(mesh, prompt, diffuse, out, cfg)  # before torch is imported
     check_device(cfg)
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.refine_texture(
-        str(mesh), prompt, None if diffuse is None else str(diffuse), str(out), cfg.model_dump(mode="json"),
-        resume=resume, asset_id=asset_id or source_asset_id(mesh)))
+        _abs(mesh), prompt, None if diffuse is None else _abs(diffuse), _abs(out), preset_parameter(preset),
+        override_strings({**overrides, **fixed}), resume=resume, asset_id=asset_id or source_asset_id(mesh)))
     return RunResult.from_run(result["out"])
 
 

@@ -39,12 +39,9 @@ from castex.export.manifest import mark_status
 from castex.io import write_json_atomic
 from castex.qa import FLAGS as QA_FLAGS
 
-from . import runs
+from castex_flows import runs
 
-# pymeshlab must first be imported on the main thread: imported first from a worker
-# thread (the thread task runner runs each asset in one), it corrupts the heap at
-# interpreter exit ("malloc_consolidate(): unaligned fastbin chunk detected", exit 134)
-# even when every asset succeeded. Importing it here, before any worker exists, avoids that.
+# pymeshlab on the main thread before any worker thread exists: see castex_flows.tasks.
 
 
 def read_manifest(path: str | Path, allow_outside: bool = False) -> list[dict[str, Any]]:
@@ -59,37 +56,76 @@ def _asset_task_name() -> str:
     return f"asset · {asset.get('id', '?')}"
 
 
+class AssetFailed(Exception):
+    """An asset's subflow did not complete: the task run fails (a red row, as its subflow) and carries its row."""
+
+    def __init__(self, row: dict):
+        super().__init__(f"{row['id']}: {(row['error'] or row['status']).strip().splitlines()[0][:300]}")
+        self.row = row
+
+    def __reduce__(self):  # pickled by the Dask runner
+        return AssetFailed, (self.row,)
+
+
+class LibraryFailed(Exception):
+    """The library flow's Failed data (an exception, as Prefect expects of a failed state): the summary."""
+
+    def __init__(self, message: str, summary: dict):
+        super().__init__(message)
+        self.summary = summary
+
+    def __reduce__(self):
+        return LibraryFailed, (str(self), self.summary)
+
+
 @task(name="texture_one_asset", retries=0, task_run_name=_asset_task_name)
 def texture_one_asset(asset: dict, preset: str, overrides: list[str], library_dir: str, resume: bool) -> dict:
-    """One asset's whole pipeline (a ``texture_asset`` subflow); never raises, returns its status row."""
-    from .texture_asset import texture_asset
+    """One asset's whole pipeline (a ``texture_asset`` subflow) → its status row; raises :class:`AssetFailed`
+    (carrying the row) when the subflow did not complete, so the task's state is the subflow's. The subflow
+    publishes the asset's one summary artifact, failed or not."""
+    from castex_flows.texture_asset import texture_asset
 
     runs.ensure_castex_logs()
     out = Path(library_dir) / asset["id"]
     started = time.perf_counter()
     if interrupt.requested():  # Ctrl-C came before this asset started: leave it for the rerun
         return _interrupted_row(asset, out, "not started: stopped by a signal")
-    try:
-        cfg = load_config(preset, list(overrides) + asset["overrides"])
-        texture_asset(asset["mesh"], asset["prompt"], str(out), cfg.model_dump(mode="json"), resume=resume,
-                      asset_id=asset["id"])
-        status, error = "ok", ""
-    except Interrupted as exc:  # stopped at a safe point: resumable, not failed
-        status, error = "interrupted", str(exc)
-        mark_status(out, "interrupted", interrupted=str(exc))
-    except CastexError as exc:
-        status, error = "failed", str(exc)
-    except Exception as exc:  # a crash in one asset must not take the library down
-        status, error = "failed", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"
-    if status != "ok":  # the subflow may have failed before it could say so (bad config, missing mesh)
-        runs.publish_asset_summary(asset["id"], out, {}, status, error)
+    state = texture_asset(asset["mesh"], asset["prompt"], str(out), preset, list(overrides) + asset["overrides"],
+                          resume=resume, asset_id=asset["id"], return_state=True)
+    status, error = "ok", ""
+    if not state.is_completed():
+        exc = state.result(raise_on_failure=False)
+        if state.is_cancelled():
+            # a Ctrl-C (castex.interrupt) stops at a safe point: interrupted, resumable; a Prefect cancel: cancelled
+            status = "interrupted" if interrupt.requested() else "cancelled"
+        else:
+            status = "failed"
+        error = str(exc) if isinstance(exc, CastexError) else (
+            "".join(traceback.format_exception(exc, limit=3)) if isinstance(exc, BaseException) else state.message)
+        if status == "interrupted":
+            mark_status(out, "interrupted", interrupted=error or "stopped by a signal")
     report = out / "report.html"
     from castex.qa import read_flags
 
-    return {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": status,
-            "qa": read_flags(out) if status == "ok" else None,
-            "seconds": round(time.perf_counter() - started, 2), "output": str(out), "error": error,
-            "worker": runs.worker_identity(), "report": str(report) if status == "ok" and report.is_file() else ""}
+    row = {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": status,
+           "qa": read_flags(out) if status == "ok" else None,
+           "seconds": round(time.perf_counter() - started, 2), "output": str(out), "error": error or "",
+           "worker": runs.worker_identity(), "report": str(report) if status == "ok" and report.is_file() else ""}
+    if status != "ok":
+        raise AssetFailed(row)
+    return row
+
+
+def asset_row(future: Any, asset: dict, library_dir: Path) -> dict:
+    """The row of a finished asset task (its result, or the row its AssetFailed carries)."""
+    try:
+        return future.result()
+    except AssetFailed as exc:
+        return exc.row
+    except Exception as exc:  # the task itself crashed (a lost Dask worker): still one row
+        return {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": "failed",
+                "seconds": 0.0, "output": str(library_dir / asset["id"]), "error": f"{type(exc).__name__}: {exc}",
+                "worker": "", "report": ""}
 
 
 def _interrupted_row(asset: dict, out: Path, error: str) -> dict:
@@ -103,15 +139,15 @@ def _collect(futures: list, assets: list[dict], library_dir: Path) -> tuple[list
     ``library.json``/``index.html`` still list what finished."""
     rows: list[dict] = []
     try:
-        for f in futures:
-            rows.append(f.result())
+        for f, asset in zip(futures, assets):
+            rows.append(asset_row(f, asset, library_dir))
         return rows, False
     except KeyboardInterrupt:
         for f, asset in list(zip(futures, assets))[len(rows):]:
             row = None
             try:
-                if f.state.is_completed():
-                    row = f.result(timeout=1)
+                if f.state.is_final():
+                    row = asset_row(f, asset, library_dir)
             except BaseException:  # noqa: BLE001 - a row is what matters here
                 row = None
             if row is None:
@@ -237,7 +273,7 @@ def _library_flow(manifest: str, out: str, preset: str = "paper", overrides: lis
     create_table_artifact(
         key=runs.artifact_key(Path(manifest).stem, "library"),
         table=[{"id": r["id"], "status": r["status"], "seconds": r["seconds"], "worker": r["worker"],
-                "report": Path(r["report"]).as_uri() if r["report"] else "",
+                "report": r["report"],  # a path on the worker's machine: a file:// link opens nothing in a remote UI
                 **{f"qa_{k}": (r.get("qa") or {}).get(k, "") for k in ("overall", *QA_FLAGS)},
                 "error": (r["error"] or "").strip().splitlines()[0][:200] if r["error"] else ""} for r in rows],
         description=f"castex library {Path(manifest).name}: {sum(r['status'] == 'ok' for r in rows)} of {len(rows)} ok")
@@ -247,11 +283,13 @@ def _library_flow(manifest: str, out: str, preset: str = "paper", overrides: lis
                "failed": sum(r["status"] != "ok" for r in rows), "ok": sum(r["status"] == "ok" for r in rows)}
     if summary["failed"]:
         # everything is written; now say the truth to Prefect (automations on Failed fire)
-        return Failed(message=failure_message(rows), data=summary)
+        message = failure_message(rows)
+        return Failed(message=message, data=LibraryFailed(message, summary))
     return summary
 
 
-LIBRARY_FLOW = dict(name="texture_library", log_prints=True, flow_run_name=runs.library_flow_run_name)
+LIBRARY_FLOW = dict(name="texture_library", log_prints=True, flow_run_name=runs.library_flow_run_name,
+                    persist_result=False)
 
 
 def texture_library(manifest: str, out: str, preset: str = "paper", overrides: list[str] | None = None,
@@ -266,10 +304,14 @@ def texture_library(manifest: str, out: str, preset: str = "paper", overrides: l
     flow_fn = flow(task_runner=make_task_runner(runner, concurrency, address, devices), **LIBRARY_FLOW)(_library_flow)
     state = flow_fn(manifest, out, preset, list(overrides or []), resume, allow_outside, rerun, return_state=True)
     summary = state.result(raise_on_failure=False)
+    if isinstance(summary, LibraryFailed):
+        return summary.summary
     if isinstance(summary, dict) and "assets" in summary:
         return summary
     return state.result()  # the flow itself failed: raise its exception
 
 
-# A module-level flow object for deployments (prefect.yaml): threads, concurrency 2.
-texture_library_flow = flow(task_runner=make_task_runner("threads", 2), **LIBRARY_FLOW)(_library_flow)
+# A module-level flow object for deployments (prefect.yaml): threads, $CASTEX_CONCURRENCY assets at a time
+# (default 2; set it in the work pool's job variables, e.g. `job_variables: {env: {CASTEX_CONCURRENCY: "4"}}`).
+texture_library_flow = flow(task_runner=make_task_runner("threads", int(os.environ.get("CASTEX_CONCURRENCY", "2"))),
+                            **LIBRARY_FLOW)(_library_flow)

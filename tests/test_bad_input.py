@@ -728,26 +728,39 @@ def test_fifo_in_a_batch_asset_fails_fast(tmp_path):
 def test_batch_interrupt_lists_finished_assets_and_marks_the_stopped_one(tmp_path, monkeypatch):
     """Ctrl-C in a batch (issue #27): the asset stopped at its safe point is ``interrupted`` (row and its
     manifest.json), the rows of finished assets are kept, and the ones never reached are ``interrupted``."""
-    import flows.texture_asset
+    import castex_flows.texture_asset
+    from prefect.states import Cancelled
+
     from castex.errors import Interrupted
-    from flows import library, runs
+    from castex_flows import library, runs
 
     monkeypatch.setattr(runs, "publish_asset_summary", lambda *a, **k: None)
     monkeypatch.setattr(runs, "ensure_castex_logs", lambda: None)
+    calls: list[int] = []
 
-    def stopped(mesh, prompt, out, cfg, resume, asset_id):
-        raise Interrupted("stage_1 stopped by SIGINT after step 3 of 10", setting="stage_1")
+    def requested() -> bool:  # no signal before the asset starts; one has arrived when its stage stops
+        calls.append(1)
+        return len(calls) > 1
 
-    monkeypatch.setattr(flows.texture_asset, "texture_asset", stopped)
+    monkeypatch.setattr(library.interrupt, "requested", requested)
+
+    def stopped(mesh, prompt, out, preset, overrides, resume, asset_id, return_state):
+        # what the texture_asset flow returns when a stage stopped at its safe point (castex_flows.texture_asset)
+        return Cancelled(message="stopped", data=Interrupted("stage_1 stopped by SIGINT after step 3 of 10",
+                                                             setting="stage_1"))
+
+    monkeypatch.setattr(castex_flows.texture_asset, "texture_asset", stopped)
     asset = {"id": "cow", "mesh": quad(tmp_path, "cow.obj"), "prompt": "a cow", "overrides": []}
-    row = library.texture_one_asset.fn(asset, "smoke", [], str(tmp_path / "lib"), True)
+    with pytest.raises(library.AssetFailed) as failed:
+        library.texture_one_asset.fn(asset, "smoke", [], str(tmp_path / "lib"), True)
+    row = failed.value.row
     assert row["status"] == "interrupted" and "step 3 of 10" in row["error"]
     assert json.loads((tmp_path / "lib" / "cow" / "manifest.json").read_text())["status"] == "interrupted"
 
     class Future:
         def __init__(self, row=None, raises=None, done=True):
             self.row, self.raises = row, raises
-            self.state = type("S", (), {"is_completed": lambda _self: done})()
+            self.state = type("S", (), {"is_final": lambda _self: done})()
 
         def result(self, timeout=None):
             if self.raises:
@@ -765,7 +778,7 @@ def test_batch_interrupt_lists_finished_assets_and_marks_the_stopped_one(tmp_pat
 def test_retry_only_transient_errors():
 
     from castex.errors import InputError
-    from flows.tasks import _retry_unless_user_error
+    from castex_flows.tasks import _retry_unless_user_error
 
     class State:
         def __init__(self, exc):

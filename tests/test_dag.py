@@ -92,6 +92,8 @@ def other_values(leaf: str, value):
         return [x for x in literals if x != value] + [value + "-changed"]
     if value is None:
         return [512, 1, 2.0, "changed.file", *literals]
+    if isinstance(value, dict):  # orchestration.stage_timeout_s
+        return [{**value, "stage_1": 60.0}]
     return []
 
 
@@ -196,8 +198,8 @@ def test_editing_one_stages_code_reruns_it_and_downstream_only(spot_obj, monkeyp
 def test_code_version_follows_imports_into_castex_and_flows():
     from castex.cache import module_closure
 
-    own, third = module_closure(("castex.stages.unwrap", "flows.tasks"))
-    assert {"castex.mesh.unwrap", "castex.io", "flows.tasks", "castex.stages.dag"} <= set(own)
+    own, third = module_closure(("castex.stages.unwrap", "castex_flows.tasks"))
+    assert {"castex.mesh.unwrap", "castex.io", "castex_flows.tasks", "castex.stages.dag"} <= set(own)
     assert "castex.render.light" not in own  # unwrap does not use the renderer
     assert {"xatlas", "numpy", "prefect"} <= set(third)
 

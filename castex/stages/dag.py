@@ -39,7 +39,7 @@ from ..config import CastexConfig
 from ..errors import CastexError
 
 BUILTIN_IMPL = "castex"
-WRAPPER_MODULES = ("flows.tasks", "castex.stages.dag")  # the code every node runs through
+WRAPPER_MODULES = ("castex_flows.tasks", "castex.stages.dag")  # the code every node runs through
 
 
 @dataclass(frozen=True)
@@ -141,6 +141,8 @@ READ_OUTSIDE_THE_DAG = {
     "eval.kid_subset_size": "castex eval (KID)",
     "eval.metric_device": "castex eval (FID/KID features)",
     "eval.inception_preprocess": "castex eval (FID/KID features)",
+    "orchestration.stage_timeout_s": "castex_flows (Prefect task timeouts)",
+    "orchestration.gpu_tag": "castex_flows (Prefect tag of the GPU stages)",
 }
 
 
