@@ -98,6 +98,7 @@ def run_pipeline(pipeline: str, cfg: CastexConfig, out_dir: Path, run_files: dic
         # stop at their next step boundary (the stop flag stays set until this flow returns), so wait
         # for them: the process must not exit while a stage thread still writes. A second signal ends it.
         _collect(futures, names, rec, errors, started)
+    rec.stages = {name: rec.stages[name] for name in futures if name in rec.stages}  # pipeline order, not finish order
     if errors:
         exc = errors[next(n for n in futures if n in errors)]  # the first failed node in pipeline order
         _write_failed_run(out_dir, rec, cfg, run_files, prompt, exc)

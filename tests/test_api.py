@@ -81,10 +81,15 @@ SPOT = str(REPO / "examples/spot/spot.obj")
 @pytest.mark.parametrize("command", [
     ["texture", SPOT, "a cow"],
     ["refine", SPOT, "a cow", "--diffuse", str(REPO / "examples/spot/spot_texture.png")],
-    ["batch", str(REPO / "castex/data/text2tex_objaverse_subset.csv")],
+    ["batch", "MANIFEST"],
 ], ids=["texture", "refine", "batch"])
 def test_cli_paper_without_cuda_refuses_fast_with_one_line(tmp_path, command):
-    """Measured 5.6 s wall on the 2-core CPU machine under load (torch import dominates); the issue allows 10 s."""
+    """Measured 5.6 s wall on the 2-core CPU machine under load (torch import dominates); the issue allows 10 s.
+    The device check comes after every check that needs no torch (issue #27), so the manifest is a valid one."""
+    if command == ["batch", "MANIFEST"]:
+        manifest = tmp_path / "lib.csv"
+        manifest.write_text(f"id,mesh,prompt\ncow,{SPOT},a cow\n")
+        command = ["batch", str(manifest)]
     out = tmp_path / "x"
     t0 = time.perf_counter()
     proc = castex_cli(*command, "-o", str(out), "--preset", "paper")
@@ -115,7 +120,7 @@ def test_python_api_textures_spot(tmp_path):
     assert set(r["maps"]) >= {"albedo", "roughness", "metallic", "normal", "orm"}
     assert all(Path(p).is_file() for p in r["maps"].values())
     assert set(r["status"]) == {"load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "stage_1",
-                                "stage_2", "export"}
+                                "stage_2", "export", "qa"}
     assert set(r["status"].values()) == {"completed"} and set(r["timings"]) == set(r["status"])
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert cfg["texture"]["size"] == 64 and cfg["stage_1"]["steps"] == 3 and cfg["export"]["turntable"] is False

@@ -311,18 +311,18 @@ def test_stage_implementation_comes_from_the_registry_and_is_in_the_key(spot_obj
     assert dag.implementation(dag.STAGES["unwrap"], cfg).__castex_module__ == "castex.stages.unwrap"
     swapped = load_config("smoke", ["unwrap.impl=walk-test"])
     a, b = keys("texture_asset", cfg, {"mesh": spot_obj}), keys("texture_asset", swapped, {"mesh": spot_obj})
-    assert {n for n in a if a[n] != b[n]} == {"unwrap", "stage_1", "stage_2", "export"}
+    assert {n for n in a if a[n] != b[n]} == {"unwrap", "stage_1", "stage_2", "export", "qa"}  # qa reads export's GLB
     with pytest.raises(ConfigError, match="no stage plugin named 'unwrap.nope'"):
         keys("texture_asset", load_config("smoke", ["unwrap.impl=nope"]), {"mesh": spot_obj})
 
 
 def test_asset_id_is_a_param_of_the_export_only(spot_obj):
-    """Renaming an asset (castex/names.py) re-runs the export and nothing before it."""
+    """Renaming an asset (castex/names.py) re-runs the export and nothing before it (qa reads the renamed GLB)."""
     cfg = load_config("smoke")
     files = {"mesh": spot_obj}
     a = {n.stage.name: n.key for n in dag.plan("texture_asset", cfg, {"prompt": "a cow", "asset_id": "cow"}, files)}
     b = {n.stage.name: n.key for n in dag.plan("texture_asset", cfg, {"prompt": "a cow", "asset_id": "bull"}, files)}
-    assert {n for n in a if a[n] != b[n]} == {"export"}
+    assert {n for n in a if a[n] != b[n]} == {"export", "qa"}
 
 
 def test_export_key_holds_its_profile_plugins_code():

@@ -29,7 +29,10 @@ def _command_lines(text: str) -> list[str]:
                 if part.startswith("castex "):
                     lines.append(part)
     for span in re.findall(r"`(castex [^`]+)`", text):
-        lines.append(span)
+        words = span.split()
+        # an inline span is a command line only when it names a command or a flag (`castex executable` is prose)
+        if len(words) > 1 and (words[1].startswith("-") or words[1] in ROOT.commands):
+            lines.append(span)
     return lines
 
 

@@ -92,7 +92,7 @@ def test_changing_a_stage_2_setting_reruns_only_stage_2_and_after(smoke_run, spo
 
 
 # --- what a run records (issue #16): a typed manifest with the run's inputs, a report with previews and loss curves
-PIPELINE = ("load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "stage_1", "stage_2", "export")
+PIPELINE = ("load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "stage_1", "stage_2", "export", "qa")
 
 
 def test_manifest_is_typed_and_holds_prompt_preset_seed_light_and_stage_timings(smoke_run, spot_obj):
@@ -368,7 +368,7 @@ def _albedo(out: Path) -> np.ndarray:
         return np.asarray(im.convert("RGB"))
 
 
-FRONT = {"load", "preprocess", "unwrap", "stage_1", "export"}  # load and everything after it (stage II off)
+FRONT = {"load", "preprocess", "unwrap", "stage_1", "export", "qa"}  # load and everything after it (stage II off)
 
 
 def test_editing_the_texture_an_mtl_names_reruns_load_and_after(tmp_path):
@@ -485,7 +485,7 @@ def test_a_third_party_stage_replaces_unwrap_and_reruns_only_downstream(spot_obj
     proc = _cli("texture", str(spot_obj), "a cow", "-o", str(out), *FEW, "--set", "unwrap.impl=planar", extra_env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     after = json.loads((out / "manifest.json").read_text())["stages"]
-    downstream = {"unwrap", "stage_1", "stage_2", "export"}
+    downstream = {"unwrap", "stage_1", "stage_2", "export", "qa"}
     assert {n for n, s in after.items() if s["status"] == "completed"} == downstream, after
     assert {n for n in after if after[n]["key"] != before[n]["key"]} == downstream
     uv = MeshData.load(out / "mesh" / "uv.npz")

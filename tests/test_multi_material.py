@@ -406,7 +406,7 @@ def test_cli_smoke_run_on_the_3_material_glb(spot3_glb, tmp_path, merge, capsys,
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     stages = json.loads((out / "manifest.json").read_text())["stages"]
     assert {n: s["status"] for n, s in stages.items()} == {n: "completed" for n in (
-        "load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "stage_1", "stage_2", "export")}
+        "load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "stage_1", "stage_2", "export", "qa")}
     assert yaml.safe_load((out / "config.yaml").read_text())["unwrap"]["merge_materials"] is merge
     count = 1 if merge else 3
     assert MeshData.load(out / "mesh" / "uv.npz").num_materials == count

@@ -67,6 +67,12 @@ def test_texture_runs_on_the_server_named_in_the_users_profile(server, spot_obj,
     assert "castex-spot-summary" in keys, keys
     summary = next(a for a in server.artifacts() if a["key"] == "castex-spot-summary")
     assert "report.html" in summary["data"] and "| stage_1 |" in summary["data"]
+    # issue #22: the asset's qa flags are in its summary (one row per flag, levels from qa/qa.json)
+    from castex.qa import FLAGS as QA_FLAGS
+
+    assert "| qa flag | level |" in summary["data"], summary["data"]
+    qa_doc = json.loads((out / "qa" / "qa.json").read_text())
+    assert all(f"| {flag} | {qa_doc['flags'][flag]} |" in summary["data"] for flag in QA_FLAGS), summary["data"]
     castex_logs = [entry for entry in server.logs([run["id"]]) if entry["name"].startswith("castex")]
     progress = [entry for entry in castex_logs if "stage_1 step" in entry["message"]]
     # 10 steps, one line per 10 %: exactly 10 progress lines from stage I (2 steps of stage II add 2 more)
@@ -213,6 +219,12 @@ def test_prefect_yaml_deploys_and_a_worker_runs_the_library(server, spot_obj, ti
     rows = json.loads(table["data"]) if isinstance(table["data"], str) else table["data"]
     assert {r["id"]: r["status"] for r in rows} == status
     assert all(r["report"].endswith("report.html") for r in rows if r["status"] == "ok")
+    # issue #22: the library table has a column per qa flag; filled for finished assets, empty for the failed one
+    from castex.qa import FLAGS as QA_FLAGS
+
+    for r in rows:
+        levels = [r[f"qa_{flag}"] for flag in ("overall", *QA_FLAGS)]
+        assert all(v in ("ok", "warn", "fail") for v in levels) if r["status"] == "ok" else set(levels) == {""}, r
     ids = [r["id"] for r in runs.values()]
     messages = [entry["message"] for entry in server.logs(ids) if entry["name"].startswith("castex")]
     assert any("stage_1 step 3/3" in m for m in messages), messages[:20]
