@@ -436,7 +436,14 @@ def test_editing_a_gltf_external_buffer_or_image_reruns_load_and_after(tmp_path)
     proc = _cli("texture", str(gltf), "a ball", "-o", str(out), *MATERIAL)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert {n for n, s in stage_status(out).items() if s == "completed"} == FRONT
-    assert _psnr(_albedo(out), new) >= 40.0
+    # the base colour is texture × baseColorFactor (glTF 2.0 §3.9.2; trimesh writes factor 0.4). The exported
+    # map files hold what the asset shows (the factor applied; the GLB keeps the input's image + factor), so
+    # compare them with the input's image × its factor (IEC 61966-2-1 sRGB curve)
+    c = new / 255.0
+    linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4) * np.array(
+        doc["materials"][0]["pbrMetallicRoughness"]["baseColorFactor"][:3])
+    shown = np.where(linear <= 0.0031308, linear * 12.92, 1.055 * linear ** (1 / 2.4) - 0.055)
+    assert _psnr(_albedo(out), np.round(shown * 255).astype(np.uint8)) >= 40.0
 
 
 PLANAR_MODULE = '''\

@@ -103,10 +103,15 @@ def test_texture_runs_on_the_server_named_in_the_users_profile(server, spot_obj,
     assert upstream_names(task_runs) == expected, upstream_names(task_runs)
     assert len({t["task_key"] for t in task_runs}) == len(nodes)  # one task key per stage
     by = {t["name"].split(" · ")[0]: t for t in task_runs}
-    assert overlaps(by["encode_prompt"], by["prepare_light"]), (by["encode_prompt"]["start_time"],
-                                                                by["encode_prompt"]["end_time"],
-                                                                by["prepare_light"]["start_time"],
-                                                                by["prepare_light"]["end_time"])
+    # independent stages are submitted together: each was created (submitted to the task runner) before the
+    # other finished. (Their run intervals also overlap when both do real work; here the machine cache can make
+    # each a few milliseconds, so an overlap of the intervals themselves is not something the flow controls.)
+    from datetime import datetime
+
+    enc, light = by["encode_prompt"], by["prepare_light"]
+    when = lambda r, k: datetime.fromisoformat(r[k])  # noqa: E731
+    assert when(enc, "created") < when(light, "end_time") and when(light, "created") < when(enc, "end_time"), \
+        (enc["created"], enc["start_time"], enc["end_time"], light["created"], light["start_time"], light["end_time"])
     assert "castex-gpu" in by["stage_1"]["tags"] and "castex-gpu" not in by["load"]["tags"]
     print("API evidence (CLI): task-run inputs", {k: sorted(v) for k, v in upstream_names(task_runs).items()})
 
