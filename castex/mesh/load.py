@@ -577,21 +577,15 @@ def _obj_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, A
         mtl_path = resolve_inside(root, mtl_name, referrer=path, what="material library")
         if not mtl_path.is_file():
             continue
-        current = None
         for mat, slots in _mtl_maps(mtl_path).items():
             found.setdefault(mat, {})["maps"] = slots
-        for line in mtl_path.read_text(encoding="utf-8", errors="replace").splitlines():
-            tokens = line.strip().split()
-            if not tokens or tokens[0].startswith("#"):
-                continue
-            key = tokens[0].lower()
-            if key == "newmtl":
-                current = found.setdefault(" ".join(tokens[1:]), {})
-            elif current is not None and key in ("kd", "ks", "pr", "pm", "d", "tr", "ke") and len(tokens) > 1:
+        for mat, key, tokens in _mtl_statements(mtl_path):
+            current = found.setdefault(mat, {})
+            if key in ("kd", "ks", "pr", "pm", "d", "tr", "ke") and len(tokens) > 1:
                 values = [float(t) for t in tokens[1:4] if _is_number(t)]
                 if values:
                     current[key] = values
-            elif current is not None and key in ("map_ke", "map_d", "map_ks", "pc", "ps", "map_ps", "aniso"):
+            elif key in ("map_ke", "map_d", "map_ks", "pc", "ps", "map_ps", "aniso"):
                 ignored.append(f"MTL {tokens[0]} ignored")
     out = []
     for name in names:
@@ -1129,10 +1123,10 @@ def _mtllib_names(path: Path) -> list[str]:
     return names
 
 
-def _mtl_maps(mtl_path: Path) -> dict[str, dict[str, str]]:
-    """``{material: {slot: relative file}}`` of an MTL file's map statements."""
+def _mtl_statements(mtl_path: Path):
+    """``(material, lower-case key, tokens)`` for every statement of an MTL file inside a ``newmtl`` block;
+    a ``newmtl`` itself yields ``(material, "newmtl", tokens)``."""
     current = None
-    raw: dict[str, dict[str, str]] = {}
     for line in mtl_path.read_text(encoding="utf-8", errors="replace").splitlines():
         tokens = line.strip().split()
         if not tokens or tokens[0].startswith("#"):
@@ -1140,9 +1134,17 @@ def _mtl_maps(mtl_path: Path) -> dict[str, dict[str, str]]:
         key = tokens[0].lower()
         if key == "newmtl":
             current = " ".join(tokens[1:])
-            raw[current] = {}
-        elif current is not None and key in _MTL_MAPS and len(tokens) > 1:
-            raw[current][_MTL_MAPS[key]] = _mtl_filename(tokens[1:])
+        if current is not None:
+            yield current, key, tokens
+
+
+def _mtl_maps(mtl_path: Path) -> dict[str, dict[str, str]]:
+    """``{material: {slot: relative file}}`` of an MTL file's map statements."""
+    raw: dict[str, dict[str, str]] = {}
+    for mat, key, tokens in _mtl_statements(mtl_path):
+        slots = raw.setdefault(mat, {})
+        if key in _MTL_MAPS and len(tokens) > 1:
+            slots[_MTL_MAPS[key]] = _mtl_filename(tokens[1:])
     return raw
 
 
