@@ -1,9 +1,10 @@
 """The DAG as data (castex.stages.dag): declarations, cache keys, no pickles, deterministic bytes.
 
-Known answers are the declarations themselves: a changed config field must
-change exactly the keys of the stages that declare it and of the stages
-downstream of them (and of no other), and a field nobody declares must show up
-as unused. Keys are computed the way the flow computes them (``dag.plan``), in
+Known answer for the config walk: a hand-written table of who reads each field
+(EXPECTED_READERS, from the stage code, independent of dag.STAGES). The
+declarations must equal it, and a changed field must change exactly the keys of
+those readers and of the stages downstream of them (and of no other); a field
+nobody reads must show up as unused. Keys are computed the way the flow computes them (``dag.plan``), in
 process, without running any stage.
 """
 
@@ -104,8 +105,59 @@ def _nest(leaf: str, value) -> dict:
     return out
 
 
+# Who reads each config field, written by hand from the stage code (castex/stages/*.py, castex/stages/texturing.py,
+# castex/optimize.py), NOT from dag.STAGES: the walk below checks the declarations and the cache keys against it,
+# so a wrong or missing declaration fails. Rules are (leaf or dotted prefix, readers); the longest match wins.
+_TEXT = ("text_encoder_id", "model_path", "view_prompts", "view_prompt_wording", "negative_prompt",
+         "view_front_deg", "view_overhead_deg")  # encode_prompt.py reads these of the guidance it encodes for
+_QA_RENDER = ("rasterizer", "rotate_light", "fov_deg", "radius", "radius_scale", "elevation_deg", "azimuth_deg")
+EXPECTED_READERS: dict[str, set[str]] = {
+    "mesh": {"preprocess"},                                    # preprocess.py: cfg.mesh
+    "mesh.target_extent": {"preprocess", "qa"},                # qa.py: check_asset(..., cfg.mesh.target_extent)
+    "unwrap": {"unwrap"},                                      # unwrap.py: cfg.unwrap
+    "unwrap.merge_materials": {"unwrap", "import_asset"},      # import_asset.py: check_asset(..., merge_materials)
+    "texture": {"stage_1", "import_diffuse", "import_asset"},  # texturing.initial_maps, maps_from_images
+    "texture.size": {"unwrap", "stage_1", "import_diffuse", "import_asset"},  # unwrap.py: cfg.texture.size
+    "stage_1": {"stage_1"},
+    "stage_1.enabled": {"stage_1", "encode_prompt"},          # encode_prompt picks stage II's encoder when off
+    **{f"stage_{i}.guidance.{f}": {f"stage_{i}", "encode_prompt"} for i in (1, 2) for f in _TEXT},
+    "stage_2": {"stage_2"},
+    "render": {"stage_1", "stage_2"},                          # texturing.py: Renderer(..., cfg.render)
+    **{f"render.{f}": {"stage_1", "stage_2", "prepare_light"}  # prepare_light.py
+       for f in ("envmap", "envmap_scale", "envmap_clip_8bit", "prefilter_base_res")},
+    # qa.py: check_asset(glb, light, cfg.qa, cfg.render, ...) uses the camera and rasterizer fields; its
+    # cfg.render.envmap_scale is only the fallback without a light input, which the DAG always gives it
+    **{f"render.{f}": {"stage_1", "stage_2", "qa"} for f in _QA_RENDER},
+    "seed": {"stage_1", "stage_2", "export"},                  # texturing.py seeds; export.py: cfg.seed (previews)
+    "preset": {"export"},                                      # export.py: cfg.preset (GLB extras)
+    "export": {"export"},
+    "qa": {"qa"},
+    "eval": {"evaluate"},                                      # evaluate.py: the render protocol fields
+    # read by `castex eval` (the metrics), not by the evaluate stage's renders
+    **{f"eval.{f}": set() for f in ("inception_weights", "feature_extractor", "image_size", "kid_subsets",
+                                    "kid_subset_size", "metric_device", "inception_preprocess")},
+    "orchestration": set(),                                    # castex_flows only (Prefect timeouts, tags)
+}
+
+
+def expected_readers(leaf: str) -> set[str]:
+    rules = [r for r in EXPECTED_READERS if leaf == r or leaf.startswith(r + ".")]
+    assert rules, f"{leaf}: no hand-written reader rule (add one to EXPECTED_READERS from the stage code)"
+    return EXPECTED_READERS[max(rules, key=len)]
+
+
+def test_declared_readers_equal_the_hand_written_table():
+    """dag.STAGES' declarations against EXPECTED_READERS, leaf by leaf (the table is the known answer)."""
+    wrong = {}
+    for leaf in dag.leaf_fields():
+        declared = {n for n, s in dag.STAGES.items() if leaf in dag.fields_read(s) or s.enabled_field == leaf}
+        if declared != expected_readers(leaf):
+            wrong[leaf] = (sorted(declared), sorted(expected_readers(leaf)))
+    assert not wrong, f"declared vs hand-written readers: {wrong}"
+
+
 def test_every_config_field_changes_exactly_its_consumers_and_downstream(spot_obj, tmp_path):
-    """Walks every leaf of CastexConfig (the declarations, not a hand list, say who reads it)."""
+    """Walks every leaf of CastexConfig (EXPECTED_READERS, written from the stage code, says who reads it)."""
     diffuse = spot_obj.parent / "spot_texture.png"
     runs = {"texture_asset": {"mesh": spot_obj}, "refine_texture": {"mesh": spot_obj, "diffuse": diffuse}}
     # every optional node present; an HDRI so that the paper protocol is a valid alternative value
@@ -130,12 +182,11 @@ def test_every_config_field_changes_exactly_its_consumers_and_downstream(spot_ob
         any_change = False
         for pipeline, files in runs.items():
             names = dag.PIPELINES[pipeline]
-            consumers = {n for n in names if leaf in dag.fields_read(dag.STAGES[n])
-                         or dag.STAGES[n].enabled_field == leaf}
+            consumers = expected_readers(leaf) & set(names)
             try:
                 new = keys(pipeline, cfg, files)
             except CastexError:  # switching off a node another one needs: only a switch may do that
-                assert any(dag.STAGES[n].enabled_field == leaf for n in names), leaf
+                assert leaf in ("stage_1.enabled", "stage_2.enabled", "qa.enabled", "eval.enabled"), leaf
                 any_change = True
                 continue
             old = base[pipeline]
@@ -146,6 +197,7 @@ def test_every_config_field_changes_exactly_its_consumers_and_downstream(spot_ob
             any_change |= bool(changed)
         if not any_change:
             unchanged_fields.append(leaf)
+    assert set(unchanged_fields) == {f for f in dag.leaf_fields() if not expected_readers(f)}
     unused = set(dag.unused_fields())
     assert set(unchanged_fields) == unused, "fields that change no key must be exactly the reported unused ones"
     assert unused == set(dag.READ_OUTSIDE_THE_DAG), (

@@ -107,7 +107,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
           impl_field="stage_1.impl", enabled_field="stage_1.enabled", oom_section="stage_1",
           code=("castex.guidance", "castex.render"), weights=_guidance_weights("stage_1")),
     Stage("import_diffuse", reads={"diffuse": "run.diffuse"}, config=("texture",), writes=("maps",)),
-    Stage("import_asset", reads={"uv_mesh": _UV}, config=("texture",), writes=("maps",)),
+    Stage("import_asset", reads={"uv_mesh": _UV}, config=("texture", "unwrap.merge_materials"), writes=("maps",)),
     Stage("stage_2", reads={"uv_mesh": _UV, "embeddings": _EMB, "light": _LIGHT,
                             "input_maps": ("stage_1.maps", "import_diffuse.maps", "import_asset.maps")},
           config=("stage_2", "render", "seed"), config_files=("stage_2.guidance.reference_mesh",),
