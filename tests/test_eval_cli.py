@@ -2,7 +2,10 @@
 
 Known answers: the run's asset.glb and the reference are the same GLB rendered
 with the same deterministic Cycles settings, so the two image sets are identical
-and FID is 0; runtime is the sum of the manifest's stage seconds without
+and FID is 0; against a *different* reference (Spot with its texture tinted), FID and
+KID equal an independent computation on the same render files (straight-alpha
+compositing, Pillow bicubic, scipy's FID closed form and numpy's unbiased MMD², in
+tests/test_eval_paper_metrics.py), so a bug on both sides cannot cancel; runtime is the sum of the manifest's stage seconds without
 `evaluate`; size comes from the run's config.yaml (M+L → 400M+1.2B).
 """
 
@@ -69,6 +72,32 @@ def test_castex_eval_writes_the_table(run_and_reference):
     assert ours["protocol"] == "castex" and ours["blender"] == doc_blender(run)
     doc = json.loads((out / "results.json").read_text())
     assert doc["methods"][0]["scores"]["n_real"] == 20 and doc["methods"][0]["scores"]["n_fake"] == 20
+
+
+def test_castex_eval_against_another_asset_equals_an_independent_computation(run_and_reference, tmp_path):
+    from test_eval_paper_metrics import features, fid, kid
+
+    run, _, _ = run_and_reference
+    ref = tmp_path / "tinted"
+    ref.mkdir()
+    spot = trimesh.load(run / "asset.glb", force="mesh", process=False)
+    img = np.asarray(spot.visual.material.baseColorTexture.convert("RGB"), dtype=np.float32)
+    spot.visual.material.baseColorTexture = Image.fromarray((img * [1.0, 0.55, 0.4]).astype(np.uint8))
+    spot.export(ref / "spot_tinted.glb")
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["eval", str(run), "--reference", str(ref), "-o", str(out)] + FAST)
+    assert res.exit_code == 0, res.output
+    ours = [np.asarray(Image.open(p)) for p in sorted((run / "eval" / "views").glob("view_*.png"))]
+    theirs = [np.asarray(Image.open(p)) for p in sorted((out / "reference" / "spot_tinted" / "eval" / "views").glob("view_*.png"))]
+    assert len(ours) == len(theirs) == 20 and ours[0].shape == (64, 64, 4)
+    real, fake = features(theirs, "BICUBIC"), features(ours, "BICUBIC")  # the castex protocol's resize
+    want_fid, want_kid = fid(real, fake), kid(real, fake, 3)  # castex protocol: torchmetrics' degree 3
+    green = [float(np.mean(v[..., 1][v[..., 3] == 255])) for v in (ours[0], theirs[0])]
+    assert green[1] < 0.8 * green[0]  # the reference really is tinted
+    assert want_fid > 0.05  # measured 0.121 (random-CNN features); ≫ the 1e-6 of identical sets
+    scores = json.loads((out / "results.json").read_text())["methods"][0]["scores"]
+    assert scores["fid"] == pytest.approx(want_fid, rel=1e-5)
+    assert scores["kid"] == pytest.approx(want_kid, rel=1e-6) and scores["kid_subset_size"] == 20
 
 
 def doc_blender(run_dir) -> str:

@@ -70,15 +70,17 @@ def disc_renders(n: int, seed: int, shift: float) -> list[np.ndarray]:
     return out
 
 
-def composite_resize(px: np.ndarray) -> np.ndarray:
-    """Straight alpha over white, rounded to 8 bits, then Pillow Lanczos to 256² → ``[256, 256, 3]`` uint8."""
+def composite_resize(px: np.ndarray, resize: str = "LANCZOS") -> np.ndarray:
+    """Straight alpha over white, rounded to 8 bits, then Pillow's ``resize`` filter (the paper protocol's
+    Lanczos, castex's bicubic) to 256² → ``[256, 256, 3]`` uint8."""
     rgb, a = px[..., :3].astype(np.float64), px[..., 3:4].astype(np.float64) / 255.0
     over = np.floor(rgb * a + 255.0 * (1.0 - a) + 0.5).astype(np.uint8)
-    return np.asarray(Image.fromarray(over).resize((256, 256), Image.Resampling.LANCZOS))
+    return np.asarray(Image.fromarray(over).resize((256, 256), getattr(Image.Resampling, resize)))
 
 
-def features(renders: list[np.ndarray]) -> np.ndarray:
-    x = torch.from_numpy(np.stack([composite_resize(p) for p in renders])).permute(0, 3, 1, 2).contiguous()
+def features(renders: list[np.ndarray], resize: str = "LANCZOS") -> np.ndarray:
+    """Random-CNN features of RGBA renders, loaded and resized as the protocol says (independently of castex)."""
+    x = torch.from_numpy(np.stack([composite_resize(p, resize) for p in renders])).permute(0, 3, 1, 2).contiguous()
     with torch.no_grad():
         return RandomCNN(0)(x).double().numpy()
 
