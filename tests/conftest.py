@@ -119,6 +119,21 @@ _REQUIRE_TOOLS = [False]
 
 def pytest_configure(config) -> None:
     _REQUIRE_TOOLS[0] = bool(config.getoption("--require-tools"))
+    config.addinivalue_line("markers", "requires_cuda: needs a CUDA device (hardware, not an installable tool)")
+
+
+# Hardware is not a tool: no set-up can install a GPU, so a test marked `requires_cuda` skips where there is
+# none, also under --require-tools, and the summary counts it apart from missing tools. What such a test needs
+# besides the device (e.g. the `cuda` extra) it asserts itself, so on a CUDA machine a missing package fails.
+NO_HARDWARE = "hardware not present: "
+
+
+def pytest_runtest_setup(item) -> None:
+    if item.get_closest_marker("requires_cuda") is not None:
+        import torch
+
+        if not torch.cuda.is_available():
+            pytest.skip(NO_HARDWARE + "a CUDA device (torch.cuda.is_available() is False)")
 
 
 def _skip_reason(report) -> str:
@@ -135,6 +150,11 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
         if reason.startswith(MISSING_TOOL):
             tool = reason[len(MISSING_TOOL):].split(" is not installed")[0].splitlines()[0]
             counts[tool] = counts.get(tool, 0) + 1
+    hardware = [r for r in terminalreporter.stats.get("skipped", []) if _skip_reason(r).startswith(NO_HARDWARE)]
+    if hardware:
+        what = sorted({_skip_reason(r)[len(NO_HARDWARE):].split(" (")[0] for r in hardware})
+        terminalreporter.write_line(f"castex: skipped {len(hardware)} tests for hardware not present here: "
+                                    f"{'; '.join(what)} (not a missing tool; they run where it is)", yellow=True)
     if counts:
         tools = "; ".join(f"{tool} ({n})" for tool, n in counts.items())
         terminalreporter.write_line(

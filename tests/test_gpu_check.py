@@ -71,27 +71,33 @@ def test_a_failing_or_hanging_section_is_reported_and_the_others_still_run(tmp_p
     assert "## Last" in text and "- ran" in text
 
 
-def test_the_cuda_extra_names_an_installable_nvdiffrast_that_refuses_cpu_cleanly():
-    """pyproject's `cuda` extra: nvdiffrast is not on PyPI; diffrp-nvdiffrast provides the `nvdiffrast` module."""
+def test_the_cuda_extra_names_an_installable_nvdiffrast_and_cpu_is_refused_cleanly():
+    """pyproject's `cuda` extra: nvdiffrast is not on PyPI; diffrp-nvdiffrast provides the `nvdiffrast` module.
+    Asking nvdiffrast for a CPU device is refused in one line on every machine (with or without CUDA/package)."""
     import tomllib
+
+    from castex.errors import ConfigError
+    from castex.render.rasterizer import make_rasterizer
 
     extra = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]["cuda"]
     assert any(req.startswith("diffrp-nvdiffrast") for req in extra) and "nvdiffrast" not in extra
+    with pytest.raises(ConfigError, match="needs a CUDA device"):
+        make_rasterizer("nvdiffrast", torch.zeros(3, 3), torch.tensor([[0, 1, 2]]), "cpu")
+
+
+@pytest.mark.requires_cuda  # conftest: skips as "hardware not present" without CUDA, also under --require-tools
+def test_on_a_cuda_machine_the_cuda_extra_is_installed_and_nvdiffrast_is_available():
+    """Where CUDA is, the install is `pip install -e ".[cuda]"` (README): the extra must be there, its
+    `nvdiffrast` module importable, and the backend available (a missing package fails here, never skips)."""
     from importlib.metadata import PackageNotFoundError, distribution
 
     try:
         dist = distribution("diffrp-nvdiffrast")
     except PackageNotFoundError:
-        pytest.skip("the cuda extra is not installed here")
+        pytest.fail('CUDA is present but the cuda extra is not installed: pip install -e ".[cuda]"', pytrace=False)
     assert "nvdiffrast" in (dist.read_text("top_level.txt") or "").split()
-    import nvdiffrast.torch  # noqa: F401  (imports without CUDA; the plugin builds on first use)
+    import nvdiffrast.torch  # noqa: F401
 
-    from castex.errors import ConfigError
     from castex.render.backend_nvdiffrast import NvdiffrastRasterizer
-    from castex.render.rasterizer import make_rasterizer
 
-    if torch.cuda.is_available():
-        pytest.skip("CUDA present: the GPU check covers the backend")
-    assert not NvdiffrastRasterizer.available()
-    with pytest.raises(ConfigError, match="needs a CUDA device"):
-        make_rasterizer("nvdiffrast", torch.zeros(3, 3), torch.tensor([[0, 1, 2]]), "cpu")
+    assert NvdiffrastRasterizer.available()

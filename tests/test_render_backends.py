@@ -85,7 +85,7 @@ def test_backends_are_registered_plugins():
             make_rasterizer("nvdiffrast", torch.zeros(3, 3), torch.tensor([[0, 1, 2]]), "cpu")
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (nvdiffrast backend)")
+@pytest.mark.requires_cuda  # conftest: skips as "hardware not present" without CUDA, also under --require-tools
 def test_nvdiffrast_matches_embree(spot):  # pragma: no cover - runs on CUDA machines only
     from castex.render.backend_nvdiffrast import NvdiffrastRasterizer
 

@@ -52,3 +52,33 @@ def test_require_tools_turns_the_skip_into_a_failure(scratch):
     assert "1 failed, 1 passed" in proc.stdout
     assert "frobnicator 9 is not installed" in proc.stdout
     assert "castex: skipped" not in proc.stdout
+
+
+HARDWARE_TEST = '''
+import pytest
+
+@pytest.mark.requires_cuda
+def test_needs_a_gpu():
+    assert True
+
+def test_plain():
+    assert True
+'''
+
+
+def test_missing_hardware_skips_even_under_require_tools_and_is_reported_apart(tmp_path):
+    """`requires_cuda` (conftest): no CUDA → skipped as "hardware not present", also with --require-tools
+    (no set-up installs a GPU), in its own summary line, never counted as a missing tool; with CUDA it runs."""
+    import torch
+
+    shutil.copy(CONFTEST, tmp_path / "conftest.py")
+    (tmp_path / "test_hw.py").write_text(HARDWARE_TEST)
+    proc = _pytest(tmp_path, "--require-tools", "-rs")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    if torch.cuda.is_available():
+        assert "2 passed" in proc.stdout and "hardware not present" not in proc.stdout
+        return
+    assert "1 passed, 1 skipped" in proc.stdout and "hardware not present: a CUDA device" in proc.stdout
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("castex: skipped")]
+    assert lines == ["castex: skipped 1 tests for hardware not present here: a CUDA device "
+                     "(not a missing tool; they run where it is)"], proc.stdout
