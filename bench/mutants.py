@@ -54,6 +54,8 @@ class Mutant:
 T_SHADE, T_LIGHT, T_CAM = "tests/test_render_shading.py", "tests/test_light.py", "tests/test_camera.py"
 T_MI = "tests/test_render_mitsuba.py::test_sphere_matches_converged_mitsuba"  # cached references: runs without Mitsuba
 T_UNWRAP, T_MAPS, T_METRICS = "tests/test_unwrap.py", "tests/test_export_maps.py", "tests/test_eval_metrics.py"
+T_IMPORT = "tests/test_import_known_answers.py"  # hand-written glTF (permuted textures) and OBJ/MTL known answers
+T_PAPER = "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation"
 
 MUTANTS = [
     Mutant("noise_coefficients_swapped", "castex/guidance/sds.py",
@@ -181,6 +183,55 @@ MUTANTS = [
     Mutant("composite_on_black", "castex/eval/metrics.py",
            "np.clip(rgb * a + 255.0 * (1.0 - a) + 0.5, 0, 255)", "np.clip(rgb * a + 0.5, 0, 255)",
            "eval renders composited on black", (f"{T_METRICS}::test_composite_on_white_known_values",)),
+    # eval (issue #23 item 6): the paper protocol's metric side, against an independent scipy/numpy computation
+    Mutant("paper_resize_bicubic", "castex/eval/protocol.py",
+           'resize="lanczos", inception_preprocess="pytorch-fid",', 'resize="bicubic", inception_preprocess="pytorch-fid",',
+           "paper protocol resizes with bicubic, not the public code's Lanczos", (T_PAPER,)),
+    Mutant("paper_kid_degree_3_first", "castex/eval/protocol.py",
+           "kid_degrees=(4, 3), kid_gamma=None", "kid_degrees=(3, 4), kid_gamma=None",
+           "paper protocol's KID with torchmetrics' degree 3, not the public code's degree 4", (T_PAPER,)),
+    Mutant("kid_subset_off_by_one", "castex/eval/metrics.py",
+           "subset = int(min(subset_size, real.shape[0], fake.shape[0]))",
+           "subset = int(min(subset_size, real.shape[0], fake.shape[0])) - 1",
+           "KID subsets one image smaller than asked (not the whole set)", (T_PAPER,)),
+    Mutant("gamma_on_16bit_renders", "castex/eval/metrics.py",
+           "px = np.rint(np.clip(unit, 0.0, 1.0) * 255.0).astype(np.uint8)",
+           "px = np.rint(np.clip(unit, 0.0, 1.0) ** (1.0 / 2.2) * 255.0).astype(np.uint8)",
+           "16-bit renders gamma-encoded again on the way to 8 bits", (T_PAPER,)),
+    Mutant("composite_as_premultiplied", "castex/eval/metrics.py",
+           "np.clip(rgb * a + 255.0 * (1.0 - a) + 0.5, 0, 255)", "np.clip(rgb + 255.0 * (1.0 - a) + 0.5, 0, 255)",
+           "straight-alpha renders composited as if premultiplied (edges too bright)", (T_PAPER,)),
+    # --- import (issue #23 item 6): hand-written glTF with permuted textures, factors, cutoff, transform; MTL ---
+    Mutant("gltf_texture_source_ignored", "castex/mesh/load.py",
+           'src = int(doc["textures"][ref["index"]]["source"])', 'src = int(ref["index"])',
+           "glTF texture index used as the image index (textures[i].source ignored)",
+           (f"{T_IMPORT}::test_load_maps_each_permuted_texture_to_its_own_image",)),
+    Mutant("base_color_factor_ignored", "castex/mesh/load.py",
+           'p["base_color_factor"] = _numbers(pbr.get("baseColorFactor"), p["base_color_factor"])',
+           'p["base_color_factor"] = list(p["base_color_factor"])',
+           "glTF baseColorFactor not read (stays 1)", (f"{T_IMPORT}::test_load_reads_factors_cutoff_and_transform",
+                                                      f"{T_IMPORT}::test_import_maps_are_the_right_images_times_their_factors")),
+    Mutant("alpha_cutoff_ignored", "castex/mesh/load.py",
+           'p["alpha_cutoff"] = _number(mat.get("alphaCutoff"), 0.5)', 'p["alpha_cutoff"] = 0.5',
+           "glTF alphaCutoff not read (spec default 0.5 always)",
+           (f"{T_IMPORT}::test_load_reads_factors_cutoff_and_transform",)),
+    Mutant("mtl_tr_not_inverted", "castex/mesh/load.py",
+           '(1.0 - mtl["tr"][0] if "tr" in mtl else 1.0)', '(mtl["tr"][0] if "tr" in mtl else 1.0)',
+           "MTL Tr (transparency) read as opacity", (f"{T_IMPORT}::test_obj_mtl_tr_is_one_minus_dissolve",)),
+    Mutant("texture_offset_sign", "castex/mesh/material_params.py",
+           "translation = np.array([[1, 0, ox], [0, 1, oy], [0, 0, 1]], dtype=np.float64)",
+           "translation = np.array([[1, 0, -ox], [0, 1, -oy], [0, 0, 1]], dtype=np.float64)",
+           "KHR_texture_transform offset applied with the wrong sign (export inverts it, so round trips pass)",
+           (f"{T_IMPORT}::test_texture_transform_offset_moves_the_uvs_as_the_spec_says",)),
+    Mutant("orm_roughness_metallic_swapped", "castex/textures.py",
+           'channels = {"roughness": mr[..., 1:2], "metallic": mr[..., 2:3]}',
+           'channels = {"roughness": mr[..., 2:3], "metallic": mr[..., 1:2]}',
+           "metallic-roughness image read B as roughness, G as metallic",
+           (f"{T_IMPORT}::test_import_maps_are_the_right_images_times_their_factors",)),
+    Mutant("normal_map_not_unpacked", "castex/textures.py",
+           "n = _unit(px).astype(np.float32) * 2.0 - 1.0", "n = _unit(px).astype(np.float32)",
+           "normal map pixels used as the vector (no 2n − 1)",
+           (f"{T_IMPORT}::test_import_maps_are_the_right_images_times_their_factors",)),
 ]
 
 IGNORE = shutil.ignore_patterns(".git", "node_modules", "__pycache__", ".pytest_cache", "*.pyc", "castex-eval",
