@@ -200,7 +200,8 @@ MUTANTS = [
            "16-bit renders gamma-encoded again on the way to 8 bits", (T_PAPER,)),
     Mutant("composite_as_premultiplied", "castex/eval/metrics.py",
            "np.clip(rgb * a + 255.0 * (1.0 - a) + 0.5, 0, 255)", "np.clip(rgb + 255.0 * (1.0 - a) + 0.5, 0, 255)",
-           "straight-alpha renders composited as if premultiplied (edges too bright)", (T_PAPER,)),
+           "straight-alpha renders composited as if premultiplied (edges too bright)",
+           (f"{T_METRICS}::test_composite_on_white_known_values", T_PAPER)),
     # --- import (issue #23 item 6): hand-written glTF with permuted textures, factors, cutoff, transform; MTL ---
     Mutant("gltf_texture_source_ignored", "castex/mesh/load.py",
            'src = int(doc["textures"][ref["index"]]["source"])', 'src = int(ref["index"])',

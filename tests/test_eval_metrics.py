@@ -76,6 +76,8 @@ def test_composite_on_white_known_values():
     out = M.composite_on_white(img)
     assert out.tolist() == [[[255, 255, 255], [10, 20, 30], [127, 127, 127]]]
     assert M.composite_on_white(img[..., :3]).tolist() == img[..., :3].tolist()
+    # straight alpha, a colour at a = 128/255: c·a + 255·(1 − a), by hand 227.39 / 177.69 / 152.60 → 227 177 152
+    assert M.composite_on_white(np.array([[[200, 100, 50, 128]]], np.uint8)).tolist() == [[[227, 177, 152]]]
 
 
 def test_fid_matches_closed_form_on_gaussian_features():
