@@ -14,12 +14,10 @@ from __future__ import annotations
 import base64
 import io
 import json
-import struct
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 
 from castex.config import load_config
