@@ -25,8 +25,6 @@ import gltf_corpus
 CASES = list(gltf_corpus.CASES)
 GLB_CASES = [c for c in CASES if not c.startswith("obj_")]
 NEEDS = {  # (check, case) -> the feature the case still needs
-    ("material", "second_uv"): "needs TEXCOORD_1 (texCoord 1) read and written back",
-    ("material", "vertex_colours"): "needs COLOR_0 read (initial albedo) and written back",
     **{("nodes", c): "needs the input's node tree and names in the GLB export" for c in GLB_CASES},
 }
 
@@ -108,6 +106,47 @@ def test_identity_keeps_material_parameters_and_pixels(corpus, case):
         assert sorted(after.textures) == sorted(before.textures), path
 
 
+def _gltf_attributes(path: Path) -> dict[str, np.ndarray]:
+    """``{attribute name: [N, C]}`` of the one primitive's accessors, read by pygltflib (an independent reader)
+    and put in vertex order of the positions (rows sorted by position, then by every other attribute)."""
+    import pygltflib
+
+    doc = pygltflib.GLTF2().load(str(path))
+    blob = doc.binary_blob()
+    (prim,) = doc.meshes[0].primitives
+    out = {}
+    for name, index in vars(prim.attributes).items():
+        if index is None:
+            continue
+        acc = doc.accessors[index]
+        view = doc.bufferViews[acc.bufferView]
+        width = {"VEC2": 2, "VEC3": 3, "VEC4": 4}[acc.type]
+        assert acc.componentType == 5126, (name, acc.componentType)
+        out[name] = np.frombuffer(blob, dtype="<f4", count=acc.count * width,
+                                  offset=(view.byteOffset or 0) + (acc.byteOffset or 0)).reshape(-1, width)
+    return out
+
+
+@pytest.mark.parametrize("case", ["second_uv", "vertex_colours"])
+def test_identity_keeps_every_uv_set_colour_and_texcoord(corpus, case):
+    """TEXCOORD_0, TEXCOORD_1 and COLOR_0 come back as the input stored them (float32 exact, as vertex rows), and
+    each textureInfo names the set it named (texCoord 1 for the second-UV case)."""
+    import pygltflib
+
+    a, b = (_gltf_attributes(p) for p in (corpus[case]["input"], corpus[case]["glb"]))
+    kept = sorted(k for k in a if k != "TANGENT")
+    assert sorted(k for k in b if k != "TANGENT") == kept
+    rows = [np.concatenate([x[k] for k in kept], axis=1) for x in (a, b)]
+    rows = [r[np.lexsort(r.T[::-1])] for r in rows]
+    np.testing.assert_allclose(rows[1], rows[0], rtol=0, atol=1e-6)
+    docs = [pygltflib.GLTF2().load(str(corpus[case][k])) for k in ("input", "glb")]
+    tex = [(d.materials[0].pbrMetallicRoughness.baseColorTexture or pygltflib.TextureInfo()).texCoord or 0
+           for d in docs]
+    assert tex[1] == tex[0] == (1 if case == "second_uv" else 0)
+    if case == "vertex_colours":  # the material has no base-colour texture and stays so (factor only)
+        assert docs[1].materials[0].pbrMetallicRoughness.baseColorTexture is None
+
+
 def _corners(mesh) -> np.ndarray:
     """``[V, 8]`` positions, normals, UVs of every vertex (world space)."""
     return np.concatenate([mesh.positions, mesh.normals, mesh.uvs], axis=1)
@@ -154,9 +193,7 @@ def test_the_corpus_outputs_pass_the_khronos_validator(corpus, gltf_validate):
 def test_what_cannot_be_kept_is_named_once_in_the_report(corpus):
     """One warning per asset, in import_asset.json too; kept features raise none."""
     warned = {case: [w for w in e["report"]["warnings"] if "cannot represent" in w] for case, e in corpus.items()}
-    assert warned["vertex_colours"] == ["material features castex cannot represent: COLOR_0 vertex colours ignored"]
-    assert len(warned["second_uv"]) == 1 and "texCoord [1]" in warned["second_uv"][0]
-    assert all(not w for c, w in warned.items() if c not in ("vertex_colours", "second_uv")), warned
+    assert all(not w for w in warned.values()), warned  # TEXCOORD_1 and COLOR_0 are kept (#21)
     factors = corpus["factors_only"]["report"]
     assert factors["defaulted"] == [] and factors["material_params"][0]["metallic_factor"] == 0.0
 

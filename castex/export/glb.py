@@ -119,7 +119,9 @@ def export_geometry(mesh: MeshData) -> dict[str, np.ndarray]:
 
         tangents = np.asarray(compute_tangents(mesh.positions, mesh.faces, mesh.uvs, normals), dtype=np.float64)
     pos, nrm, tan = to_original_frame(mesh.positions, normals, tangents, mesh.to_original)
-    return {"positions": pos, "normals": nrm, "tangents": tan, "uvs": mesh.uvs.copy(), "faces": mesh.faces.copy()}
+    return {"positions": pos, "normals": nrm, "tangents": tan, "uvs": mesh.uvs.copy(), "faces": mesh.faces.copy(),
+            "uv_sets": {k: v.copy() for k, v in mesh.uv_sets.items()},
+            "colors": None if mesh.colors is None else mesh.colors.copy()}
 
 
 # ----------------------------------------------------------------- GLB
@@ -196,6 +198,9 @@ def build_glb(
         uv[:, 1] = 1.0 - uv[:, 1]
         uv = uv.astype(np.float32)
 
+    extra = input_vertex_attributes(geometry, uv, faces, slot_of, params)
+    uv = extra.pop("TEXCOORD_0", uv)
+
     buf = _Buffer()
     accessors: list[dict[str, Any]] = []
 
@@ -214,6 +219,8 @@ def build_glb(
         "TANGENT": attribute(tan, "VEC4"),
         "TEXCOORD_0": attribute(uv, "VEC2"),
     }
+    for key, arr in extra.items():  # the input's other UV sets and its vertex colours
+        attrs[key] = attribute(arr, "VEC4" if key.startswith("COLOR_") else "VEC2")
     primitives = []
     for m in range(len(materials)):
         idx = faces[slot_of == m].reshape(-1)
@@ -281,6 +288,53 @@ def build_glb(
     return pack_glb(doc, bytes(buf.data))
 
 
+def input_vertex_attributes(geometry: dict[str, Any], uv: np.ndarray, faces: np.ndarray, slot_of: np.ndarray,
+                            params: list[dict[str, Any] | None]) -> dict[str, np.ndarray]:
+    """The vertex attributes besides POSITION/NORMAL/TANGENT that the GLB keeps from the input (issue #21).
+
+    ``uv`` ``[V, 2]`` float32: castex's UVs as written (glTF v-down, texture transform undone). Every material
+    ``m`` trains on its UV set ``params[m]["uv_set"]`` (0 for castex's own material): its vertices get ``uv`` in
+    ``TEXCOORD_<that set>`` and the input's values in every other set (``geometry["uv_sets"]``); so the
+    identity round trip gives every set back as it came. ``COLOR_0`` (``geometry["colors"]`` ``[V, 4]``, linear)
+    is written as it came for the vertices of materials whose base colour goes out untrained
+    (``params[m]["_colors_absorbed"]`` False); where castex's trained albedo absorbed the colours (its initial
+    albedo was the texture/factor × COLOR_0, :mod:`castex.stages.import_asset`) their RGB is written as 1 —
+    the "a trained map absorbs its factor" rule of the material factors, since glTF multiplies the base colour by
+    COLOR_0 and would otherwise apply it twice. Alpha is kept (castex does not train alpha).
+    → ``{"TEXCOORD_k": [V, 2] float32, "COLOR_0": [V, 4] float32}`` (only what differs from castex's plain
+    TEXCOORD_0; a returned ``TEXCOORD_0`` replaces ``uv``).
+    """
+    from ..materials import vertex_materials
+
+    uv_sets: dict[int, np.ndarray] = geometry.get("uv_sets") or {}
+    colors = geometry.get("colors")
+    trained_set = [int((p or {}).get("uv_set", 0)) for p in params]
+    if not uv_sets and colors is None and not any(trained_set):
+        return {}
+    count = len(uv)
+    owner = vertex_materials(faces, slot_of, count) if len(params) > 1 else np.zeros(count, dtype=np.int64)
+    vertex_set = np.asarray(trained_set, dtype=np.int64)[owner] if params else np.zeros(count, dtype=np.int64)
+    out: dict[str, np.ndarray] = {}
+    keys = sorted(set(uv_sets) | set(trained_set))
+    for k in range(max(keys) + 1 if keys else 0):  # glTF: TEXCOORD_n indices are contiguous from 0
+        if k in uv_sets:
+            arr = np.asarray(uv_sets[k], dtype=np.float64).copy()
+            arr[:, 1] = 1.0 - arr[:, 1]  # OBJ (v up) -> glTF (origin top-left)
+        else:
+            arr = np.zeros((count, 2))
+        arr = np.where((vertex_set == k)[:, None], uv.astype(np.float64), np.nan_to_num(arr, nan=0.0))
+        out[f"TEXCOORD_{k}"] = arr.astype(np.float32)
+    if not (vertex_set != 0).any():  # every vertex trains on set 0: TEXCOORD_0 is castex's ``uv`` itself
+        out.pop("TEXCOORD_0", None)
+    if colors is not None:
+        col = np.asarray(colors, dtype=np.float64).copy()
+        absorbed = np.array([(p is None) or bool(p.get("_colors_absorbed", False)) for p in params])[owner] \
+            if params else np.ones(count, dtype=bool)
+        col[absorbed, :3] = 1.0
+        out["COLOR_0"] = np.clip(col, 0.0, 1.0).astype(np.float32)
+    return out
+
+
 def _kept_material(p: dict[str, Any], textures: dict[str, bytes], first: int, name: str
                    ) -> tuple[dict[str, Any], list[str]]:
     """glTF material JSON for kept params ``p`` with the images ``textures`` has; returns it and the slots whose
@@ -294,6 +348,8 @@ def _kept_material(p: dict[str, Any], textures: dict[str, bytes], first: int, na
 
     def ref(slot: str, **extra) -> dict[str, Any]:
         r: dict[str, Any] = {"index": index[slot], **extra}
+        if tex_coord := int((p.get("_written_tex_coords") or {}).get(slot, 0)):  # the UV set it lives on
+            r["texCoord"] = tex_coord
         if ext:
             r["extensions"] = json.loads(json.dumps(ext))
         return r
@@ -436,6 +492,13 @@ def glb_materials(ctx) -> tuple[list[dict[str, bytes]], list[dict[str, Any] | No
                  metallic_factor=1.0 if metal is None else metal)
         if src["normal"] != "file":
             p["normal_scale"] = 1.0
+        # each texture's UV set: an input image keeps the input's texCoord, castex's trained maps live on the
+        # material's trained set; COLOR_0 is absorbed where the base colour was trained (input_vertex_attributes)
+        own = {"base_color": src["kd"] == "file", "metallic_roughness": src["roughness"] == src["metallic"] == "file",
+               "normal": src["normal"] == "file", "emissive": True, "occlusion": True}
+        p["_written_tex_coords"] = {s: int((p.get("tex_coords") or {}).get(s, 0)) if own[s] else int(p.get("uv_set", 0))
+                                    for s in kept}
+        p["_colors_absorbed"] = src["kd"] == "map"
         textures_out.append(kept)
         params_out.append(p)
     return textures_out, params_out

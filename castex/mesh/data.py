@@ -56,6 +56,12 @@ class MeshData:
     smooth_groups: ``[F]`` int64 OBJ smoothing group per face as the file's ``s`` lines
     give it (0 = ``s off`` / ``s 0``: flat; k = ``s k``), None when the file has no ``s``
     line (glTF, PLY); it only matters when the file has no normals. meta: free-form provenance.
+    uv_sets: every UV set of the input file as it came, ``{k: [V, 2]}`` for glTF ``TEXCOORD_k`` (OBJ
+    convention, NaN rows where a primitive lacks set k; empty for OBJ/PLY). ``uvs`` is the set castex trains
+    on (per material: the set its textures name, ``material_params[m]["uv_set"]``); the export writes every
+    other set back from here. colors: ``[V, 4]`` linear RGBA of glTF ``COLOR_0`` (normalized integers read as
+    [0, 1]; RGB gets alpha 1) or None. Both follow the vertices through every stage that keeps an index map
+    to the input (:meth:`carry_attributes`) and are dropped (with a warning) where none exists (decimation).
     """
 
     positions: np.ndarray
@@ -69,6 +75,8 @@ class MeshData:
     face_materials: np.ndarray | None = None
     material_textures: list[dict[str, np.ndarray]] = field(default_factory=list)
     smooth_groups: np.ndarray | None = None
+    uv_sets: dict[int, np.ndarray] = field(default_factory=dict)
+    colors: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.positions = np.ascontiguousarray(self.positions, dtype=np.float64)
@@ -95,6 +103,27 @@ class MeshData:
             self.smooth_groups = np.ascontiguousarray(self.smooth_groups, dtype=np.int64).reshape(-1)
             if len(self.smooth_groups) != len(self.faces):
                 raise ValueError(f"smooth_groups must be [F={len(self.faces)}], got {self.smooth_groups.shape}")
+        self.uv_sets = {int(k): np.ascontiguousarray(v, dtype=np.float64) for k, v in (self.uv_sets or {}).items()}
+        for k, v in self.uv_sets.items():
+            if v.shape != (len(self.positions), 2):
+                raise ValueError(f"uv_sets[{k}] must be [V={len(self.positions)}, 2], got {v.shape}")
+        if self.colors is not None:
+            self.colors = np.ascontiguousarray(self.colors, dtype=np.float64)
+            if self.colors.shape != (len(self.positions), 4):
+                raise ValueError(f"colors must be [V={len(self.positions)}, 4], got {self.colors.shape}")
+
+    def carry_attributes(self, source: "MeshData", index: np.ndarray | None = None) -> "MeshData":
+        """Copy ``source``'s :attr:`uv_sets` and :attr:`colors` onto this mesh, whose vertex ``i`` is
+        ``source``'s vertex ``index[i]`` (``index`` None: the same vertices). Returns self."""
+        pick = (lambda a: a.copy()) if index is None else (lambda a: a[np.asarray(index, dtype=np.int64)])
+        self.uv_sets = {k: pick(v) for k, v in source.uv_sets.items()}
+        self.colors = None if source.colors is None else pick(source.colors)
+        self.__post_init__()
+        return self
+
+    def has_extra_attributes(self) -> bool:
+        """Whether the mesh carries input vertex attributes besides ``uvs``/``normals`` (UV sets, colours)."""
+        return bool(self.uv_sets) or self.colors is not None
 
     def texture_sets(self) -> list[dict[str, np.ndarray]]:
         """The source images of every material slot (``num_materials`` dicts, slot → ``[H, W, C]`` uint8)."""
@@ -132,9 +161,11 @@ class MeshData:
             "to_original": self.to_original,
             "meta_json": np.frombuffer(_dump_meta(self.meta), dtype=np.uint8),
         }
-        for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups"):
+        for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups", "colors"):
             if getattr(self, name) is not None:
                 arrays[name] = getattr(self, name)
+        for k, v in self.uv_sets.items():
+            arrays[f"uvset_{k}"] = v
         for slot, image in self.textures.items():
             arrays[f"texture_{slot}"] = image
         for m, images in enumerate(self.material_textures):
@@ -150,8 +181,9 @@ class MeshData:
         try:
             with np.load(path, allow_pickle=False) as data:
                 kw: dict[str, Any] = {k: data[k] for k in ("positions", "faces", "to_original")}
-                for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups"):
+                for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups", "colors"):
                     kw[name] = data[name] if name in data else None
+                kw["uv_sets"] = {int(k[len("uvset_"):]): data[k] for k in data.files if k.startswith("uvset_")}
                 kw["textures"] = {k[len("texture_"):]: data[k] for k in data.files if k.startswith("texture_")}
                 count = int(data["material_texture_count"]) if "material_texture_count" in data else 0
                 kw["material_textures"] = [

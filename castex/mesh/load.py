@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io import check_regular_if_present, loads_json, resolve_inside
+from .attributes import PrimitiveMatcher, train_uv_set
 from .data import MeshData
 
 log = logging.getLogger(__name__)
@@ -123,7 +124,9 @@ def load_mesh(path: str | Path) -> MeshData:
                 if slot not in loaded_slots:
                     warn_list.append(f"{slot} texture {image!r} is declared but could not be loaded; continuing without it")
     meta["material_params"] = _material_params(path, ext, names, warn_list)
-    uvs = _apply_texture_transforms(mesh.uvs, mesh.faces, meta["material_ranges"], names, meta["material_params"])
+    uv_sets, colors = _merge_extra_attributes(parts)
+    uvs = _select_train_uvs(mesh.uvs, uv_sets, parts, names, meta["material_params"])
+    uvs = _apply_texture_transforms(uvs, mesh.faces, meta["material_ranges"], names, meta["material_params"])
     if ext == ".obj":  # the MTL's maps, as the glTF reader lists a material's textures
         for m, params in enumerate(meta["material_params"]):
             params["textures"] = sorted(sets[m]) if params.get("declared") else []
@@ -145,7 +148,39 @@ def load_mesh(path: str | Path) -> MeshData:
         positions=mesh.positions, faces=mesh.faces, uvs=uvs, normals=mesh.normals,
         textures=sets[0] if single else {}, meta=meta, face_materials=face_materials,
         material_textures=[] if single else sets, smooth_groups=mesh.smooth_groups,
+        uv_sets=uv_sets, colors=colors,
     )
+
+
+def _merge_extra_attributes(parts: list[dict[str, Any]]) -> tuple[dict[int, np.ndarray], np.ndarray | None]:
+    """The parts' input UV sets ``{k: [V, 2]}`` and COLOR_0 ``[V, 4]`` concatenated as :func:`_merge_parts`
+    concatenates the vertices (NaN UV rows where a part lacks set k; colour 1 where a part has none: glTF's
+    meaning of an absent COLOR_0)."""
+    keys = sorted({k for p in parts for k in p.get("uv_sets", {})})
+    uv_sets = {k: np.concatenate([p["uv_sets"].get(k, np.full((len(p["positions"]), 2), np.nan)) for p in parts])
+               for k in keys}
+    colors = None
+    if any(p.get("colors") is not None for p in parts):
+        colors = np.concatenate([p["colors"] if p.get("colors") is not None else np.ones((len(p["positions"]), 4))
+                                 for p in parts])
+    return uv_sets, colors
+
+
+def _select_train_uvs(uvs: np.ndarray | None, uv_sets: dict[int, np.ndarray], parts: list[dict[str, Any]],
+                      names: list[str], params: list[dict[str, Any]]) -> np.ndarray | None:
+    """``[V, 2]`` UVs castex trains on: per part, its material's UV set (``params[m]["uv_set"]``,
+    :func:`castex.mesh.attributes.train_uv_set`); trimesh's TEXCOORD_0 where that is set 0."""
+    if not uv_sets or not any(p.get("uv_set", 0) for p in params):
+        return uvs
+    out = np.full((sum(len(p["positions"]) for p in parts), 2), np.nan) if uvs is None else uvs.copy()
+    offset = 0
+    for p in parts:
+        n = len(p["positions"])
+        k = params[names.index(p["material"])].get("uv_set", 0) if p["material"] in names else 0
+        if k and k in p.get("uv_sets", {}):
+            out[offset:offset + n] = p["uv_sets"][k]
+        offset += n
+    return out if np.isfinite(out).any() else uvs
 
 
 def _file_material_order(path: Path, ext: str) -> list[str]:
@@ -238,6 +273,8 @@ def _scene_parts(scene, path: Path) -> list[dict[str, Any]]:
     parts: list[dict[str, Any]] = []
     saw_points = False
     gltf_textures = _gltf_material_textures(path) if path.suffix.lower() in (".gltf", ".glb") else None
+    # every TEXCOORD_n and COLOR_0, which trimesh does not read (castex.mesh.attributes)
+    matcher = PrimitiveMatcher(path, _gltf_json(path)) if gltf_textures is not None else None
     for node in scene.graph.nodes_geometry:
         transform, geom_name = scene.graph[node]
         geom = scene.geometry[geom_name]
@@ -275,6 +312,7 @@ def _scene_parts(scene, path: Path) -> list[dict[str, Any]]:
             # (names may repeat or be missing, e.g. two unnamed materials are both "default")
             "material_key": id(material) if material is not None else mat_name,
             "textures": _pbr_textures(material, gltf_textures),
+            **(matcher.extras(geom.vertices, geom.faces) if matcher else {"uv_sets": {}, "colors": None}),
         })
     # one name per distinct material: a repeated name gets a suffix (`default`, `default_1`)
     named: dict[Any, str] = {}
@@ -537,9 +575,10 @@ def _gltf_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, 
         if "occlusion" in refs:
             p["occlusion_strength"] = _number(refs["occlusion"].get("strength"), 1.0)
         sets = {k: int(_number(r.get("texCoord"), 0)) for k, r in refs.items()}
-        if any(sets.values()):
-            ignored.append(f"material {name!r}: texCoord {sorted(set(sets.values()))} (castex reads TEXCOORD_0 only; "
-                           "TEXCOORD_0 is used)")
+        p["tex_coords"], p["uv_set"] = sets, train_uv_set({"tex_coords": sets})
+        if len(set(sets.values())) > 1:  # castex trains one UV set per material
+            ignored.append(f"material {name!r}: its textures use UV sets {sorted(set(sets.values()))}; castex trains "
+                           f"on TEXCOORD_{p['uv_set']} (a trained map is written on it, untrained ones keep theirs)")
         transforms = {k: (r.get("extensions") or {}).get("KHR_texture_transform") for k, r in refs.items()}
         transforms = {k: t for k, t in transforms.items() if isinstance(t, dict)}
         if transforms:
@@ -559,10 +598,8 @@ def _gltf_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, 
                   for prim in mesh.get("primitives", []) or [] if isinstance(prim, dict)
                   for a in (prim.get("attributes") or {})}
     for a in sorted(attributes):
-        if a.startswith("COLOR_"):
+        if a.startswith("COLOR_") and a != "COLOR_0":  # glTF PBR uses COLOR_0 only; castex keeps that one
             ignored.append(f"{a} vertex colours ignored")
-        elif a.startswith("TEXCOORD_") and a != "TEXCOORD_0":
-            ignored.append(f"{a} UV set dropped (castex keeps TEXCOORD_0)")
     return out, ignored
 
 

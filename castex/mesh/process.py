@@ -157,7 +157,7 @@ def normalize_mesh(mesh: MeshData, target_extent: float = 2.0) -> MeshData:
         meta=meta,
         face_materials=None if mesh.face_materials is None else mesh.face_materials.copy(),
         material_textures=[dict(t) for t in mesh.material_textures],
-    )
+    ).carry_attributes(mesh)
 
 
 # --------------------------------------------------------------------------- topology
@@ -337,7 +337,8 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
         from .unwrap import vertex_slots
 
         vmat = None if fmat is None else vertex_slots(fac, fmat, len(pos))  # one each: split above
-        pos, fac, new_uvs, new_normals, vsrc = _merge_exact(pos, fac, new_uvs, new_normals, vsrc, vmat)
+        pos, fac, new_uvs, new_normals, vsrc = _merge_exact(pos, fac, new_uvs, new_normals, vsrc, vmat,
+                                                            extra=_extra_columns(mesh, vsrc))
         steps["merge_equal_position_and_uv"] = {"vertices_removed": before - len(pos), "faces_removed": 0}
     report["merged_close_vertices"] = merged_by_pymeshlab
 
@@ -386,6 +387,13 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
     cleaned = MeshData(positions=pos, faces=fac, uvs=new_uvs, normals=normals,
                        to_original=mesh.to_original, textures=dict(mesh.textures), meta=meta,
                        face_materials=fmat, material_textures=[dict(t) for t in mesh.material_textures])
+    if vsrc is not None:  # the input's other UV sets and vertex colours follow their vertices
+        cleaned.carry_attributes(mesh, vsrc)
+    elif mesh.has_extra_attributes():
+        dropped = [f"TEXCOORD_{k}" for k in sorted(mesh.uv_sets) if k] + (["COLOR_0"] if mesh.colors is not None else [])
+        if dropped:
+            report["warnings"].append(f"decimation made new vertices: the input's {', '.join(dropped)} cannot "
+                                      "follow them and are dropped")
     if len(fac) > limit:
         raise InputError(f"still has {len(fac)} faces after decimation, more than mesh.max_faces={limit}",
                          path=src, hint=f"use --set mesh.decimate_to={limit}")
@@ -404,10 +412,11 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
 
 
 def _merge_exact(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, normals: np.ndarray | None,
-                 vsrc: np.ndarray, vmat: np.ndarray | None = None):
+                 vsrc: np.ndarray, vmat: np.ndarray | None = None, extra: np.ndarray | None = None):
     """Merge vertices equal in position, UV and normal (those given; and material ``vmat`` ``[V]``
-    when given), keeping the first occurrence's order. → (pos, faces, uvs, normals, vsrc)."""
-    parts = [pos] + [a for a in (uvs, normals) if a is not None]
+    when given; and the ``extra`` ``[V, K]`` columns: the other UV sets, vertex colours), keeping the
+    first occurrence's order. → (pos, faces, uvs, normals, vsrc)."""
+    parts = [pos] + [a for a in (uvs, normals, extra) if a is not None]
     key = np.concatenate(parts + ([] if vmat is None else [vmat[:, None].astype(np.float64)]), axis=1)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)
@@ -422,6 +431,13 @@ def _merge_exact(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, norma
     rank[:] = group_new[inverse]
     return (pos[keep], rank[fac], None if uvs is None else uvs[keep], None if normals is None else normals[keep],
             vsrc[keep])
+
+
+def _extra_columns(mesh: MeshData, vsrc: np.ndarray) -> np.ndarray | None:
+    """``[V, K]`` the input's UV sets and colours of vertices ``vsrc`` (NaN as -inf: equal rows compare equal),
+    or None without any."""
+    cols = [mesh.uv_sets[k][vsrc] for k in sorted(mesh.uv_sets)] + ([] if mesh.colors is None else [mesh.colors[vsrc]])
+    return np.nan_to_num(np.concatenate(cols, axis=1), nan=-np.inf) if cols else None
 
 
 def _decimate_per_material(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, fmat: np.ndarray, target: int,

@@ -280,7 +280,7 @@ def split_vertices_by_material(mesh: MeshData) -> tuple[MeshData, np.ndarray]:
     return MeshData(positions=mesh.positions[src], faces=faces, uvs=pick(mesh.uvs), normals=pick(mesh.normals),
                     tangents=pick(mesh.tangents), to_original=mesh.to_original, textures=dict(mesh.textures),
                     meta=dict(mesh.meta), face_materials=mesh.face_materials,
-                    material_textures=[dict(t) for t in mesh.material_textures]), src
+                    material_textures=[dict(t) for t in mesh.material_textures]).carry_attributes(mesh, src), src
 
 
 # --------------------------------------------------------------------------- xatlas
@@ -370,7 +370,8 @@ def unwrap_mesh(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) -> tuple[M
         if not cfg.merge_materials:
             return unwrap_per_material(mesh, cfg, texture_size)
         mesh = MeshData(positions=mesh.positions, faces=mesh.faces, uvs=mesh.uvs, normals=mesh.normals,
-                        tangents=mesh.tangents, to_original=mesh.to_original, textures={}, meta=dict(mesh.meta))
+                        tangents=mesh.tangents, to_original=mesh.to_original, textures={},
+                        meta=dict(mesh.meta)).carry_attributes(mesh)
     out, report = _unwrap_one(mesh, cfg, texture_size)
     report["merge_materials"] = bool(cfg.merge_materials)
     return out, report
@@ -391,7 +392,8 @@ def _unwrap_one(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) -> tuple[M
         if cfg.mode == "keep" and check["reasons"]:
             report["warnings"].extend(f"keeping the input UVs although: {r}" for r in check["reasons"])
         out = MeshData(positions=mesh.positions, faces=mesh.faces, uvs=mesh.uvs, normals=mesh.normals,
-                       to_original=mesh.to_original, textures=dict(mesh.textures), meta=dict(mesh.meta))
+                       to_original=mesh.to_original, textures=dict(mesh.textures),
+                       meta=dict(mesh.meta)).carry_attributes(mesh)
         report["uv_source"] = "input"
         report["utilization"] = check.get("coverage")
     else:
@@ -410,7 +412,7 @@ def _unwrap_one(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) -> tuple[M
         meta["unwrap_source_vertex"] = vm.tolist()
         out = MeshData(positions=mesh.positions[vm], faces=res["faces"], uvs=res["uvs"],
                        normals=None if mesh.normals is None else mesh.normals[vm],
-                       to_original=mesh.to_original, textures={}, meta=meta)
+                       to_original=mesh.to_original, textures={}, meta=meta).carry_attributes(mesh, vm)
         report["uv_source"] = "xatlas"
         report["xatlas"] = {k: res[k] for k in ("charts", "atlases", "utilization", "atlas_size", "padding",
                                                   "texels_per_unit", "pack_attempts", "seconds")}
@@ -535,13 +537,15 @@ def unwrap_per_material(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) ->
     if vsel is not None and np.array_equal(np.sort(vsel), np.arange(split.num_vertices)) and split.uvs is not None:
         # every material kept its UVs: vertices and faces stay as they are
         out = MeshData(positions=split.positions, faces=split.faces, uvs=split.uvs, normals=split.normals,
-                       to_original=split.to_original, meta=meta, face_materials=fmat, material_textures=textures)
+                       to_original=split.to_original, meta=meta, face_materials=fmat,
+                       material_textures=textures).carry_attributes(split)
     else:
         vsel = np.concatenate([b[0] for b in blocks])
         meta["unwrap_source_vertex"] = split_src[vsel].tolist()
         out = MeshData(positions=split.positions[vsel], faces=faces, uvs=np.concatenate([b[1] for b in blocks]),
                        normals=None if split.normals is None else split.normals[vsel],
-                       to_original=split.to_original, meta=meta, face_materials=fmat, material_textures=textures)
+                       to_original=split.to_original, meta=meta, face_materials=fmat,
+                       material_textures=textures).carry_attributes(split, vsel)
     sources = {e["uv_source"] for e in report["materials"]} - {None}
     report["uv_source"] = sources.pop() if len(sources) == 1 else "mixed"
     if out.normals is None:

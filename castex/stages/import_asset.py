@@ -26,11 +26,15 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import numpy as np
+import torch
+
 from ..config import CastexConfig
 from ..errors import InputError
 from ..io import write_json_atomic
 from ..materials import apply_factors
 from ..mesh import MeshData
+from ..mesh.attributes import bake_vertex_colors
 from ..textures import MAP_NAMES, PBRMaps, maps_from_images
 
 log = logging.getLogger(__name__)
@@ -90,6 +94,7 @@ def asset_maps(mesh: MeshData, cfg: CastexConfig, source: str | Path) -> tuple[P
                                            metallic=t.init_metallic), list(MAP_NAMES)
         # the material's factors: × its textures, or alone where it has none (castex.materials.apply_factors)
         maps, constants = apply_factors(maps, images, params[m] if m < len(params) else None)
+        maps = _times_vertex_colors(maps, mesh, m if len(sets) > 1 else None)
         declared = m < len(params) and bool((params[m] or {}).get("declared")) and \
             str(mesh.meta.get("format")) in ("glb", "gltf")
         # a glTF material without a normal map means a flat normal: nothing is missing
@@ -101,6 +106,27 @@ def asset_maps(mesh: MeshData, cfg: CastexConfig, source: str | Path) -> tuple[P
     from ..materials import join_material_maps
 
     return join_material_maps(built), missing
+
+
+def _times_vertex_colors(maps: PBRMaps, mesh: MeshData, slot: int | None) -> PBRMaps:
+    """kd × the mesh's COLOR_0 (glTF multiplies base colour by it) laid into texture space on the trained UVs
+    (:func:`castex.mesh.attributes.bake_vertex_colors`), for material ``slot`` (None: the whole mesh). So the
+    initial albedo of a material with vertex colours and no base colour texture *is* its vertex colours (× the
+    factor), and training starts from what a viewer shows. :attr:`PBRMaps.encoded` keeps the import without the
+    colours: an untrained albedo is still recognized and goes out as it came (factor/texture + COLOR_0); a trained
+    one absorbs the colours (the export writes COLOR_0's RGB as 1 there, see :func:`castex.export.glb.build_glb`)."""
+    if mesh.colors is None or mesh.uvs is None:
+        return maps
+    faces = mesh.faces if slot is None else mesh.faces[mesh.face_materials == slot]
+    if not len(faces):
+        return maps
+    h, w = maps.size
+    baked = bake_vertex_colors(mesh.uvs, faces, mesh.colors[:, :3], h)
+    if w != h:
+        baked = baked[:, np.minimum((np.arange(w) * h) // w, h - 1)]
+    out = maps.clone()
+    out.kd.mul_(torch.from_numpy(baked).to(out.kd.dtype))
+    return PBRMaps(**out.tensors(), encoded=dict(maps.encoded))
 
 
 def _write(maps: PBRMaps, missing: list[str], mesh: MeshData, stage_dir: Path, report: Path, extra: dict) -> dict:
