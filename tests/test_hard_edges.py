@@ -239,8 +239,8 @@ def test_obj_material_names_come_back_verbatim(tmp_path):
 
 def test_decimation_never_merges_across_hard_edges():
     """A finely tessellated flat-shaded box (the file's normals: one per side, no UVs) decimated to a quarter: every
-    corner normal still equals its face's normal, i.e. no collapse smoothed or moved a hard edge. (With UVs MeshLab's
-    texture-aware collapse welds the seams, hard edges too: not covered, see README.)"""
+    corner normal still equals its face's normal, i.e. no collapse smoothed or moved a hard edge. (With UVs:
+    test_textured_decimation_never_merges_across_hard_edges.)"""
     import trimesh
 
     from castex.mesh.process import split_by_corner_normals
@@ -256,6 +256,68 @@ def test_decimation_never_merges_across_hard_edges():
     assert max_corner_angle_deg(out.positions, out.normals, out.faces) < 1e-6
     world = out.original_positions()
     assert np.abs(np.abs(world).max(axis=1) - 0.5).max() < 1e-9  # every vertex still on the box's surface
+
+
+def _tessellated_box_with_continuous_uvs(with_normals: bool = True) -> MeshData:
+    """768-face unit box, flat-shaded (one normal per side), UVs a linear function of position: continuous across
+    every hard edge, so the hard edges are the only splits (the case MeshLab's texture-aware collapse used to weld)."""
+    import trimesh
+
+    from castex.mesh.process import split_by_corner_normals
+
+    cube = trimesh.creation.box()
+    for _ in range(3):
+        cube = cube.subdivide()
+    faces, src, normals = split_by_corner_normals(cube.faces, corner_normals(cube.vertices, cube.faces, angle_deg=1))
+    pos = cube.vertices[src]
+    if not with_normals:  # the same box as a file without normals: one vertex per position
+        pos, faces = cube.vertices, cube.faces
+    return MeshData(positions=pos, faces=faces, normals=normals if with_normals else None, uvs=_box_uv(pos))
+
+
+def _box_uv(pos: np.ndarray) -> np.ndarray:
+    return np.stack([0.5 + 0.6 * pos[:, 0] + 0.3 * pos[:, 2], 0.5 + 0.6 * pos[:, 1] + 0.2 * pos[:, 2]], axis=1)
+
+
+def _hard_edge_length(pos: np.ndarray, faces: np.ndarray, limit_deg: float = 1.0) -> tuple[float, float]:
+    """(total length of the edges whose two faces meet at more than ``limit_deg``, the largest distance of such an
+    edge's endpoints from the box's 12 edges), positions welded."""
+    uniq, inv = np.unique(np.round(pos, 9), axis=0, return_inverse=True)
+    f = inv.reshape(-1)[faces]
+    tri = uniq[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    owner = np.tile(np.arange(len(f)), 3)
+    order = np.lexsort(edges.T[::-1])
+    e, o = edges[order], owner[order]
+    same = (e[1:] == e[:-1]).all(axis=1)
+    a, b = o[:-1][same], o[1:][same]
+    hard = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", fn[a], fn[b]), -1, 1))) > limit_deg
+    ends = uniq[e[:-1][same][hard]]  # [H, 2, 3]
+    length = float(np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1).sum())
+    off_edge = np.sort(np.abs(np.abs(ends) - 0.5), axis=2)[..., 1].max()  # two coordinates at ±0.5 on a box edge
+    return length, float(off_edge)
+
+
+@pytest.mark.parametrize("with_normals", [True, False])
+def test_textured_decimation_never_merges_across_hard_edges(with_normals):
+    """Known answer: the 768-face flat box with UVs continuous across its edges, decimated to 200 faces, is still
+    the box: every corner normal within 1° of its face's (measured 3e-4°; before, MeshLab's welded texture-aware
+    collapse gave 7.7°), every vertex on the surface, the hard edges exactly the box's 12 edges (total length 12),
+    and the UVs still the linear function of position. Without normals in the file the 30° angle finds the same
+    hard edges before decimating."""
+    mesh = _tessellated_box_with_continuous_uvs(with_normals)
+    assert _hard_edge_length(mesh.positions, mesh.faces) == pytest.approx((12.0, 0.0), abs=1e-9)
+    out, rep = preprocess_mesh(mesh, MeshConfig(decimate_to=200))
+    assert out.num_faces <= 200 and rep["steps"]["decimate"]["uvs_kept"]
+    assert out.num_faces >= 150  # the collapse did run: the split edges only pin the 12 box edges
+    assert max_corner_angle_deg(out.positions, out.normals, out.faces) < 1.0
+    world = out.original_positions()
+    assert np.abs(np.abs(world).max(axis=1) - 0.5).max() < 1e-6
+    length, off_edge = _hard_edge_length(world, out.faces)
+    assert length == pytest.approx(12.0, abs=1e-6) and off_edge < 1e-6
+    assert np.abs(out.uvs - _box_uv(world)).max() < 2e-3  # measured 3.8e-4
 
 
 def test_refine_of_a_castex_asset_keeps_its_id(tmp_path):

@@ -342,6 +342,16 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
         steps["merge_equal_position_and_uv"] = {"vertices_removed": before - len(pos), "faces_removed": 0}
     report["merged_close_vertices"] = merged_by_pymeshlab
 
+    normals_before_decimation = None
+    if cfg.decimate_to is not None and len(fac) > cfg.decimate_to and new_normals is None:
+        # hard edges first (smoothing groups, else the angle), so that the decimation keeps them (_decimate)
+        fg = None if mesh.smooth_groups is None else mesh.smooth_groups[fsrc]
+        fac, nsrc, new_normals = split_by_corner_normals(
+            fac, corner_normals(pos, fac, angle_deg=cfg.smooth_angle_deg, smooth_groups=fg))
+        pos, vsrc = pos[nsrc], vsrc[nsrc]
+        new_uvs = None if new_uvs is None else new_uvs[nsrc]
+        normals_before_decimation = ("computed: OBJ smoothing groups" if fg is not None
+                                     else f"computed: smooth below {cfg.smooth_angle_deg:g}°")
     if cfg.decimate_to is not None and len(fac) > cfg.decimate_to:
         if fmat is None:
             pos, fac, new_uvs, new_normals = _decimate(pos, fac, new_uvs, cfg.decimate_to, normals=new_normals)
@@ -371,7 +381,7 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
 
     if new_normals is not None:
         normals = new_normals / np.maximum(np.linalg.norm(new_normals, axis=1, keepdims=True), 1e-300)
-        report["normals"] = "file"
+        report["normals"] = normals_before_decimation or "file"
     else:
         # a file without normals (or a decimated mesh): smoothing groups or the angle decide the hard edges
         corner = corner_normals(pos, fac, angle_deg=cfg.smooth_angle_deg, smooth_groups=fgroups)
@@ -433,6 +443,48 @@ def _merge_exact(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, norma
             vsrc[keep])
 
 
+def _decimate_split(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray, normals: np.ndarray, target: int):
+    """Texture-aware quadric collapse that never crosses a hard edge or a UV seam.
+
+    The mesh is decimated *split*: vertices are one per distinct (position, UV, normal), so every UV
+    seam and every hard edge is a mesh boundary, and MeshLab's ``preserveboundary`` never moves or
+    collapses a boundary vertex (the with-texture variant's boundary handling; ``boundaryweight``
+    high keeps the boundary's neighbours from sliding along it). Both sides of a seam or hard edge
+    therefore keep bit-identical positions and the surface does not crack. Each vertex carries its
+    input index through MeshLab (vertex quality), so boundary vertices keep the file's normal exactly;
+    interior vertices (moved by the collapse) get the angle-weighted normal of their own patch's faces,
+    which on a flat-shaded face is the face normal. → (positions, faces, uvs, normals).
+    """
+    import pymeshlab
+
+    key = np.concatenate([pos, uvs, normals], axis=1)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    f0 = inverse.reshape(-1)[fac]
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=pos[first], face_matrix=f0.astype(np.int32),
+                               v_tex_coords_matrix=uvs[first],
+                               v_scalar_array=np.arange(len(first), dtype=np.float64)))
+    ms.compute_texcoord_transfer_vertex_to_wedge()  # sets the wedge texture index the collapse needs
+    ms.meshing_decimation_quadric_edge_collapse_with_texture(targetfacenum=int(target), preservenormal=True,
+                                                             preserveboundary=True, boundaryweight=1000.0)
+    ms.meshing_remove_unreferenced_vertices()
+    m = ms.current_mesh()
+    p = m.vertex_matrix().astype(np.float64)
+    f = m.face_matrix().astype(np.int64)
+    src = np.rint(m.vertex_scalar_array()).astype(np.int64)  # the welded input vertex each one was
+    w = m.wedge_tex_coord_matrix().astype(np.float64).reshape(-1, 3, 2)
+    # per-wedge UVs → per-vertex: patches are apart, so each vertex has one UV; keep (vertex, uv) distinct anyway
+    corners = np.concatenate([f.reshape(-1, 1).astype(np.float64), w.reshape(-1, 2)], axis=1)
+    uniq, inv = np.unique(corners, axis=0, return_inverse=True)
+    vid = uniq[:, 0].astype(np.int64)
+    faces = inv.reshape(-1, 3).astype(np.int64)
+    p_out, s_out = p[vid], src[vid]
+    n_out = vertex_normals(p_out, faces, weld=False)  # within each patch (vertices at seams are apart)
+    fixed = np.all(p_out == pos[first][s_out], axis=1)  # never moved: a boundary (seam / hard edge) vertex
+    n_out[fixed] = normals[first][s_out[fixed]]
+    return p_out, faces, uniq[:, 1:], n_out
+
+
 def _extra_columns(mesh: MeshData, vsrc: np.ndarray) -> np.ndarray | None:
     """``[V, K]`` the input's UV sets and colours of vertices ``vsrc`` (NaN as -inf: equal rows compare equal),
     or None without any."""
@@ -475,12 +527,12 @@ def _decimate(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, target: 
     """Quadric edge collapse to at most ``target`` faces (texture-aware when UVs exist);
     ``preserve_boundary``: never move or collapse boundary vertices.
 
-    ``normals`` ``[V, 3]`` (the file's), without UVs: vertices are welded only where position
-    AND normal agree, so a hard edge is a boundary that MeshLab keeps fixed
-    (``preserveboundary``) and no collapse merges across it; the new normals are
-    angle-weighted within each smooth patch. With UVs the texture-aware collapse welds every
-    seam, hard edges included, and returns normals None (the caller recomputes them by angle).
-    → (positions, faces, uvs, normals or None).
+    ``normals`` ``[V, 3]`` (the file's, or computed before decimation), without UVs: vertices are
+    welded only where position AND normal agree, so a hard edge is a boundary that MeshLab keeps
+    fixed (``preserveboundary``) and no collapse merges across it; the new normals are
+    angle-weighted within each smooth patch. With UVs (:func:`_decimate_split`): the same, with
+    vertices welded where position, UV and normal agree, so UV seams and hard edges are both
+    kept fixed. → (positions, faces, uvs, normals or None).
     """
     import pymeshlab
 
@@ -492,6 +544,8 @@ def _decimate(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, target: 
         # autoclean off: its duplicate-vertex removal would weld the two sides of every hard edge
         ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target), preservenormal=True,
                                                     preservetopology=True, preserveboundary=True, autoclean=False)
+    elif uvs is not None and normals is not None:
+        return _decimate_split(pos, fac, uvs, normals, target)
     elif uvs is not None:
         # per-vertex UVs → per-wedge (this also sets the wedge texture index MeshLab's
         # texture-aware collapse needs), then weld the seam copies so the surface is
