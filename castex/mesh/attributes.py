@@ -10,6 +10,7 @@ POSITION and index arrays as stored), whatever names and order trimesh gives the
 from __future__ import annotations
 
 import base64
+import hashlib
 import struct
 from pathlib import Path
 from typing import Any
@@ -116,14 +117,23 @@ class PrimitiveMatcher:
 
     def __init__(self, path: str | Path, doc: dict[str, Any]) -> None:
         self.prims = gltf_primitive_attributes(path, doc)
+        # candidates by a digest of their POSITION bytes: matching stays linear in the scene's size
+        self._by_key: dict[tuple, list[dict[str, Any]]] = {}
+        for p in self.prims:
+            if "positions" in p:
+                self._by_key.setdefault(self._key(p["positions"]), []).append(p)
+
+    @staticmethod
+    def _key(v32: np.ndarray) -> tuple:
+        return v32.shape, hashlib.blake2b(np.ascontiguousarray(v32).tobytes(), digest_size=16).digest()
 
     def extras(self, vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
         """``{"uv_sets": {k: [V, 2] OBJ convention}, "colors": [V, 4] or None}`` of the geometry (empty when no
         primitive matches)."""
         v32 = np.asarray(vertices, dtype=np.float32)
         f = np.asarray(faces, dtype=np.int64).reshape(-1)
-        for p in self.prims:
-            if "positions" not in p or p["positions"].shape != v32.shape or not np.array_equal(p["positions"], v32):
+        for p in self._by_key.get(self._key(v32), []):
+            if not np.array_equal(p["positions"], v32):
                 continue
             idx = p["indices"] if p["indices"] is not None else np.arange(len(v32))
             if len(idx) != len(f) or not np.array_equal(idx, f):
