@@ -143,3 +143,35 @@ def test_texcoord_1_survives_when_the_material_trains_on_texcoord_0(tmp_path):
     oa, ob = (np.lexsort(x["POSITION"].T[::-1]) for x in (a, b))
     for key in ("TEXCOORD_0", "TEXCOORD_1"):
         np.testing.assert_allclose(b[key][ob], a[key][oa], rtol=0, atol=1e-7, err_msg=key)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["second_uv", "vertex_colours"])
+def test_refine_training_albedo_on_a_second_uv_set_or_vertex_colours(tmp_path, case, gltf_validate):
+    """End to end (``castex refine --train albedo``): the trained base colour is written on the set the input's
+    texture named (texCoord 1, TEXCOORD_0 and TEXCOORD_1 both still the input's), and over vertex colours it
+    absorbs them (COLOR_0 RGB 1, alpha as it came); the Khronos validator reports 0/0 on the result."""
+    import pygltflib
+
+    from cli_helpers import castex_cli
+    from test_roundtrip_corpus import QUICK, _gltf_attributes
+
+    src = gltf_corpus.CASES[case](tmp_path)
+    proc = castex_cli("refine", str(src), "a painted thing", "-o", str(tmp_path / "run"), "--train", "albedo", *QUICK,
+                      "--set", "stage_2.steps=2", "--set", "texture.size=32")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    glb = tmp_path / "run" / "asset.glb"
+    (report,) = gltf_validate(glb)
+    assert (report["numErrors"], report["numWarnings"]) == (0, 0), report["messages"]
+    (mat,) = pygltflib.GLTF2().load(str(glb)).materials
+    pbr = mat.pbrMetallicRoughness
+    assert pbr.baseColorTexture is not None and pbr.baseColorFactor == [1.0, 1.0, 1.0, 1.0]
+    a, b = _gltf_attributes(src), _gltf_attributes(glb)
+    oa, ob = (np.lexsort(x["POSITION"].T[::-1]) for x in (a, b))
+    if case == "second_uv":
+        assert pbr.baseColorTexture.texCoord == 1
+        for key in ("TEXCOORD_0", "TEXCOORD_1"):
+            np.testing.assert_allclose(b[key][ob], a[key][oa], rtol=0, atol=1e-6, err_msg=key)
+    else:
+        assert (b["COLOR_0"][:, :3] == 1.0).all()
+        np.testing.assert_allclose(b["COLOR_0"][ob, 3], a["COLOR_0"][oa, 3], rtol=0, atol=1e-7)

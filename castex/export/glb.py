@@ -38,6 +38,7 @@ import numpy as np
 from .. import __version__
 from ..io import _json_default, write_bytes_atomic
 from ..mesh import MeshData
+from ..mesh.unwrap import vertex_slots
 
 # glTF enums
 _FLOAT, _UINT = 5126, 5125
@@ -304,15 +305,13 @@ def input_vertex_attributes(geometry: dict[str, Any], uv: np.ndarray, faces: np.
     → ``{"TEXCOORD_k": [V, 2] float32, "COLOR_0": [V, 4] float32}`` (only what differs from castex's plain
     TEXCOORD_0; a returned ``TEXCOORD_0`` replaces ``uv``).
     """
-    from ..materials import vertex_materials
-
     uv_sets: dict[int, np.ndarray] = geometry.get("uv_sets") or {}
     colors = geometry.get("colors")
     trained_set = [int((p or {}).get("uv_set", 0)) for p in params]
     if not uv_sets and colors is None and not any(trained_set):
         return {}
     count = len(uv)
-    owner = vertex_materials(faces, slot_of, count) if len(params) > 1 else np.zeros(count, dtype=np.int64)
+    owner = vertex_slots(faces, slot_of, count) if len(params) > 1 else np.zeros(count, dtype=np.int64)
     vertex_set = np.asarray(trained_set, dtype=np.int64)[owner] if params else np.zeros(count, dtype=np.int64)
     out: dict[str, np.ndarray] = {}
     keys = sorted(set(uv_sets) | set(trained_set))
