@@ -29,6 +29,8 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from .config import CastexConfig, load_config
+from .data import TINY_MODEL_IDS
+from .device import cuda_available
 from .errors import ConfigError
 from .names import source_asset_id
 
@@ -143,8 +145,6 @@ def resolve_config(preset: str | Path = "paper", **overrides: Any) -> CastexConf
 
 def heavy_guidance(cfg: CastexConfig) -> list[str]:
     """The model ids of the enabled stages whose guidance is GPU-sized (not tiny / reference)."""
-    from .guidance.tiny import TINY_MODEL_IDS
-
     heavy = []
     for name in ("stage_1", "stage_2"):
         stage = getattr(cfg, name)
@@ -161,13 +161,11 @@ def check_device(cfg: CastexConfig) -> None:
     the user chose ``--device cpu`` (``render.device=cpu``) explicitly. One line,
     so the message carries its own "what to do" (no separate hint).
     """
-    import torch
-
     device = str(cfg.render.device)
-    if torch.cuda.is_available():
+    if cuda_available():  # torch is imported only where a GPU device node exists (castex.device)
         return
     if device.startswith("cuda"):
-        raise ConfigError(f"render.device: {device} was asked for but torch finds no CUDA device on this machine; "
+        raise ConfigError(f"render.device: {device} was asked for but there is no CUDA device on this machine; "
                           "install a CUDA build of torch (see the README) or pass --device cpu")
     heavy = heavy_guidance(cfg)
     if device == "auto" and heavy:

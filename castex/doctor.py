@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable, Literal
 
 from .config import CastexConfig
+from .data import TINY_MODEL_IDS
 
 Verdict = Literal["ok", "warn", "fail"]
 GiB = 1024 ** 3
@@ -234,7 +235,6 @@ def _weights_line(label: str, model_id: str, model_path: str | None, components:
 def check_weights(ctx: Context) -> list[Line]:
     """Each enabled stage's guidance weights, and the text encoder that encode_prompt uses."""
     from .guidance.deepfloyd import STAGE_COMPONENTS, TEXT_COMPONENTS
-    from .guidance.tiny import TINY_MODEL_IDS
     from .stages.encode_prompt import text_encoder_source
 
     lines = []

@@ -60,7 +60,7 @@ def test_cli_set_strings_keep_their_order():
     ("smoke", {"device": "cuda"}, True), ("paper", {"stage_1.enabled": False, "stage_2.enabled": False}, False),
 ])
 def test_device_rule_without_cuda(monkeypatch, preset, overrides, refused):
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(api, "cuda_available", lambda: False)
     cfg = api.resolve_config(preset, **overrides)
     if refused:
         with pytest.raises(ConfigError, match="--device cpu"):
@@ -70,7 +70,7 @@ def test_device_rule_without_cuda(monkeypatch, preset, overrides, refused):
 
 
 def test_device_rule_with_cuda_lets_paper_run(monkeypatch):
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(api, "cuda_available", lambda: True)
     api.check_device(api.resolve_config("paper"))
 
 

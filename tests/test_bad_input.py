@@ -37,6 +37,7 @@ import castex.manifest  # noqa: F401
 import castex.validate  # noqa: F401
 import OpenImageIO  # noqa: F401
 from castex.cli import app
+from castex.device import no_gpu_device_node
 from cli_helpers import cli_env
 
 runner = CliRunner()
@@ -678,13 +679,20 @@ CLI_CASES = {  # the installed CLI in a fresh interpreter: exit code, and torch 
     "NaN EXR envmap": lambda d: texture(quad(d), d, "--envmap", str(nan_exr(d / "in" / "e.exr"))),
     "batch: YAML alias bomb": lambda d: manifest(d, BOMB_YAML_MANIFEST, "lib.yaml"),
     "refine: 16384² PNG claim": lambda d: _refine(d, bomb_png(16384, 16384)),
+    # the device refusal (castex.device: no GPU device node, so torch is not asked); a valid job otherwise
+    "paper preset without CUDA": lambda d: texture(quad(d), d)[:-1] + ["paper"],
 }
-PROBE = ("import sys, time; t = time.perf_counter(); from castex.cli import app\n"
+# wall and CPU seconds from `import castex.cli` to the refusal: CPU seconds are what the ≤ 2 s bar checks, since
+# they equal the wall time on a quiet machine and do not grow when other work shares the cores
+PROBE = ("import sys, time; t, c = time.perf_counter(), time.process_time(); from castex.cli import app\n"
          "try:\n    app(sys.argv[1:])\nexcept SystemExit as e:\n"
-         "    print('PROBE', e.code, 'torch' in sys.modules, round(time.perf_counter() - t, 3), file=sys.stderr)")
+         "    print('PROBE', e.code, 'torch' in sys.modules, round(time.perf_counter() - t, 3),"
+         " round(time.process_time() - c, 3), file=sys.stderr)")
 
 
-@pytest.mark.parametrize("name", list(CLI_CASES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.skipif(
+    n == "paper preset without CUDA" and not no_gpu_device_node(), reason="this machine has a GPU device node"))
+    for n in CLI_CASES])
 def test_cli_refusals_import_no_torch(name, tmp_path):
     d = tmp_path / "case"
     args = CLI_CASES[name](d)
@@ -694,11 +702,12 @@ def test_cli_refusals_import_no_torch(name, tmp_path):
     wall = time.perf_counter() - started
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 2 and lines[0].startswith("error:"), proc.stderr
-    _, code, torch_loaded, in_app = lines[1].split()
+    _, code, torch_loaded, in_app, in_app_cpu = lines[1].split()
     assert code == "2" and torch_loaded == "False", lines
     assert "nanobind" not in proc.stderr and "libpng" not in proc.stderr
+    assert float(in_app_cpu) < 2.0, f"{name}: {in_app_cpu} CPU s from `import castex.cli` to the refusal (≤ 2 s)"
     TIMINGS[f"CLI {name}"] = (int(code), lines[0][:160], wall)
-    print(f"{name}: {wall:.2f} s wall ({in_app} s from `import castex.cli` to exit)")
+    print(f"{name}: {wall:.2f} s wall ({in_app} s wall, {in_app_cpu} s CPU from `import castex.cli` to exit)")
 
 
 def test_console_entry_prints_one_line_after_an_image_refusal(tmp_path):
@@ -859,3 +868,22 @@ def test_sigint_lock_resume_and_a_long_prompt(tmp_path, spot_obj, tiny_cache):
     assert report["resumed_from_step"] is not None and report["resumed_from_step"] >= done_before
     assert (out / "asset.glb").is_file()
     assert json.loads((out / "manifest.json").read_text()).get("status") != "interrupted"
+
+
+def test_cuda_question_needs_torch_only_where_a_gpu_device_node_exists(monkeypatch, tmp_path):
+    """castex.device.cuda_available: with no GPU device node (this CPU machine) the answer is False and torch
+    stays unimported in a fresh interpreter; with a node present it is torch's answer, whatever that is."""
+    from castex import device
+
+    if device.no_gpu_device_node():
+        code = "import sys; from castex.device import cuda_available; print(cuda_available(), 'torch' in sys.modules)"
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                              env={**cli_env(), "PYTHONPATH": os.pathsep.join(sys.path)})
+        assert proc.stdout.split() == ["False", "False"], proc.stdout + proc.stderr
+    node = tmp_path / "nvidiactl"
+    node.write_bytes(b"")
+    monkeypatch.setattr(device, "GPU_DEVICE_NODES", (str(node),))
+    assert device.no_gpu_device_node() is False
+    for answer in (True, False):
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: answer)
+        assert device.cuda_available() is answer

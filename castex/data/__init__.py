@@ -21,3 +21,15 @@ BUILTIN_ENVMAPS: dict[str, Path | None] = {
     "builtin:mud_road_puresky": ENVMAP_DIR / "mud_road_puresky_1k.hdr",  # CC0, Poly Haven (see its LICENSE file)
     "builtin:studio": None,
 }
+
+
+# The built-in tiny models (castex.guidance.tiny / tiny_sd build them on first use; no download): their
+# model ids here, torch-free, so the device refusal and `castex doctor` can tell a CPU-sized run from a
+# GPU-sized one without importing the guidance package. Values: the cascade stage each one stands in for.
+TINY_MODEL_IDS = {"castex/tiny-if-I": 1, "castex/tiny-if-II": 2}
+TINY_SD_MODEL_IDS = {"castex/tiny-sd": 1, "castex/tiny-sd-x4": 2}
+
+
+def is_tiny_model_id(model_id: str) -> bool:
+    """Whether ``model_id`` names a built-in tiny model (IF-shaped or SD-shaped)."""
+    return model_id in TINY_MODEL_IDS or model_id in TINY_SD_MODEL_IDS

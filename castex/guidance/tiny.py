@@ -29,9 +29,9 @@ from typing import Any
 
 import torch
 
+from ..data import TINY_MODEL_IDS, is_tiny_model_id  # noqa: F401  (re-exported: the guidance code asks here)
 from .base import cache_root
 
-TINY_MODEL_IDS = {"castex/tiny-if-I": 1, "castex/tiny-if-II": 2}
 TINY_VERSION = 2  # bump when the architecture or corpus changes: a new folder is built
 SEED = 1234
 T5_DIM = 32
@@ -214,12 +214,6 @@ def save_components(components: dict[str, Any], folder: str | Path, stage: int) 
     (folder / "model_index.json").write_text(json.dumps(index, indent=2) + "\n")
     return folder
 
-
-def is_tiny_model_id(model_id: str) -> bool:
-    """Whether ``model_id`` names a built-in tiny model (IF-shaped here, SD-shaped in :mod:`.tiny_sd`)."""
-    from .tiny_sd import TINY_SD_MODEL_IDS
-
-    return model_id in TINY_MODEL_IDS or model_id in TINY_SD_MODEL_IDS
 
 
 def tiny_model_dir(model_id: str, root: Path | None = None) -> Path:

@@ -34,10 +34,10 @@ from typing import Any
 
 import torch
 
+from ..data import TINY_SD_MODEL_IDS
 from .base import cache_root
 from .tiny import SEED, _round_to_fp16, build_once, tiny_corpus
 
-TINY_SD_MODEL_IDS = {"castex/tiny-sd": 1, "castex/tiny-sd-x4": 2}
 TINY_SD_VERSION = 1  # bump when the architecture or corpus changes: a new folder is built
 CLIP_DIM = 32
 MAX_LENGTH = 77
