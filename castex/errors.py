@@ -105,6 +105,12 @@ USER_ERROR_NAMES = ("CastexError", "InputError", "ConfigError", "ModelError", "S
 PREFECT_INTERRUPT_MESSAGES = ("aborted by an interrupt signal", "Execution was interrupted")
 
 
+class ReportedElsewhere(Exception):
+    """A failure castex has already reported in one line, raised again only so that Prefect's state is right
+    (a library's failed asset: its task run must be Failed, and its row carries the one-line error). Prefect's
+    terminal traceback for it repeats what the row and the asset's own log line say, so the filter drops it."""
+
+
 class UserErrorLogFilter:
     """A ``logging`` filter for Prefect's terminal handler: drops its records about castex's user errors.
 
@@ -116,10 +122,11 @@ class UserErrorLogFilter:
         if record.levelno < 30 or not record.name.startswith("prefect"):
             return True
         exc = record.exc_info[1] if record.exc_info else None
-        if isinstance(exc, (CastexError, KeyboardInterrupt)):
+        if isinstance(exc, (CastexError, KeyboardInterrupt, ReportedElsewhere)):
             return False
         message = record.getMessage() if record.args else str(record.msg)
-        return not any(name in message for name in USER_ERROR_NAMES + PREFECT_INTERRUPT_MESSAGES)
+        reported = tuple(c.__name__ for c in ReportedElsewhere.__subclasses__())
+        return not any(name in message for name in USER_ERROR_NAMES + reported + PREFECT_INTERRUPT_MESSAGES)
 
 
 def quiet_prefect_user_errors() -> None:

@@ -34,7 +34,7 @@ from prefect.states import Failed
 from castex import manifest as castex_manifest
 from castex.config import load_config
 from castex import interrupt
-from castex.errors import CastexError, Interrupted
+from castex.errors import CastexError, Interrupted, ReportedElsewhere
 from castex.export.manifest import mark_status
 from castex.io import write_json_atomic
 from castex.qa import FLAGS as QA_FLAGS
@@ -56,7 +56,7 @@ def _asset_task_name() -> str:
     return f"asset · {asset.get('id', '?')}"
 
 
-class AssetFailed(Exception):
+class AssetFailed(ReportedElsewhere):
     """An asset's subflow did not complete: the task run fails (a red row, as its subflow) and carries its row."""
 
     def __init__(self, row: dict):
@@ -67,7 +67,7 @@ class AssetFailed(Exception):
         return AssetFailed, (self.row,)
 
 
-class LibraryFailed(Exception):
+class LibraryFailed(ReportedElsewhere):
     """The library flow's Failed data (an exception, as Prefect expects of a failed state): the summary."""
 
     def __init__(self, message: str, summary: dict):

@@ -887,3 +887,59 @@ def test_cuda_question_needs_torch_only_where_a_gpu_device_node_exists(monkeypat
     for answer in (True, False):
         monkeypatch.setattr(torch.cuda, "is_available", lambda: answer)
         assert device.cuda_available() is answer
+
+
+@pytest.mark.slow
+def test_real_batch_fifo_row_and_ctrl_c(tmp_path, tiny_cache):
+    """A real ``castex batch`` (issue #27), four rows, one asset at a time: a FIFO mtllib fails its own row at
+    once and the library goes on; a small asset finishes; a long one gets Ctrl-C (SIGINT to the process group,
+    as a terminal sends it) during stage I; the last is never reached. Exit 130, ``library.json``/``index.html``
+    list all four (ok / failed / interrupted / interrupted), the stopped asset's manifest says ``interrupted``;
+    the same command again resumes: the finished asset from the cache, the stopped one from its checkpoint."""
+    lib = tmp_path / "in"
+    (lib / "fifo").mkdir(parents=True)
+    w(lib / "fifo" / "m.obj", "mtllib m.mtl\n" + QUAD_OBJ)
+    _fifo(lib / "fifo" / "m.mtl")
+    w(lib / "quad.obj", QUAD_OBJ)
+    short = "stage_1.steps=3; stage_2.enabled=false"
+    manifest = w(lib / "lib.csv", "id,mesh,prompt,overrides\n"
+                                  "fifo,fifo/m.obj,a cow,\n"
+                                  f"done,quad.obj,a cow,{short}\n"
+                                  "long,quad.obj,a cow,stage_1.steps=300; stage_1.checkpoint_every=1; "
+                                  "stage_2.enabled=false\n"
+                                  f"later,quad.obj,a cow,{short}\n")
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(out), "--preset", "smoke",
+            "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
+    env = {**cli_env(), "CASTEX_CACHE": str(tiny_cache)}
+    env.pop("PREFECT_API_URL", None)
+    first = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
+    ckpts = out / "long" / "stage_1" / "checkpoints"
+    deadline = time.monotonic() + 1200
+    while not list(ckpts.glob("step_*.json")) and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert first.poll() is None, first.communicate()
+    os.killpg(first.pid, signal.SIGINT)
+    _, stderr = first.communicate(timeout=120)
+    assert first.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr, stderr[-3000:]  # a failed asset is its row's one line, not Prefect's traceback
+    rows = {r["id"]: r for r in json.loads((out / "library.json").read_text())["assets"]}
+    assert {i: r["status"] for i, r in rows.items()} == {"fifo": "failed", "done": "ok", "long": "interrupted",
+                                                          "later": "interrupted"}, rows
+    # opening the FIFO would block for ever; its row took 0.3 s on the quiet machine, 2.0 s at load 15 (the
+    # seconds include the asset's Prefect subflow), so the bar only tells "refused" from "hung"
+    assert "FIFO" in rows["fifo"]["error"] and rows["fifo"]["seconds"] < 20.0, rows["fifo"]
+    assert json.loads((out / "long" / "manifest.json").read_text())["status"] == "interrupted"
+    index = (out / "index.html").read_text()
+    assert all(i in index for i in rows)
+    done_before = max(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.json"))
+
+    rerun = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1500)
+    assert rerun.returncode == 1, rerun.stderr[-3000:]  # the FIFO row still fails: the library says so
+    rows = {r["id"]: r for r in json.loads((out / "library.json").read_text())["assets"]}
+    assert {i: r["status"] for i, r in rows.items()} == {"fifo": "failed", "done": "ok", "long": "ok", "later": "ok"}
+    stages = json.loads((out / "done" / "manifest.json").read_text())["stages"]
+    assert {s["status"] for s in stages.values()} == {"cached"}, stages
+    report = json.loads((out / "long" / "stage_1" / "stage_1.json").read_text())
+    assert report["resumed_from_step"] is not None and report["resumed_from_step"] >= done_before

@@ -58,6 +58,28 @@ def test_no_maps_is_refused(runner, tmp_path):
         runner.Settings(prompt="p", maps=()).cli_args(tmp_path / "a.glb", tmp_path / "r")
 
 
+@pytest.mark.parametrize("profile", ["unreal", "unity-urp", "unity-hdrp", "my-studio"])
+def test_a_profile_the_addon_cannot_apply_is_refused_before_the_run(runner, tmp_path, profile):
+    """unreal / unity-* pack roughness and metallic (ORM, mask maps): refused when the job is built, in one line,
+    naming the profiles that work; the built-in profiles that write every map are accepted."""
+    with pytest.raises(runner.JobError, match=rf"^error: export profile '{profile}': .* choose gltf or blender"):
+        runner.Settings(prompt="p", export_profile=profile).cli_args(tmp_path / "x.glb", tmp_path / "run")
+    for ok in runner.APPLIED_PROFILES:
+        runner.Settings(prompt="p", export_profile=ok).cli_args(tmp_path / "x.glb", tmp_path / "run")
+
+
+def test_applied_profiles_write_every_map_the_addon_needs_and_the_others_do_not(runner):
+    """The add-on's list against castex's own profiles: a profile is in APPLIED_PROFILES exactly when its files
+    hold separate albedo, roughness, metallic and normal maps (castex_blender.apply.NEEDED)."""
+    import castex.plugins  # noqa: F401  registers the built-in profiles
+    from castex.export.profiles import get_profile
+    from castex.plugins import names
+
+    needed = {"albedo", "roughness", "metallic", "normal"}
+    writes_all = {n for n in names("export_profile") if needed <= {f.key for f in get_profile(n).files}}
+    assert writes_all == set(runner.APPLIED_PROFILES)
+
+
 def test_job_key_changes_with_any_input(runner):
     a = runner.Settings(prompt="a crate")
     assert a.key("0" * 64) == runner.Settings(prompt="a crate").key("0" * 64)

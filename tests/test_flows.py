@@ -535,3 +535,98 @@ def test_planted_pickles_never_run_and_the_run_still_finishes(spot_obj, tmp_path
     assert not marker.exists(), "a planted pickle was loaded"
     assert set(stage_status(out).values()) == {"completed"}  # no record could be trusted: all reran
     assert (out / "stage_2" / "maps.pt").read_bytes() == reference  # and gave the same maps, byte for byte
+
+
+# --------------------------------------------------------------------------- docs vs a real run (issue #26)
+REPO = Path(__file__).resolve().parents[1]
+DOC_FILES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+OUTPUT_EXT = ("json", "png", "glb", "gltf", "obj", "mtl", "html", "yaml", "npz", "pt", "safetensors", "exr", "log",
+              "lock", "csv", "md", "hdr", "txt", "js")
+# a path-like inline code span: a file name with an output extension, or a path with a folder
+PATH_SPAN = re.compile(r"`([A-Za-z0-9_<>.*/-]+\.(?:" + "|".join(OUTPUT_EXT) + r")|[A-Za-z0-9_<>.*-]+/[A-Za-z0-9_<>.*/-]*)`")
+RUN_PREFIX = re.compile(r"^(?:RUN|<run>|<-o>|LIB/<asset>|runs/[a-z-]+)/")
+# Paths the docs show that no smoke `castex texture` / `castex batch` run makes, each with what does make it (or
+# what it is). A documented path in neither the runs, the repository nor this table fails the test, and so does an
+# entry here that no doc shows any more.
+NOT_FROM_A_SMOKE_RUN = {
+    "*.safetensors": "weights files of a model folder (castex doctor checks them)",
+    "<-o>/.castex.lock": "exists only while a run holds its folder (tests/test_bad_input.py lock tests)",
+    "RUN/.castex.lock": "exists only while a run holds its folder (tests/test_bad_input.py lock tests)",
+    "<manifest>.review.json": "written by castex review (tests/test_review.py)",
+    "JOB/castex.log": "the Blender add-on's job folder (tests/test_blender_addon.py)",
+    "OUT/reference/<name>/eval/views/": "castex eval --reference (tests/test_eval_cli.py)",
+    "OUT/results.csv": "castex eval (tests/test_eval_cli.py)", "OUT/results.json": "castex eval (tests/test_eval_cli.py)",
+    "OUT/results.md": "castex eval (tests/test_eval_cli.py)", "results.csv": "castex eval (tests/test_eval_cli.py)",
+    "results.md": "castex eval (tests/test_eval_cli.py)", "runs/": "make demo's output folder (README)",
+    **{f"{folder}/": "a Hugging Face model folder's layout" for folder in
+       ("text_encoder", "unet", "scheduler", "image_noising_scheduler", "tokenizer")},
+    "results_*/reference/": "castex eval output folders (tests/test_eval_cli.py)",
+    "RUN/eval/blender.log": "castex eval --protocol paper (tests/test_eval_blender.py)",
+    "RUN/eval/eval.json": "castex eval (tests/test_eval_cli.py)", "eval/eval.json": "castex eval (tests/test_eval_cli.py)",
+    "eval.json": "castex eval (tests/test_eval_cli.py)",
+    "eval/studio_builtin_<sha>.hdr": "castex eval --protocol paper (tests/test_eval_blender.py)",
+    "OUT/views.json": "castex render (tests/test_render_cli.py)",
+    "albedo.png": "castex render --textures folder names", "roughness.png": "castex render --textures folder names",
+    "metallic.png": "castex render --textures folder names", "normal.png": "castex render --textures folder names",
+    "T_<id>_<slot>_BaseColor.png": "several material slots (tests/test_multi_material.py)",
+    "T_<id>_Roughness.exr": "export.exr=true or an EXR profile (tests/test_export_profiles.py)",
+    "T_chair_BaseColor.png": "an example id in prose", "T_chair_wood_ORM.png": "an example id and slot in prose",
+    "chair.glb": "a user's file in an example", "nul.txt": "an example of a refused file name",
+    "import_asset.json": "refine from an asset (tests/test_refine_asset.py)",
+    "server.log": "the embedded Prefect home's server log (castex_flows.server)",
+    "kloofendal_28d_misty_puresky_2k.hdr": "the public code's HDRI, not shipped", "studio_small_06_2k.hdr":
+        "Poly Haven HDRI of the paper's Blender protocol, not shipped",
+    "bench/RESULTS-gpu.md": "written by bench/gpu_check.sh on a GPU machine",
+    "configs/fantasia3d-texture.yaml": "threestudio's file", "v2-inference.yaml": "Stability's file",
+    "x4-upscaling.yaml": "Stability's file", "model_index.json": "a diffusers model folder's file",
+    "objaverse410_t2t/<id>/text2tex_input.obj": "the paper's evaluation data, not shipped",
+    "objaverse410_t2t/manifest.csv": "the paper's evaluation data, not shipped",
+    "objaverse_eval/": "the paper's evaluation code, not shipped",
+    "text2tex_input.obj": "the paper's evaluation data, not shipped",
+}
+
+
+def _documented_paths() -> dict[str, set[str]]:
+    """``{path span: {doc file names}}`` of README.md and docs/*.md, settings (``export.exr``) left out."""
+    from castex.config import load_config
+
+    cfg = load_config("smoke").model_dump()
+    found: dict[str, set[str]] = {}
+    for doc in DOC_FILES:
+        for span in PATH_SPAN.findall(doc.read_text(encoding="utf-8")):
+            head, _, leaf = span.partition(".")
+            if "/" not in span and isinstance(cfg.get(head), dict) and leaf in cfg[head]:
+                continue  # a config setting (export.exr), not a file
+            leaf_ext = span.rsplit("/", 1)[-1].rpartition(".")[2]
+            if "/" in span and not RUN_PREFIX.match(span) and not span.endswith("/") and leaf_ext not in OUTPUT_EXT:
+                continue  # a model id (DeepFloyd/IF-I-XL-v1.0), a flag pair (--report/--no-report), prose (v/vt)
+            found.setdefault(span, set()).add(doc.name)
+    return found
+
+
+def _as_glob(span: str) -> str:
+    """``RUN/stage_1/x`` → ``stage_1/x`` (from the run's root); ``<stage>/previews/step_N.png`` →
+    ``**/*/previews/step_*.png`` (anywhere below it)."""
+    path = re.sub(r"<[^>]+>", "*", RUN_PREFIX.sub("", span)).replace("step_N", "step_*")
+    return path if RUN_PREFIX.match(span) else "**/" + path
+
+
+def test_every_path_the_docs_show_is_made_by_a_smoke_run(smoke_run, threads_library):
+    """Issue #26: a path shown in README/docs (``RUN/stage_1/checkpoints/step_N.safetensors``, ``qa/qa.json``,
+    ``T_<id>_ORM.png``, ``library.json`` …) exists in a real smoke texture run or batch library (or the
+    repository), unless NOT_FROM_A_SMOKE_RUN says what makes it; no stale entries there either."""
+    run, _ = smoke_run
+    library, _ = threads_library
+    documented = _documented_paths()
+    missing = {}
+    for span, docs in sorted(documented.items()):
+        pattern = _as_glob(span)
+        made = any(list(root.glob(pattern)) for root in (run, library, REPO))
+        if not made and span not in NOT_FROM_A_SMOKE_RUN:
+            missing[span] = sorted(docs)
+    assert not missing, f"documented paths no smoke run makes (fix the docs or the program): {missing}"
+    stale = sorted(set(NOT_FROM_A_SMOKE_RUN) - set(documented))
+    assert not stale, f"NOT_FROM_A_SMOKE_RUN names paths no doc shows any more: {stale}"
+    # the core outputs the README promises are among the documented paths, and were made
+    for span in ("asset.glb", "manifest.json", "report.html", "qa.json", "library.json", "index.html"):
+        assert span in documented and any(list(r.glob(_as_glob(span))) for r in (run, library)), span

@@ -56,8 +56,8 @@ def _load_choices(command: list[str]) -> dict[str, list]:
         for line in res.stdout.splitlines():
             if not line.startswith(" "):
                 section = line.strip() == "export_profile:"
-            elif section and line.split():
-                name = line.split()[0]
+            elif section and line.split() and line.split()[0] in runner.APPLIED_PROFILES:
+                name = line.split()[0]  # only the profiles whose maps go back into a Blender material
                 profiles.append((name, name, line.split("]", 1)[-1].strip()))
         # Blender keeps only references to enum strings: the lists live in _CHOICES for the session
         _CHOICES[key] = {"presets": [(p, p, f"castex preset {p}") for p in presets],

@@ -79,6 +79,12 @@ def list_presets(castex: list[str], timeout: float = 60.0) -> list[str]:
     return [line.strip() for line in res.stdout.splitlines() if line.strip()]
 
 
+# The export profiles whose files the add-on can put back into a Blender material: separate albedo, roughness,
+# metallic and normal maps (castex_blender.apply.NEEDED). unreal/unity-* pack roughness and metallic into ORM /
+# mask maps; a third-party profile may write anything.
+APPLIED_PROFILES = ("gltf", "blender")
+
+
 @dataclass(frozen=True)
 class Settings:
     """What the panel asks castex for (one job)."""
@@ -108,6 +114,10 @@ class Settings:
         """``castex texture|refine GLB PROMPT -o RUN --preset P --set …`` (after the castex executable)."""
         if not self.maps:
             raise JobError("error: maps to train: none chosen; tick at least one of albedo, roughness, metallic, normal")
+        if self.export_profile not in APPLIED_PROFILES:  # refused before the run, not after it (apply.missing_maps)
+            raise JobError(f"error: export profile {self.export_profile!r}: its packed map files cannot be put back "
+                           f"into Blender materials; choose {' or '.join(APPLIED_PROFILES)} (for engine files run "
+                           "castex export on the job's run folder afterwards)")
         args = [self.mode, str(glb), self.prompt, "-o", str(run_dir), "--preset", self.preset]
         for value in self.set_overrides():
             args += ["--set", value]
