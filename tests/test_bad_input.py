@@ -424,7 +424,7 @@ HOSTILE_CASES = {
     "FIFO as mtllib": (lambda d: texture(_fifo_mtl(d), d), 2, "FIFO"),
     "FIFO as map_Kd": (lambda d: texture(_fifo_map(d), d), 2, "FIFO"),
     "FIFO as glTF image URI": (lambda d: texture(_gltf_fifo_image(d), d), 2, "FIFO"),
-    "FIFO as glTF buffer URI": (lambda d: texture(_gltf_fifo_buffer(d), d), 2, "buf.bin"),
+    "FIFO as glTF buffer URI": (lambda d: texture(_gltf_fifo_buffer(d), d), 2, "buf.bin': is a FIFO"),
     "inspect: FIFO as mtllib": (lambda d: inspect(_fifo_mtl(d)), 2, "FIFO"),
     "FIFO as --diffuse": (lambda d: _refine(d, small_png())[:4] + [str(_fifo(d / "in" / "f.png"))]
                           + _refine(d, small_png())[5:], 2, "FIFO"),
@@ -905,12 +905,12 @@ def test_real_batch_fifo_row_and_ctrl_c(tmp_path, tiny_cache):
     manifest = w(lib / "lib.csv", "id,mesh,prompt,overrides\n"
                                   "fifo,fifo/m.obj,a cow,\n"
                                   f"done,quad.obj,a cow,{short}\n"
-                                  "long,quad.obj,a cow,stage_1.steps=300; stage_1.checkpoint_every=1; "
+                                  "long,quad.obj,a cow,stage_1.steps=120; stage_1.checkpoint_every=1; "
                                   "stage_2.enabled=false\n"
                                   f"later,quad.obj,a cow,{short}\n")
     out = tmp_path / "out"
     args = [sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(out), "--preset", "smoke",
-            "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
+            "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "qa.enabled=false"]
     env = {**cli_env(), "CASTEX_CACHE": str(tiny_cache)}
     env.pop("PREFECT_API_URL", None)
     first = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io import check_regular_if_present, loads_json, resolve_inside
+from ..io import check_regular, check_regular_if_present, loads_json, resolve_inside
 from .data import MeshData
 
 log = logging.getLogger(__name__)
@@ -1015,6 +1015,8 @@ def _check_gltf(path: Path, binary: bool) -> list[str]:
             have = len(data_uri(uri))
         else:
             target = resolve_inside(root, unquote(str(uri)), referrer=path, what="buffer")
+            if target.exists() and not target.is_dir():  # a FIFO/device/socket: say so, never open it
+                check_regular(target, what=f"buffer {i} file", referrer=path)
             if not target.is_file():
                 raise InputError(f"buffer {i} file {uri!r} not found next to the mesh", path=path,
                                  hint="copy the .bin file next to the .gltf")
