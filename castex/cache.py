@@ -30,7 +30,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterable, TypeVar
 
-from .io import cache_root, sha256_file, write_json_atomic
+from .io import cache_root, read_json, sha256_file, write_json_atomic
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -285,7 +285,7 @@ def write_tree_manifest(folder: Path) -> None:
 def tree_intact(folder: Path) -> bool:
     """True when ``folder`` holds exactly the files its manifest lists, with their recorded hashes."""
     try:
-        files = json.loads((folder / TREE_MANIFEST).read_text())
+        files = read_json(folder / TREE_MANIFEST)
         present = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()} - {TREE_MANIFEST}
         return isinstance(files, dict) and set(files) == present and all(
             sha256_file(folder / rel) == digest_ for rel, digest_ in files.items())
@@ -329,7 +329,7 @@ def read_record(out_dir: Path, stage: str, key: str) -> dict[str, str] | None:
     """The outputs of a finished run of ``stage`` under ``key`` whose files are unchanged, else None."""
     out_dir = Path(out_dir)
     try:
-        rec = json.loads(record_path(out_dir, stage).read_text(encoding="utf-8"))
+        rec = read_json(record_path(out_dir, stage))
         if not isinstance(rec, dict) or rec.get("key") != key or rec.get("stage") != stage:
             return None
         outputs = {}

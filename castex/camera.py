@@ -14,7 +14,6 @@ Conventions (stated once here):
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from .errors import InputError
+from .io import read_json
 
 if TYPE_CHECKING:  # pragma: no cover
     from .config import RenderConfig
@@ -167,7 +167,7 @@ def eval_cameras(extent: float = 2.0, path: Path | None = None) -> Cameras:
     """
     path = Path(path) if path is not None else EVAL_VIEWS_JSON
     try:
-        data = json.loads(path.read_text())
+        data = read_json(path)
         views = data["views"]
         az = [float(v["azimuth_deg"]) + BLENDER_TO_CASTEX_AZIMUTH for v in views]
         el = [float(v["elevation_deg"]) for v in views]

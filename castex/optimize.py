@@ -136,13 +136,12 @@ class Checkpoint:
     @classmethod
     def read(cls, path: Path, run_key: str) -> "Checkpoint":
         """The checkpoint committed by ``path`` (its JSON); ValueError unless it is intact and for ``run_key``."""
-        import json
 
         from safetensors.torch import load_file
 
-        from .io import sha256_file
+        from .io import read_json, sha256_file
 
-        meta = json.loads(Path(path).read_text(encoding="utf-8"))
+        meta = read_json(path)
         if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
             raise ValueError("not a castex checkpoint")
         if meta.get("run_key") != run_key:

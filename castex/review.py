@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import InputError
+from .io import loads_json, read_json
 
 DECISIONS = ("approved", "rejected", "pending")
 MAX_TEXT = 2000
@@ -41,7 +42,7 @@ def read_decisions(manifest: str | Path) -> dict[str, dict[str, Any]]:
     if path.is_symlink() or not path.is_file():
         raise InputError("review decisions file is not a regular file", path=path, hint="remove it")
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = read_json(path)
         decisions = doc["decisions"]
         if not isinstance(decisions, dict):
             raise TypeError("decisions is not an object")
@@ -133,7 +134,7 @@ def library_manifest(library_dir: Path) -> tuple[Path, set[str]]:
         raise InputError("not a castex library (library.json missing)", path=library_dir,
                          hint="pass the -o folder of a `castex batch` run")
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = read_json(path)
         return Path(doc["manifest"]), {str(a["id"]) for a in doc["assets"]}
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"library.json is not castex's ({exc})", path=path) from exc
@@ -188,7 +189,7 @@ def make_server(library_dir: str | Path, port: int = 0, host: str = "127.0.0.1")
             if length > 16384:
                 return self._send(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, b'{"error": "too large"}')
             try:
-                asset_id, record = validate_decision(json.loads(self.rfile.read(length) or b"null"), ids)
+                asset_id, record = validate_decision(loads_json(self.rfile.read(length) or b"null"), ids)
                 saved = record_decision(manifest, asset_id, record)
             except (InputError, ValueError) as exc:
                 return self._send(400, json.dumps({"error": str(exc)}).encode())

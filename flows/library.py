@@ -36,7 +36,7 @@ from castex.config import load_config
 from castex import interrupt
 from castex.errors import CastexError, Interrupted, ReportedElsewhere
 from castex.export.manifest import mark_status
-from castex.io import write_json_atomic
+from castex.io import read_json, write_json_atomic
 from castex.qa import FLAGS as QA_FLAGS
 
 from castex_flows import runs
@@ -233,11 +233,10 @@ def failure_message(rows: list[dict]) -> str:
 
 def _previous_rows(library_dir: Path) -> dict[str, dict]:
     """The rows of the library's earlier ``library.json`` by id (approved rows are kept as they were)."""
-    import json
 
     path = library_dir / "library.json"
     try:
-        return {str(r["id"]): r for r in json.loads(path.read_text(encoding="utf-8"))["assets"]} if path.is_file() else {}
+        return {str(r["id"]): r for r in read_json(path)["assets"]} if path.is_file() else {}
     except (OSError, ValueError, KeyError, TypeError):
         return {}
 

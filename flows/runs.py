@@ -18,6 +18,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from castex.io import read_json
+
 PROMPT_CHARS = 60
 
 
@@ -74,13 +76,12 @@ def worker_identity() -> str:
 
 def stage_provenance(outputs: dict[str, str]) -> dict[str, Any]:
     """Extra per-stage fields for the manifest: the worker, and the guidance load time its report holds."""
-    import json
 
     extra: dict[str, Any] = {"worker": worker_identity()}
     report = outputs.get("report")
     if report and Path(report).is_file():
         try:
-            doc = json.loads(Path(report).read_text(encoding="utf-8"))
+            doc = read_json(report)
         except (OSError, ValueError):
             doc = {}
         if "guidance_load_seconds" in doc:

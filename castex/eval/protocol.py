@@ -26,7 +26,6 @@ as-is in Blender with a +90° rotation of the environment about Z
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -34,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, InputError
-from ..io import atomic_path
+from ..io import atomic_path, read_json
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 VIEWS_JSON = DATA_DIR / "castex_eval_20_viewpoints.json"
@@ -60,7 +59,7 @@ def load_views(path: str | Path | None = None) -> tuple[list[View], float]:
     """
     path = Path(path) if path is not None else VIEWS_JSON
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = read_json(path)
         views = [View(float(v["azimuth_deg"]), float(v["elevation_deg"])) for v in data["views"]]
         distance = float(data.get("camera_distance", 1.4))
     except FileNotFoundError as exc:

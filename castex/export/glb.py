@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..io import _json_default, write_bytes_atomic
+from ..io import _json_default, loads_json, write_bytes_atomic
 from ..mesh import MeshData
 
 # glTF enums
@@ -344,7 +344,7 @@ def read_glb_json(path: str | Path) -> dict[str, Any]:
     if magic != _GLB_MAGIC:
         raise ValueError(f"{path} is not a GLB file")
     length, kind = struct.unpack_from("<II", raw, 12)
-    return json.loads(raw[20:20 + length].decode("utf-8"))
+    return loads_json(raw[20:20 + length].decode("utf-8"), path)
 
 
 def glb_textures(ctx) -> list[dict[str, bytes]]:

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io import save_npz_atomic
+from ..io import loads_json, save_npz_atomic
 
 # texture slots a loaded mesh may carry (the artist's own material)
 TEXTURE_SLOTS = ("base_color", "metallic_roughness", "normal")
@@ -173,6 +173,5 @@ def _dump_meta(meta: dict[str, Any]) -> bytes:
 
 
 def _load_meta(raw: bytes) -> dict[str, Any]:
-    import json
 
-    return json.loads(raw.decode()) if raw else {}
+    return loads_json(raw.decode()) if raw else {}

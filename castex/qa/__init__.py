@@ -18,6 +18,7 @@ import numpy as np
 
 from ..config import QAConfig, RenderConfig
 from ..errors import InputError
+from ..io import read_json
 
 LEVELS = ("ok", "warn", "fail")
 FLAGS = ("unseen_texels", "seams", "baked_lighting", "albedo_range", "metal_reflectance", "metallic_binary",
@@ -322,7 +323,7 @@ def read_flags(run_dir: str | Path) -> dict[str, str] | None:
     if not path.is_file() or path.is_symlink():
         return None
     try:
-        rep = json.loads(path.read_text(encoding="utf-8"))
+        rep = read_json(path)
         flags = {f: str(rep["flags"][f]) for f in FLAGS}
         overall = str(rep["overall"])
     except (OSError, ValueError, KeyError, TypeError):
