@@ -37,6 +37,7 @@ import castex.manifest  # noqa: F401
 import castex.validate  # noqa: F401
 import OpenImageIO  # noqa: F401
 from castex.cli import app
+from castex.device import no_gpu_device_node
 from cli_helpers import cli_env
 
 runner = CliRunner()
@@ -423,7 +424,7 @@ HOSTILE_CASES = {
     "FIFO as mtllib": (lambda d: texture(_fifo_mtl(d), d), 2, "FIFO"),
     "FIFO as map_Kd": (lambda d: texture(_fifo_map(d), d), 2, "FIFO"),
     "FIFO as glTF image URI": (lambda d: texture(_gltf_fifo_image(d), d), 2, "FIFO"),
-    "FIFO as glTF buffer URI": (lambda d: texture(_gltf_fifo_buffer(d), d), 2, "buf.bin"),
+    "FIFO as glTF buffer URI": (lambda d: texture(_gltf_fifo_buffer(d), d), 2, "buf.bin': is a FIFO"),
     "inspect: FIFO as mtllib": (lambda d: inspect(_fifo_mtl(d)), 2, "FIFO"),
     "FIFO as --diffuse": (lambda d: _refine(d, small_png())[:4] + [str(_fifo(d / "in" / "f.png"))]
                           + _refine(d, small_png())[5:], 2, "FIFO"),
@@ -678,13 +679,20 @@ CLI_CASES = {  # the installed CLI in a fresh interpreter: exit code, and torch 
     "NaN EXR envmap": lambda d: texture(quad(d), d, "--envmap", str(nan_exr(d / "in" / "e.exr"))),
     "batch: YAML alias bomb": lambda d: manifest(d, BOMB_YAML_MANIFEST, "lib.yaml"),
     "refine: 16384² PNG claim": lambda d: _refine(d, bomb_png(16384, 16384)),
+    # the device refusal (castex.device: no GPU device node, so torch is not asked); a valid job otherwise
+    "paper preset without CUDA": lambda d: texture(quad(d), d)[:-1] + ["paper"],
 }
-PROBE = ("import sys, time; t = time.perf_counter(); from castex.cli import app\n"
+# wall and CPU seconds from `import castex.cli` to the refusal: CPU seconds are what the ≤ 2 s bar checks, since
+# they equal the wall time on a quiet machine and do not grow when other work shares the cores
+PROBE = ("import sys, time; t, c = time.perf_counter(), time.process_time(); from castex.cli import app\n"
          "try:\n    app(sys.argv[1:])\nexcept SystemExit as e:\n"
-         "    print('PROBE', e.code, 'torch' in sys.modules, round(time.perf_counter() - t, 3), file=sys.stderr)")
+         "    print('PROBE', e.code, 'torch' in sys.modules, round(time.perf_counter() - t, 3),"
+         " round(time.process_time() - c, 3), file=sys.stderr)")
 
 
-@pytest.mark.parametrize("name", list(CLI_CASES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.skipif(
+    n == "paper preset without CUDA" and not no_gpu_device_node(), reason="this machine has a GPU device node"))
+    for n in CLI_CASES])
 def test_cli_refusals_import_no_torch(name, tmp_path):
     d = tmp_path / "case"
     args = CLI_CASES[name](d)
@@ -694,11 +702,12 @@ def test_cli_refusals_import_no_torch(name, tmp_path):
     wall = time.perf_counter() - started
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 2 and lines[0].startswith("error:"), proc.stderr
-    _, code, torch_loaded, in_app = lines[1].split()
+    _, code, torch_loaded, in_app, in_app_cpu = lines[1].split()
     assert code == "2" and torch_loaded == "False", lines
     assert "nanobind" not in proc.stderr and "libpng" not in proc.stderr
+    assert float(in_app_cpu) < 2.0, f"{name}: {in_app_cpu} CPU s from `import castex.cli` to the refusal (≤ 2 s)"
     TIMINGS[f"CLI {name}"] = (int(code), lines[0][:160], wall)
-    print(f"{name}: {wall:.2f} s wall ({in_app} s from `import castex.cli` to exit)")
+    print(f"{name}: {wall:.2f} s wall ({in_app} s wall, {in_app_cpu} s CPU from `import castex.cli` to exit)")
 
 
 def test_console_entry_prints_one_line_after_an_image_refusal(tmp_path):
@@ -859,3 +868,78 @@ def test_sigint_lock_resume_and_a_long_prompt(tmp_path, spot_obj, tiny_cache):
     assert report["resumed_from_step"] is not None and report["resumed_from_step"] >= done_before
     assert (out / "asset.glb").is_file()
     assert json.loads((out / "manifest.json").read_text()).get("status") != "interrupted"
+
+
+def test_cuda_question_needs_torch_only_where_a_gpu_device_node_exists(monkeypatch, tmp_path):
+    """castex.device.cuda_available: with no GPU device node (this CPU machine) the answer is False and torch
+    stays unimported in a fresh interpreter; with a node present it is torch's answer, whatever that is."""
+    from castex import device
+
+    if device.no_gpu_device_node():
+        code = "import sys; from castex.device import cuda_available; print(cuda_available(), 'torch' in sys.modules)"
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                              env={**cli_env(), "PYTHONPATH": os.pathsep.join(sys.path)})
+        assert proc.stdout.split() == ["False", "False"], proc.stdout + proc.stderr
+    node = tmp_path / "nvidiactl"
+    node.write_bytes(b"")
+    monkeypatch.setattr(device, "GPU_DEVICE_NODES", (str(node),))
+    assert device.no_gpu_device_node() is False
+    for answer in (True, False):
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: answer)
+        assert device.cuda_available() is answer
+
+
+@pytest.mark.slow
+def test_real_batch_fifo_row_and_ctrl_c(tmp_path, tiny_cache):
+    """A real ``castex batch`` (issue #27), four rows, one asset at a time: a FIFO mtllib fails its own row at
+    once and the library goes on; a small asset finishes; a long one gets Ctrl-C (SIGINT to the process group,
+    as a terminal sends it) during stage I; the last is never reached. Exit 130, ``library.json``/``index.html``
+    list all four (ok / failed / interrupted / interrupted), the stopped asset's manifest says ``interrupted``;
+    the same command again resumes: the finished asset from the cache, the stopped one from its checkpoint."""
+    lib = tmp_path / "in"
+    (lib / "fifo").mkdir(parents=True)
+    w(lib / "fifo" / "m.obj", "mtllib m.mtl\n" + QUAD_OBJ)
+    _fifo(lib / "fifo" / "m.mtl")
+    w(lib / "quad.obj", QUAD_OBJ)
+    short = "stage_1.steps=3; stage_2.enabled=false"
+    manifest = w(lib / "lib.csv", "id,mesh,prompt,overrides\n"
+                                  "fifo,fifo/m.obj,a cow,\n"
+                                  f"done,quad.obj,a cow,{short}\n"
+                                  "long,quad.obj,a cow,stage_1.steps=120; stage_1.checkpoint_every=1; "
+                                  "stage_2.enabled=false\n"
+                                  f"later,quad.obj,a cow,{short}\n")
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(out), "--preset", "smoke",
+            "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "qa.enabled=false"]
+    env = {**cli_env(), "CASTEX_CACHE": str(tiny_cache)}
+    env.pop("PREFECT_API_URL", None)
+    first = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
+    ckpts = out / "long" / "stage_1" / "checkpoints"
+    deadline = time.monotonic() + 1200
+    while not list(ckpts.glob("step_*.json")) and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert first.poll() is None, first.communicate()
+    os.killpg(first.pid, signal.SIGINT)
+    _, stderr = first.communicate(timeout=120)
+    assert first.returncode == 130, stderr[-3000:]
+    assert "Traceback" not in stderr, stderr[-3000:]  # a failed asset is its row's one line, not Prefect's traceback
+    rows = {r["id"]: r for r in json.loads((out / "library.json").read_text())["assets"]}
+    assert {i: r["status"] for i, r in rows.items()} == {"fifo": "failed", "done": "ok", "long": "interrupted",
+                                                          "later": "interrupted"}, rows
+    # opening the FIFO would block for ever; its row took 0.3 s on the quiet machine, 2.0 s at load 15 (the
+    # seconds include the asset's Prefect subflow), so the bar only tells "refused" from "hung"
+    assert "FIFO" in rows["fifo"]["error"] and rows["fifo"]["seconds"] < 20.0, rows["fifo"]
+    assert json.loads((out / "long" / "manifest.json").read_text())["status"] == "interrupted"
+    index = (out / "index.html").read_text()
+    assert all(i in index for i in rows)
+    done_before = max(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.json"))
+
+    rerun = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1500)
+    assert rerun.returncode == 1, rerun.stderr[-3000:]  # the FIFO row still fails: the library says so
+    rows = {r["id"]: r for r in json.loads((out / "library.json").read_text())["assets"]}
+    assert {i: r["status"] for i, r in rows.items()} == {"fifo": "failed", "done": "ok", "long": "ok", "later": "ok"}
+    stages = json.loads((out / "done" / "manifest.json").read_text())["stages"]
+    assert {s["status"] for s in stages.values()} == {"cached"}, stages
+    report = json.loads((out / "long" / "stage_1" / "stage_1.json").read_text())
+    assert report["resumed_from_step"] is not None and report["resumed_from_step"] >= done_before
