@@ -8,7 +8,8 @@ into a temporary folder, replace one exact snippet of one file (the snippet must
 exactly once, so a refactor that moves the code makes the mutant "not applicable" — reported
 as a failure of this script, never silently skipped), run the fast subset with ``pytest -x``
 against the copy and record whether it failed (killed), the first failing test and the time.
-The unmutated copy runs first and must pass, or no kill means anything.
+The unmutated copy runs first and must pass, or no kill means anything. Mutants run two at a
+time (``--jobs``), each selection ordered with the tests that killed earlier mutants first.
 
     python bench/mutants.py                  # all mutants, appends the table to bench/RESULTS.md
     python bench/mutants.py --no-write --only cfg_sign_flipped,uvs_flipped
@@ -23,7 +24,9 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -201,10 +204,38 @@ def apply(mutant: Mutant, root: Path) -> None:
     path.write_text(text.replace(mutant.old, mutant.new))
 
 
-def run_subset(root: Path, subset: list[str], timeout: float) -> tuple[bool, str, float, str]:
-    """(passed, first failing test or '', seconds, output tail) for ``pytest -x`` in ``root``."""
-    env = {**os.environ, "PYTHONPATH": str(root), "PYTHONDONTWRITEBYTECODE": "1"}
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-rf", *subset]
+# pytest plugins of the shared environment that no test here uses: loading them (hypothesis above all)
+# costs ~1.8 CPU-s per pytest start (measured: `pytest --co tests/test_sds.py` 5.2 → 3.4 CPU-s), paid by
+# every one of the ~35 runs below.
+UNUSED_PLUGINS = ("hypothesispytest", "anyio", "benchmark", "huggingface_hub")
+
+# Put the tests that killed earlier mutants first (the usual mutation-testing trick): with `-x` a run ends at
+# its first failure, and most mutants of one module fall to the same few unit identities. Only the order
+# changes; the selection, and so whether a mutant survives, is the same.
+ORDER_PLUGIN = '''
+import os
+
+
+def pytest_collection_modifyitems(session, config, items):
+    first = [n for n in os.environ.get("CASTEX_MUTANT_FIRST", "").split("\\n") if n]
+    rank = {n: i for i, n in enumerate(first)}
+    items[:] = sorted(items, key=lambda item: rank.get(item.nodeid, len(rank)))
+'''
+
+
+def run_subset(root: Path, subset: list[str], timeout: float, first: list[str] = (),
+               plugin_dir: Path | None = None) -> tuple[bool, str, float, str]:
+    """(passed, first failing test or '', seconds, output tail) for ``pytest -x`` in ``root``;
+    ``first``: node ids to run before the others (``plugin_dir`` holds ORDER_PLUGIN)."""
+    path = [str(root)] + ([str(plugin_dir)] if plugin_dir else [])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path), "PYTHONDONTWRITEBYTECODE": "1",
+           "CASTEX_MUTANT_FIRST": "\n".join(first)}
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-rf"]
+    for name in UNUSED_PLUGINS:
+        cmd += ["-p", f"no:{name}"]
+    if plugin_dir:
+        cmd += ["-p", "castex_mutant_order"]
+    cmd += subset
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=timeout)
@@ -216,11 +247,33 @@ def run_subset(root: Path, subset: list[str], timeout: float) -> tuple[bool, str
     return proc.returncode == 0, (failed[0] if failed else ""), seconds, out[-2000:]
 
 
+def run_mutant(m: Mutant, base: Path, tmp: Path, timeout: float, killers: list[str], lock: threading.Lock,
+               plugin_dir: Path) -> tuple[Mutant, str, str, float]:
+    """One mutant in its own copy of ``base`` → (mutant, status, first failing test or error, seconds)."""
+    root = tmp / m.name
+    shutil.copytree(base, root, symlinks=True)
+    try:
+        apply(m, root)
+    except RuntimeError as exc:
+        return m, "NOT APPLICABLE", str(exc), 0.0
+    with lock:
+        first = list(killers)
+    passed, failing, secs, _ = run_subset(root, list(m.tests), timeout, first, plugin_dir)
+    if failing and failing != "(timeout)":
+        with lock:
+            if failing not in killers:
+                killers.insert(0, failing)
+    shutil.rmtree(root, ignore_errors=True)
+    return m, "survived" if passed else "killed", failing, secs
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="", help="comma-separated mutant names (default: all)")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per pytest run")
     ap.add_argument("--no-write", action="store_true", help="do not append to bench/RESULTS.md")
+    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                    help="mutants run at once (default: 2, or 1 on a 1-core machine)")
     args = ap.parse_args(argv)
     chosen = [m for m in MUTANTS if not args.only or m.name in args.only.split(",")]
     t_start = time.perf_counter()
@@ -234,22 +287,24 @@ def main(argv: list[str] | None = None) -> int:
         if not passed:
             print(tail)
             return 2
-        for m in chosen:
-            root = Path(tmp) / m.name
-            shutil.copytree(base, root, symlinks=True)
-            try:
-                apply(m, root)
-            except RuntimeError as exc:
-                rows.append((m, "NOT APPLICABLE", str(exc), 0.0))
-                ok = False
-                print(exc, flush=True)
-                continue
-            passed, first, secs, _ = run_subset(root, list(m.tests), args.timeout)
-            status = "survived" if passed else "killed"
-            ok &= not passed
-            rows.append((m, status, first, secs))
-            print(f"{m.name:<36} {status:<8} {secs:6.1f} s  {first}", flush=True)
-            shutil.rmtree(root, ignore_errors=True)
+        plugin_dir = Path(tmp) / "plugin"
+        plugin_dir.mkdir()
+        (plugin_dir / "castex_mutant_order.py").write_text(ORDER_PLUGIN)
+        killers: list[str] = []
+        lock = threading.Lock()
+        # the mutants are independent copies: run --jobs of them at once (their pytest runs wait on
+        # imports and single-threaded Python much of the time, so 2 share 2 cores well)
+        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+            futures = [pool.submit(run_mutant, m, base, Path(tmp), args.timeout, killers, lock, plugin_dir)
+                       for m in chosen]
+            for future in as_completed(futures):
+                m, status, first, secs = future.result()
+                ok &= status == "killed"
+                if status == "NOT APPLICABLE":
+                    print(first, flush=True)
+                else:
+                    print(f"{m.name:<36} {status:<8} {secs:6.1f} s  {first}", flush=True)
+            rows = [f.result() for f in futures]  # table in MUTANTS order
     load_after = Path("/proc/loadavg").read_text().split()[:3]
     lines = ["", "## Mutants (bench/mutants.py)", "",
              f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; command: `python bench/mutants.py"
