@@ -19,8 +19,12 @@ demo:
 	$(PYTHON) -m castex.cli texture examples/spot/spot.obj "a cow" -o runs/spot-smoke --preset smoke
 	@echo "open runs/spot-smoke/report.html"
 
+# Two pytest-xdist workers (tests/conftest.py keeps the tests that share a module's or the session's
+# fixture on one worker): much of the suite waits on castex subprocesses, Prefect servers and Blender.
+# PYTEST_WORKERS=0 runs it in one process.
+PYTEST_WORKERS ?= 2
 test: setup
-	$(PYTHON) -m pytest -q --require-tools
+	$(PYTHON) -m pytest -q --require-tools -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 
 # The Blender extension zip (dist/castex_blender-<version>.zip; docs/blender.md).
 blender-addon:

@@ -17,6 +17,16 @@ import pytest
 # Prefect reads its settings when first imported: give the whole test session one
 # private, throw-away Prefect home (ephemeral API + SQLite) before anything imports it.
 os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="castex-test-prefect-"))
+# Under pytest-xdist (`make test` runs 2 workers) each worker is a session of its own and inherits the
+# controller's environment: it gets a Prefect home of its own too (its own SQLite database, which two
+# sessions' servers would otherwise write at once), unless the user exported PREFECT_HOME.
+_XDIST_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+if os.environ.get("CASTEX_TEST_PREFECT_HOME") is None:
+    os.environ["CASTEX_TEST_PREFECT_HOME"] = os.environ["PREFECT_HOME"]  # the home the controller chose
+if _XDIST_WORKER and os.environ["PREFECT_HOME"] == os.environ["CASTEX_TEST_PREFECT_HOME"] \
+        and Path(os.environ["PREFECT_HOME"]).name.startswith("castex-test-prefect-"):
+    os.environ["PREFECT_HOME"] = tempfile.mkdtemp(prefix=f"castex-test-prefect-{_XDIST_WORKER}-")
+    os.environ["CASTEX_TEST_PREFECT_HOME"] = os.environ["PREFECT_HOME"]
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
@@ -119,6 +129,67 @@ _REQUIRE_TOOLS = [False]
 
 def pytest_configure(config) -> None:
     _REQUIRE_TOOLS[0] = bool(config.getoption("--require-tools"))
+
+
+# --- pytest-xdist: which tests must share a worker (`make test`: -n 2 --dist loadgroup) -------------
+# A fixture wider than a function is computed once per worker, so the tests using one (a module's smoke
+# run, export_runs, the session's Prefect server) go to one worker, in their file order. A file's tests
+# stay together on one worker, except in XDIST_SPLIT_FILES (long end-to-end tests, each on its own
+# tmp_path and fixtures, checked to not depend on one another): there each test (or fixture group) goes
+# wherever a worker is free. Cheap session fixtures (paths, a mesh in memory, the tiny models) may be
+# built once per worker instead.
+CHEAP_SHARED_FIXTURES = {"data_dir", "spot_obj", "bob_obj", "blub_obj", "sky_hdr", "objaverse_subset_csv",
+                         "uv_sphere", "node_js_dir", "gltf_validate", "bpy_python", "tiny_cache"}
+XDIST_SPLIT_FILES = {"test_flows.py", "test_gpu_check.py", "test_prefect_dask.py", "test_recovery.py",
+                     "test_api.py", "test_guidance_gmm.py", "test_memory.py"}
+# handed out first, in this order (the slowest of the last whole-suite --durations): the longest jobs
+# first keeps the two workers finishing together. Only an order: a file missing here just runs later.
+XDIST_SLOW_FIRST = ("test_mutants.py", "test_recovery.py", "test_gpu_check.py", "test_prefect_dask.py",
+                    "test_flows.py", "test_blender_addon.py", "test_prefect_server.py", "test_bad_input.py",
+                    "test_roundtrip_corpus.py", "test_prefect_package.py")
+
+
+def _xdist_groups(items) -> list[str]:
+    """One group name per item (union-find: a file's tests, and the users of one fixture instance)."""
+    parent: dict[str, str] = {}
+
+    def find(x: str) -> str:
+        while parent.setdefault(x, x) != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    keys = []
+    for item in items:
+        key = "test:" + item.nodeid
+        find(key)
+        if item.path.name not in XDIST_SPLIT_FILES:
+            parent[find(key)] = find(f"file:{item.path}")
+        info = getattr(item, "_fixtureinfo", None)
+        for name, defs in (info.name2fixturedefs.items() if info else ()):
+            fixturedef = defs[-1]
+            if fixturedef.scope == "function" or not fixturedef.baseid or name in CHEAP_SHARED_FIXTURES:
+                continue  # per test, or pytest's / a plugin's own (tmp_path_factory, ...), or cheap
+            where = item.path if fixturedef.scope in ("module", "class") else ""
+            parent[find(key)] = find(f"fixture:{name}@{where}")
+        keys.append(key)
+    return [find(k) for k in keys]
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Under xdist: mark each test's group and hand out the slow groups first; the order of the tests
+    within a group is unchanged (and nothing changes without xdist)."""
+    if not _XDIST_WORKER:
+        return
+    groups = _xdist_groups(items)
+    rank: dict[str, tuple[int, int]] = {}
+    for item, group in zip(items, groups):
+        file_rank = XDIST_SLOW_FIRST.index(item.path.name) if item.path.name in XDIST_SLOW_FIRST else len(XDIST_SLOW_FIRST)
+        slow = 0 if item.get_closest_marker("slow") else 1
+        rank[group] = min(rank.get(group, (file_rank, slow)), (file_rank, slow))
+        item.add_marker(pytest.mark.xdist_group(group))
+    order = {id(item): (*rank[group], i) for i, (item, group) in enumerate(zip(items, groups))}
+    items.sort(key=lambda item: order[id(item)])
 
 
 def _skip_reason(report) -> str:
