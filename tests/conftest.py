@@ -21,15 +21,12 @@ os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="castex-test-prefe
 # controller's environment: it gets a Prefect home of its own too (its own SQLite database, which two
 # sessions' servers would otherwise write at once), unless the user exported PREFECT_HOME.
 _XDIST_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
-if os.environ.get("CASTEX_TEST_PREFECT_HOME") is None:
-    os.environ["CASTEX_TEST_PREFECT_HOME"] = os.environ["PREFECT_HOME"]  # the home the controller chose
-if _XDIST_WORKER and os.environ["PREFECT_HOME"] == os.environ["CASTEX_TEST_PREFECT_HOME"] \
+if not _XDIST_WORKER:
+    os.environ.setdefault("CASTEX_TEST_PREFECT_HOME", os.environ["PREFECT_HOME"])  # the home the controller chose
+elif os.environ["PREFECT_HOME"] == os.environ.get("CASTEX_TEST_PREFECT_HOME") \
         and Path(os.environ["PREFECT_HOME"]).name.startswith("castex-test-prefect-"):
     os.environ["PREFECT_HOME"] = tempfile.mkdtemp(prefix=f"castex-test-prefect-{_XDIST_WORKER}-")
-    os.environ["CASTEX_TEST_PREFECT_HOME"] = os.environ["PREFECT_HOME"]
-os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
-os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+    os.environ["CASTEX_TEST_PREFECT_HOME"] = ""  # a pytest that this worker's tests start keeps this home
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DATA_DIR = REPO_ROOT / "tests" / "data"
@@ -179,7 +176,7 @@ def _xdist_groups(items) -> list[str]:
 def pytest_collection_modifyitems(config, items) -> None:
     """Under xdist: mark each test's group and hand out the slow groups first; the order of the tests
     within a group is unchanged (and nothing changes without xdist)."""
-    if not _XDIST_WORKER:
+    if not hasattr(config, "workerinput"):  # not an xdist worker (a pytest a test starts inherits the env var)
         return
     groups = _xdist_groups(items)
     rank: dict[str, tuple[int, int]] = {}
