@@ -143,7 +143,7 @@ XDIST_SPLIT_FILES = {"test_flows.py", "test_gpu_check.py", "test_prefect_dask.py
 # first keeps the two workers finishing together. Only an order: a file missing here just runs later.
 XDIST_SLOW_FIRST = ("test_mutants.py", "test_recovery.py", "test_gpu_check.py", "test_prefect_dask.py",
                     "test_flows.py", "test_blender_addon.py", "test_prefect_server.py", "test_bad_input.py",
-                    "test_roundtrip_corpus.py", "test_prefect_package.py")
+                    "test_roundtrip_corpus.py", "test_prefect_package.py", "test_dag.py")
 
 
 def _xdist_groups(items) -> list[str]:
