@@ -318,11 +318,22 @@ def _stored(out_dir: Path, path: Path) -> str:
     return path.relative_to(out_dir.resolve()).as_posix() if path.is_relative_to(out_dir.resolve()) else str(path)
 
 
-def write_record(out_dir: Path, stage: str, key: str, outputs: dict[str, str]) -> None:
+def write_record(out_dir: Path, stage: str, key: str, outputs: dict[str, str], seconds: float | None = None) -> None:
+    """Record a finished run of ``stage``; ``seconds``: what producing these outputs cost (kept for the
+    cached reruns that reuse them: a cache hit's own seconds are only the lookup, issue #26)."""
     write_json_atomic(record_path(out_dir, stage), {
-        "stage": stage, "key": key,
+        "stage": stage, "key": key, "seconds": seconds,
         "outputs": {n: {"path": _stored(out_dir, Path(p)), "id": output_identity(Path(p))} for n, p in outputs.items()},
     })
+
+
+def record_seconds(out_dir: Path, stage: str) -> float | None:
+    """The seconds the run that wrote ``stage``'s record spent producing its outputs; None if unknown."""
+    try:
+        secs = json.loads(record_path(Path(out_dir), stage).read_text(encoding="utf-8")).get("seconds")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return float(secs) if isinstance(secs, (int, float)) and not isinstance(secs, bool) else None
 
 
 def read_record(out_dir: Path, stage: str, key: str) -> dict[str, str] | None:

@@ -363,7 +363,9 @@ def batch(
                                                      "export_profile": export_profile}))
     for row in summary.assets:
         colour = typer.colors.GREEN if row["status"] == "ok" else typer.colors.RED
-        typer.secho(f"{row['status']:>6}  {row['id']:<24} {row['seconds']:8.1f} s  {row['output']}", fg=colour)
+        cost = row.get("cost_seconds")  # what the result cost; differs from this run's seconds when cached
+        cost_text = f" (cost {cost:.1f} s)" if isinstance(cost, (int, float)) and abs(cost - row["seconds"]) >= 0.05 else ""
+        typer.secho(f"{row['status']:>6}  {row['id']:<24} {row['seconds']:8.1f} s{cost_text}  {row['output']}", fg=colour)
         if row["error"]:
             typer.echo("        " + row["error"].strip().splitlines()[0])
     typer.echo(f"{summary.ok} ok, {summary.failed} failed; index: {summary.index}")

@@ -274,6 +274,7 @@ def optimize_textures(
     resume: bool = True,
     progress: bool = True,
     stage_name: str = "stage",
+    progress_label: str | None = None,
 ) -> OptimizationResult:
     """Optimize ``init_maps`` with SDS; checkpoint and preview into ``stage_dir``.
 
@@ -336,7 +337,7 @@ def optimize_textures(
     fixed_views = preview_views(cfg.preview_views, render_cfg).to(device)
     preview_res = max(cfg.resolution, 128)
     t0 = time.perf_counter()
-    bar = progress_bar(cfg.steps, stage_name, initial=start, enabled=progress)
+    bar = progress_bar(cfg.steps, progress_label or stage_name, initial=start, enabled=progress)
     progress_log = ProgressLog(log, stage_name, cfg.steps, start)  # every 10 % / 30 s, for the Prefect UI
 
     def save_checkpoint(done: int) -> Path:

@@ -29,7 +29,7 @@ HOME_ENV = "CASTEX_PREFECT_HOME"
 # Defaults only: a value the user exports wins (os.environ.setdefault).
 DEFAULTS = {
     "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-    "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "90",
+    "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "300",  # as castex's own (castex_flows.server)
     "PREFECT_RESULTS_PERSIST_BY_DEFAULT": "true",
     # castex's stdlib loggers also go to the API (run logs in the UI); flows attach it themselves too (castex_flows.runs.ensure_castex_logs)
     "PREFECT_LOGGING_EXTRA_LOGGERS": "castex",
@@ -51,8 +51,37 @@ def prefect_settings():
     return Settings()
 
 
+def _sources_may_name_api(cwd: Path | None = None) -> bool:
+    """False only when none of the sources Prefect reads could name an API: no ``PREFECT_PROFILE`` /
+    ``PREFECT_PROFILES_PATH`` in the environment, no ``./.env`` with a ``PREFECT_`` line, no
+    ``./prefect.toml``, no ``[tool.prefect]`` in ``./pyproject.toml``, and no user ``profiles.toml``
+    (Prefect's built-in profiles are used then, whose default, ``ephemeral``, names none). Then the answer
+    is known without importing Prefect (~2.2 s CPU: ``castex doctor`` asks on every call); in every other
+    case Prefect itself is asked, so its own resolution still decides."""
+    import tomllib
+
+    cwd = Path.cwd() if cwd is None else cwd
+    if os.environ.get("PREFECT_PROFILE") or os.environ.get("PREFECT_PROFILES_PATH") or (cwd / "prefect.toml").exists():
+        return True
+    home = Path(os.environ.get("PREFECT_HOME") or Path.home() / ".prefect").expanduser()
+    if (home / "profiles.toml").exists():
+        return True
+    try:
+        if (cwd / ".env").exists() and "PREFECT_" in (cwd / ".env").read_text(encoding="utf-8", errors="replace"):
+            return True
+        if (cwd / "pyproject.toml").exists():
+            return "prefect" in tomllib.loads((cwd / "pyproject.toml").read_text(encoding="utf-8")).get("tool", {})
+    except (OSError, tomllib.TOMLDecodeError, AttributeError):
+        return True  # unreadable here: let Prefect say what it makes of it
+    return False
+
+
 def configured_api() -> tuple[str | None, str]:
     """``(api_url, where it came from)`` from Prefect's own settings, or ``(None, "")``."""
+    if os.environ.get("PREFECT_API_URL"):  # the environment wins over every other source (Prefect's order)
+        return os.environ["PREFECT_API_URL"], "environment (PREFECT_API_URL)"
+    if not _sources_may_name_api():
+        return None, ""
     settings = prefect_settings()
     url = settings.api.url
     if not url:

@@ -35,7 +35,8 @@ from castex import manifest as castex_manifest
 from castex.config import load_config
 from castex import interrupt
 from castex.errors import CastexError, Interrupted
-from castex.export.manifest import mark_status
+from castex.export.manifest import mark_status, timing
+from castex.export.manifest import read_manifest as read_run_manifest
 from castex.io import write_json_atomic
 from castex.qa import FLAGS as QA_FLAGS
 
@@ -109,11 +110,22 @@ def texture_one_asset(asset: dict, preset: str, overrides: list[str], library_di
 
     row = {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": status,
            "qa": read_flags(out) if status == "ok" else None,
-           "seconds": round(time.perf_counter() - started, 2), "output": str(out), "error": error or "",
+           "seconds": round(time.perf_counter() - started, 2), "cost_seconds": result_cost(out),
+           "output": str(out), "error": error or "",
            "worker": runs.worker_identity(), "report": str(report) if status == "ok" and report.is_file() else ""}
     if status != "ok":
         raise AssetFailed(row)
     return row
+
+
+def result_cost(out: Path) -> float | None:
+    """What the asset's result cost (its manifest's ``timing.cost_s``: a cached rerun keeps the seconds of
+    the run that produced each stage, issue #26), where ``seconds`` is this run's wall time; None if unknown."""
+    try:
+        doc = read_run_manifest(out) or {}
+        return timing(doc.get("stages") or {})["cost_s"]
+    except (OSError, ValueError, AttributeError, TypeError):
+        return None
 
 
 def asset_row(future: Any, asset: dict, library_dir: Path) -> dict:
@@ -272,7 +284,8 @@ def _library_flow(manifest: str, out: str, preset: str = "paper", overrides: lis
         review.mark_rerun(manifest, assets, rerun_ids)
     create_table_artifact(
         key=runs.artifact_key(Path(manifest).stem, "library"),
-        table=[{"id": r["id"], "status": r["status"], "seconds": r["seconds"], "worker": r["worker"],
+        table=[{"id": r["id"], "status": r["status"], "seconds": r["seconds"], "cost_seconds": r.get("cost_seconds"),
+                "worker": r["worker"],
                 "report": r["report"],  # a path on the worker's machine: a file:// link opens nothing in a remote UI
                 **{f"qa_{k}": (r.get("qa") or {}).get(k, "") for k in ("overall", *QA_FLAGS)},
                 "error": (r["error"] or "").strip().splitlines()[0][:200] if r["error"] else ""} for r in rows],

@@ -101,9 +101,11 @@ def asset_summary_markdown(asset_id: str, out_dir: Path, stages: dict[str, dict]
     from castex.qa import flags_markdown, read_flags
 
     lines += flags_markdown(read_flags(out_dir))
-    lines += ["| stage | status | seconds | worker |", "|---|---|---|---|"]
+    lines += ["| stage | status | seconds (this run) | seconds (cost of the result) | worker |", "|---|---|---|---|---|"]
     for name, s in stages.items():
-        lines.append(f"| {name} | {s.get('status', '')} | {float(s.get('seconds') or 0):.1f} | {s.get('worker', '')} |")
+        cost = s.get("cost_seconds")
+        lines.append(f"| {name} | {s.get('status', '')} | {float(s.get('seconds') or 0):.1f} | "
+                     f"{'' if cost is None else f'{float(cost):.1f}'} | {s.get('worker', '')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -30,7 +30,9 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
-STARTUP_TIMEOUT_S = float(os.environ.get("CASTEX_PREFECT_STARTUP_TIMEOUT_S", "90"))
+# A cold start takes seconds on an idle machine but was measured over 90 s on the shared 2-core test box at
+# load ~20 (the old default): 300 s, and the error names the variable and the server's log.
+STARTUP_TIMEOUT_S = float(os.environ.get("CASTEX_PREFECT_STARTUP_TIMEOUT_S", "300"))
 PR_SET_PDEATHSIG = 1
 
 _server: dict = {}  # {"process": Popen, "url": str, "home": Path}
@@ -93,7 +95,8 @@ def start_embedded_server(home: Path) -> str:
     from castex.errors import CastexError
 
     raise CastexError(f"the embedded Prefect server did not start within {STARTUP_TIMEOUT_S:.0f} s", path=home / "server.log",
-                      hint="see that log; or point PREFECT_API_URL at a running Prefect server")
+                      hint="see that log; on a busy machine raise CASTEX_PREFECT_STARTUP_TIMEOUT_S; "
+                           "or point PREFECT_API_URL at a running Prefect server")
 
 
 def _terminate(process: subprocess.Popen, grace_s: float = 1.0) -> None:
@@ -108,11 +111,32 @@ def _terminate(process: subprocess.Popen, grace_s: float = 1.0) -> None:
             process.wait()
 
 
+def _drain_prefect_queues(timeout_s: float = 10.0) -> None:
+    """Send what Prefect still queues for the API (log records, events) while the server still runs.
+
+    Prefect drains these queues from ``threading``'s exit hook, which a normal interpreter exit runs
+    before ``atexit``; but ``castex.cli.main`` runs ``atexit`` itself and leaves with ``os._exit``, and
+    ``logging.shutdown`` (an earlier ``atexit`` handler, so it runs after this one) then flushed the
+    records to a stopped server: ``--- Error logging to API --- All connection attempts failed`` at
+    the end of a failed batch. Only the workers this process already imported are drained.
+    """
+    for module, name in (("prefect.logging.handlers", "APILogWorker"), ("prefect.events.worker", "EventsWorker")):
+        worker = getattr(sys.modules.get(module), name, None)
+        if worker is None:
+            continue
+        try:
+            worker.drain_all(timeout=timeout_s)
+        except Exception:  # noqa: BLE001 - an exit path: a queue that cannot drain must not block the stop
+            pass
+
+
 def stop_embedded_server() -> None:
-    """Stop the server this process started (no-op if none)."""
+    """Stop the server this process started (no-op if none), after Prefect's queued logs and events reached it."""
     process = _server.pop("process", None)
     _server.clear()
     if process is not None:
+        if process.poll() is None:
+            _drain_prefect_queues()
         _terminate(process)
 
 

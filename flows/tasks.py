@@ -34,7 +34,7 @@ from prefect.cache_policies import NO_CACHE
 from prefect.states import Completed
 from prefect.tasks import exponential_backoff
 
-from castex.cache import read_record, record_path, write_record
+from castex.cache import read_record, record_path, record_seconds, write_record
 from castex.config import CastexConfig
 from castex.errors import CastexError
 from castex.stages import dag
@@ -95,7 +95,10 @@ def run_stage(stage: str, asset_id: str, static_key: str, sources: dict[str, str
 
     ``upstream``: ``{stage name: that node's result}`` for every node it reads from (the flow passes
     their futures; Prefect hands the results). ``run_files``: the user's files (``run.<name>``).
-    → ``{"outputs": {name: path}, "key": key, "seconds": s}``; a cache hit is a Completed state named ``Cached``.
+    → ``{"outputs": {name: path}, "key": key, "seconds": s, "cost_seconds": c}``; a cache hit is a Completed
+    state named ``Cached``. ``seconds``: this run's time in the stage (a cache hit: the lookup);
+    ``cost_seconds``: what producing the outputs cost (a cache hit: the recorded seconds of the run that
+    produced them, None when that record predates them).
     """
     started = time.perf_counter()
     decl = dag.STAGES[stage]
@@ -104,7 +107,8 @@ def run_stage(stage: str, asset_id: str, static_key: str, sources: dict[str, str
     out = Path(out_dir)
     if resume and (outputs := read_record(out, stage, key)) is not None:
         return Completed(name="Cached", message=f"{stage}: unchanged (key {key[:12]})",
-                         data={"outputs": outputs, "key": key, "seconds": round(time.perf_counter() - started, 3)})
+                         data={"outputs": outputs, "key": key, "seconds": round(time.perf_counter() - started, 3),
+                               "cost_seconds": record_seconds(out, stage)})
     record_path(out, stage).unlink(missing_ok=True)  # not finished until the stage returns
     full = CastexConfig.model_validate(config)
     impl = dag.implementation(decl, full)
@@ -117,8 +121,9 @@ def run_stage(stage: str, asset_id: str, static_key: str, sources: dict[str, str
     if missing:
         raise CastexError(f"stage {stage} (impl {dag.impl_name(decl, full)}) did not return {', '.join(missing)}",
                           hint="a stage implementation returns {output name: path} for every declared output")
-    write_record(out, stage, key, outputs)
-    return {"outputs": outputs, "key": key, "seconds": round(time.perf_counter() - started, 3)}
+    seconds = round(time.perf_counter() - started, 3)
+    write_record(out, stage, key, outputs, seconds=seconds)
+    return {"outputs": outputs, "key": key, "seconds": seconds, "cost_seconds": seconds}
 
 
 def stage_inputs(stage: str, sources: dict[str, str], upstream: dict[str, Any],

@@ -37,7 +37,7 @@ from prefect.futures import as_completed
 from prefect.states import Cancelled, Failed
 
 from castex.config import CastexConfig, load_config
-from castex.errors import CastexError, Interrupted
+from castex.errors import CastexError, Interrupted, StageError
 from castex.io import write_text_atomic
 from castex.stages import dag
 
@@ -58,13 +58,15 @@ class StageRecorder:
 
     def finished(self, name: str, state: Any, result: dict) -> None:
         self.stages[name] = {"status": "cached" if state.name == "Cached" else "completed",
-                             "seconds": result.get("seconds", 0.0), "state": state.name, "key": result["key"],
+                             "seconds": result.get("seconds", 0.0), "cost_seconds": result.get("cost_seconds"),
+                             "state": state.name, "key": result["key"],
                              "outputs": result["outputs"], **runs.stage_provenance(result["outputs"])}
         if self.progress_id is not None:
             update_progress_artifact(self.progress_id, progress=100.0 * len(self.stages) / self.total)
 
     def failed(self, name: str, state: Any, seconds: float, exc: BaseException) -> None:
-        self.stages[name] = {"status": "failed", "seconds": seconds, "state": state.name, "error": str(exc)}
+        self.stages[name] = {"status": "failed", "seconds": seconds, "cost_seconds": seconds, "state": state.name,
+                             "error": str(exc)}
 
 
 def run_pipeline(pipeline: str, cfg: CastexConfig, out_dir: Path, run_files: dict[str, Path], prompt: str,
@@ -91,13 +93,14 @@ def run_pipeline(pipeline: str, cfg: CastexConfig, out_dir: Path, run_files: dic
                 params=params, resume=resume)
     errors: dict[str, BaseException] = {}
     names = {future.task_run_id: name for name, future in futures.items()}
+    timeouts = cfg.orchestration.stage_timeout_s
     try:
-        _collect(futures, names, rec, errors, started)
+        _collect(futures, names, rec, errors, started, timeouts)
     except KeyboardInterrupt:
         # castex.interrupt's grace timer woke this (main) thread; the stages run in worker threads and
         # stop at their next step boundary (the stop flag stays set until this flow returns), so wait
         # for them: the process must not exit while a stage thread still writes. A second signal ends it.
-        _collect(futures, names, rec, errors, started)
+        _collect(futures, names, rec, errors, started, timeouts)
     rec.stages = {name: rec.stages[name] for name in futures if name in rec.stages}  # pipeline order, not finish order
     if errors:
         exc = errors[next(n for n in futures if n in errors)]  # the first failed node in pipeline order
@@ -110,7 +113,7 @@ def run_pipeline(pipeline: str, cfg: CastexConfig, out_dir: Path, run_files: dic
 
 
 def _collect(futures: dict[str, Any], names: dict[Any, str], rec: StageRecorder, errors: dict[str, BaseException],
-             started: float) -> None:
+             started: float, timeouts: dict[str, float] | None = None) -> None:
     """Record each node as it finishes (its result, or its exception in ``errors``)."""
     for future in as_completed(list(futures.values())):
         name, state = names[future.task_run_id], future.state
@@ -121,8 +124,19 @@ def _collect(futures: dict[str, Any], names: dict[Any, str], rec: StageRecorder,
                 future.result()
                 raise CastexError(f"stage {name} ended {state.name}")
             except BaseException as exc:  # noqa: BLE001 - the stage's own exception, re-raised below
+                if state.name == "TimedOut" and name in (timeouts or {}):
+                    exc = timed_out(name, timeouts[name])
                 rec.failed(name, state, round(time.perf_counter() - started, 3), exc)
                 errors[name] = exc
+
+
+def timed_out(stage: str, limit_s: float) -> StageError:
+    """The one line of a stage Prefect stopped at its ``timeout_seconds`` (Prefect says only "timed out").
+
+    The stage's finished-markers (its report, record and outputs) are written only when it returns, so
+    nothing of it looks finished; its periodic checkpoints (``checkpoint_every``) are kept for the rerun."""
+    return StageError(f"stage {stage} ran past its timeout of {limit_s:g} s; raise it and run again "
+                      f"(the stage resumes from its last checkpoint)", setting=f"orchestration.stage_timeout_s.{stage}")
         # else: not run because an upstream node failed (Prefect's NotReady); the manifest leaves it out
 
 

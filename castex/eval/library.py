@@ -30,6 +30,7 @@ import yaml
 
 from ..config import EvalConfig
 from ..errors import InputError
+from ..export.manifest import timing
 from ..io import read_json, write_json_atomic
 from ..stages import evaluate
 from .metrics import IMAGE_SUFFIXES, build_extractor, features_of_files, fid_kid_from_features
@@ -62,17 +63,16 @@ def find_run_assets(path: Path) -> list[Asset]:
 
 
 def runtime_seconds(run_dir: Path) -> float | None:
-    """Seconds the run spent in its stages (``manifest.json``), ``evaluate`` excluded; None if unknown."""
+    """What the run's result cost in its stages (``manifest.json``: each stage's cost of the result, so a
+    cached rerun still counts the seconds of the run that produced it), ``evaluate`` excluded; None if unknown."""
     path = Path(run_dir) / "manifest.json"
     if not path.is_file():
         return None
     try:
         stages = read_json(path).get("stages") or {}
-        secs = [float(s["seconds"]) for name, s in stages.items()
-                if name != "evaluate" and isinstance(s, dict) and s.get("seconds") is not None]
+        return timing(stages, exclude=("evaluate",))["cost_s"]
     except (ValueError, TypeError, KeyError, AttributeError):
         return None
-    return sum(secs) if secs else None
 
 
 def run_size(run_dir: Path) -> str:

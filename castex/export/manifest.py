@@ -19,7 +19,8 @@ signal stops it)::
                   "light": {"envmap": "builtin:mud_road_puresky", "name": "mud_road_puresky_1k",
                             "scale": 2.0, "path": ..., "sha256": ..., "bytes": ...}},
       "config":  {...},                   # the resolved config
-      "stages":  {"load": {"status": "completed", "seconds": 0.4, ...}, ...},
+      "stages":  {"load": {"status": "completed", "seconds": 0.4, "cost_seconds": 0.4, ...}, ...},
+      "timing":  {"this_run_s": 12.3, "cost_s": 12.3},   # sums over the stages
       "outputs": {"glb": {"path": "asset.glb", "sha256": ..., "bytes": ...}, ...},
       "metrics": {...} | null
     }
@@ -27,7 +28,11 @@ signal stops it)::
 Every value has its JSON type (numbers are numbers, booleans booleans, a missing
 value ``null``), never a string spelling one: tests walk the manifests of real runs
 for stringified values. ``stages.<stage>.seconds`` is the stage's wall time as the
-flow measured it (a cached stage: the cache lookup). The light is the one
+flow measured it in *this run* (a cached stage: the cache lookup); ``cost_seconds`` is the
+*cost of the result*: the seconds of the run that produced the stage's outputs (kept in its
+stage record, so a fully cached rerun still shows what the work cost; null if unknown).
+``timing`` sums both over the stages; reports, the library index and ``castex eval``'s runtime
+use the cost (:func:`stage_cost`). The light is the one
 ``config.render.envmap`` names; the procedural studio has ``"path": null,
 "sha256": null`` (it is code, covered by the stage's key).
 
@@ -99,6 +104,25 @@ def _input_record(name: str, value: Any, run_dir: Path) -> dict[str, Any]:
     raise TypeError(f"manifest input {name!r}: expected a path or a record, got {type(value).__name__}")
 
 
+def stage_cost(info: Any) -> float | None:
+    """The cost of one stage's result in seconds: its ``cost_seconds`` (None: unknown, e.g. a cache hit on
+    a record written before records kept seconds; never the lookup time), else (a manifest written before
+    the field existed) its ``seconds``."""
+    if not isinstance(info, dict):
+        return None
+    value = info["cost_seconds"] if "cost_seconds" in info else info.get("seconds")
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
+def timing(stages: dict[str, Any], exclude: tuple[str, ...] = ()) -> dict[str, float | None]:
+    """``{"this_run_s", "cost_s"}``: this run's stage seconds and the cost of the result, summed over the
+    stages not in ``exclude`` (None when no stage has a number)."""
+    picked = [s for n, s in stages.items() if n not in exclude and isinstance(s, dict)]
+    run = [float(s["seconds"]) for s in picked if isinstance(s.get("seconds"), (int, float))]
+    cost = [c for c in (stage_cost(s) for s in picked) if c is not None]
+    return {"this_run_s": round(sum(run), 3) if run else None, "cost_s": round(sum(cost), 3) if cost else None}
+
+
 def write_manifest(
     run_dir: Path,
     *,
@@ -144,6 +168,7 @@ def write_manifest(
         "inputs": recorded,
         "config": config,
         "stages": stages,
+        "timing": timing(stages),
         "outputs": {k: file_record(v, run_dir) for k, v in outputs.items()},
         "metrics": metrics,
     }

@@ -28,7 +28,7 @@ import jinja2
 
 from .. import __version__
 from ..io import read_json, write_bytes_atomic, write_text_atomic
-from .manifest import MANIFEST_NAME
+from .manifest import MANIFEST_NAME, stage_cost, timing
 
 TEMPLATES = Path(__file__).parent / "templates"
 VENDOR = Path(__file__).parent / "vendor"
@@ -90,10 +90,14 @@ def _stage_rows(stages: dict[str, Any]) -> list[dict[str, Any]]:
     for name, info in stages.items():
         info = info if isinstance(info, dict) else {"status": info}
         status = str(info.get("status", ""))
-        secs = info.get("seconds", info.get("duration_s"))
+        # the cost of the result (a cached stage: the seconds of the run that produced it, issue #26)
+        secs = stage_cost(info)
+        secs = info.get("duration_s") if secs is None else secs
         notes = ", ".join(f"{k}={_fmt(v)}" for k, v in info.items()
-                          if k not in ("status", "seconds", "duration_s", "error", "key")
+                          if k not in ("status", "seconds", "cost_seconds", "duration_s", "error", "key")
                           and not isinstance(v, (dict, list)))
+        if isinstance(info.get("seconds"), (int, float)) and info.get("seconds") != secs:
+            notes = ", ".join(filter(None, [f"this run {_fmt(info['seconds'])} s", notes]))
         css = "ok" if status in ("ok", "cached", "completed", "done") else "failed" if status == "failed" else ""
         rows.append({"name": name, "status": status, "seconds": _fmt(secs), "notes": notes, "css": css,
                      "value": float(secs) if isinstance(secs, (int, float)) else 0.0,
@@ -261,8 +265,8 @@ def report_context(run_dir: Path) -> dict[str, Any]:
         "maps": _map_rows(run_dir, export, outputs),
         "contact_sheet": outputs.get("contact_sheet"), "turntable": outputs.get("turntable"),
         "stages": _stage_rows(stages),
-        "total_seconds": _fmt(float(sum(float(s["seconds"]) for s in stages.values() if isinstance(s, dict)
-                                        and isinstance(s.get("seconds"), (int, float))))) if stages else None,
+        "total_seconds": _fmt(timing(stages)["cost_s"] or 0.0) if stages else None,  # the cost of the result
+        "total_this_run": _fmt(timing(stages)["this_run_s"] or 0.0) if stages else None,
         "optimization": optimization_stages(run_dir, stages),
         "metrics": [(k, _fmt(v)) for k, v in (manifest.get("metrics") or {}).items()],
         "export": export,
@@ -375,7 +379,7 @@ def write_library_index(library_dir: Path, assets: list[dict], decisions: dict[s
         firsts = [m["path"] for m in _map_rows(run, _read(run / "export.json"), outs)][:1] if outs else []
         thumb = next((run / r for r in [outs[k] for k in ("turntable", "contact_sheet") if k in outs] + firsts), None)
         glb = run / outs["glb"] if "glb" in outs else None
-        secs = a.get("seconds")
+        secs = a.get("cost_seconds", a.get("seconds"))  # the cost of the result, not a cached rerun's lookup
         rows.append({
             "name": str(a.get("name") or a.get("id") or (run.name if run else "?")),
             "prompt": str(a.get("prompt") or ""),

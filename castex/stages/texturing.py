@@ -178,8 +178,10 @@ def run_optimization_stage(
     resume: bool = True,
     progress: bool = True,
     run_key: str | None = None,
+    asset: str | None = None,
 ) -> dict[str, str]:
-    """Shared body of stage I / stage II / refine: writes ``<stage>/maps.pt`` and ``<stage>/<stage>.json``."""
+    """Shared body of stage I / stage II / refine: writes ``<stage>/maps.pt`` and ``<stage>/<stage>.json``.
+    ``asset``: the asset's id, named by the progress bar (``cow · stage_1``)."""
     from ..guidance.base import PromptEmbeddings
     from ..materials import strip_mesh
     from ..render import Renderer
@@ -207,6 +209,7 @@ def run_optimization_stage(
         renderer=renderer, guidance=guidance, embeddings=emb, init_maps=init_maps, cfg=opt_cfg,
         render_cfg=cfg.render, stage_dir=stage_dir, seed=seed, run_key=run_key,
         condition_maps=condition_maps, resume=resume, progress=progress, stage_name=stage_name,
+        progress_label=f"{asset} · {stage_name}" if asset else stage_name,
     )
     maps_path = _with_frozen_pixels(result.maps, init_maps, opt_cfg.train_maps).save(stage_dir / "maps.pt")
     losses = [h["loss"] for h in result.history if h["loss"] == h["loss"]]

@@ -1,0 +1,61 @@
+"""Stage timeouts end to end (issue #24): `orchestration.stage_timeout_s` against a real Prefect server.
+
+Known answers: the server's own task-run state (Prefect names a task past its `timeout_seconds`
+``TimedOut``, type FAILED), the manifest's one-line reason, the files a finished stage writes (its
+report, maps and stage record: none may exist for the stopped stage), and the checkpoint step the rerun
+with a bigger timeout says it resumed from (``stage_1.json``'s ``resumed_from_step``).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from prefect_helpers import MINI
+
+pytestmark = pytest.mark.slow
+
+
+def texture(server, spot_obj: Path, out: Path, tiny_cache: Path, sets: list[str]) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
+                           "--preset", "smoke", *[a for kv in sets for a in ("--set", kv)]],
+                          env=server.client_env(CASTEX_CACHE=str(tiny_cache)), capture_output=True, text=True,
+                          timeout=1500)
+
+
+def test_a_stage_past_its_timeout_is_timed_out_and_a_bigger_timeout_resumes(prefect_server, spot_obj, tiny_cache,
+                                                                             tmp_path):
+    out = tmp_path / "slow"
+    # 150 steps: ~0.2 s each on a fast machine (30 s > the 20 s limit), ~1.5 s on the loaded 2-core box
+    steps = MINI + ["stage_1.steps=150", "stage_1.checkpoint_every=1"]
+    first = texture(prefect_server, spot_obj, out, tiny_cache, steps + ["orchestration.stage_timeout_s.stage_1=20"])
+    assert first.returncode == 1, first.stdout[-2000:] + first.stderr[-3000:]
+    run = next(r for r in prefect_server.flow_runs() if (r.get("parameters") or {}).get("out") == str(out))
+    assert run["state_type"] == "FAILED", run["state"]
+    stage_1 = [t for t in prefect_server.task_runs([run["id"]]) if t["task_key"].startswith("castex-stage_1-")]
+    assert [(t["state_type"], t["state_name"]) for t in stage_1] == [("FAILED", "TimedOut")], stage_1
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "failed", manifest["status"]
+    record = manifest["stages"]["stage_1"]
+    assert record["status"] == "failed" and record["state"] == "TimedOut", record
+    reason = record["error"]
+    assert "\n" not in reason and "orchestration.stage_timeout_s.stage_1" in reason and "20 s" in reason, reason
+    assert "stage_1" in first.stderr and "orchestration.stage_timeout_s.stage_1" in first.stderr, first.stderr[-2000:]
+    # nothing of the stopped stage looks finished: no report, no maps, no stage record; nothing after it ran
+    assert not (out / "stage_1" / "stage_1.json").exists() and not (out / "stage_1" / "maps.pt").exists()
+    assert not (out / ".castex" / "stages" / "stage_1.json").exists()
+    assert not any(n in manifest["stages"] for n in ("stage_2", "export")), list(manifest["stages"])
+    ckpts = sorted(int(p.stem.split("_")[1]) for p in (out / "stage_1" / "checkpoints").glob("step_*.json"))
+    assert ckpts and 1 <= ckpts[-1] < 150, ckpts
+
+    again = texture(prefect_server, spot_obj, out, tiny_cache, steps + ["orchestration.stage_timeout_s.stage_1=3000"])
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
+    report = json.loads((out / "stage_1" / "stage_1.json").read_text())
+    assert report.get("resumed_from_step") == ckpts[-1], report.get("resumed_from_step")
+    done = json.loads((out / "manifest.json").read_text())
+    assert done["status"] == "ok" and done["stages"]["stage_1"]["status"] == "completed", done["stages"]["stage_1"]
+    print(f"API evidence (timeout): stage_1 {stage_1[0]['state_name']}; {reason}; resumed from step {ckpts[-1]}")

@@ -1,0 +1,99 @@
+"""Timings that cannot lie (issue #26): a fully cached rerun shows what the result cost, not the lookup.
+
+Known answer: the first (computing) run's stage seconds, measured by the flow and written into its
+manifest. After a rerun in which every stage is Cached, the manifest's ``cost_seconds`` of every
+stage, its ``timing.cost_s``, the report's total, the library index's seconds cell and ``castex eval``'s
+runtime column all equal those first-run seconds (± the rounding of each view), while the rerun's own
+``seconds`` (the cache lookups) are a small fraction of them. The runs go to the session's real Prefect
+server (no embedded server per CLI process).
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from prefect_helpers import REPO
+
+FAST = ["--preset", "smoke", "--set", "stage_1.steps=3", "--set", "stage_2.steps=2", "--set", "texture.size=64",
+        "--set", "stage_2.resolution=64", "--set", "export.turntable=false", "--set", "export.contact_sheet=false",
+        "--set", "qa.resolution=64"]
+
+
+def batch(prefect_server, manifest: Path, out: Path) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(out), *FAST],
+                          capture_output=True, text=True, timeout=1800, cwd=REPO, env=prefect_server.client_env())
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+def manifest_of(run: Path) -> dict:
+    return json.loads((run / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def cached_rerun(prefect_server, spot_obj, tmp_path_factory):
+    """A one-asset smoke library run twice: → (asset folder, first manifest, rerun manifest, rerun stdout)."""
+    root = tmp_path_factory.mktemp("timings")
+    manifest = root / "assets.csv"
+    manifest.write_text("id,mesh,prompt\n" f"cow,{spot_obj},a cow\n")
+    out = root / "lib"
+    batch(prefect_server, manifest, out)
+    first = manifest_of(out / "cow")
+    second_proc = batch(prefect_server, manifest, out)
+    return out, first, manifest_of(out / "cow"), second_proc.stdout
+
+
+def test_cached_rerun_manifest_keeps_the_cost_of_the_result(cached_rerun):
+    _, first, second, _ = cached_rerun
+    assert {s["status"] for s in first["stages"].values()} == {"completed"}, first["stages"]
+    assert {s["status"] for s in second["stages"].values()} == {"cached"}, second["stages"]
+    for name, s in first["stages"].items():  # a computing run: this run's seconds are the cost
+        assert s["cost_seconds"] == s["seconds"], (name, s)
+    for name, s in second["stages"].items():  # the stage record kept the producing run's seconds
+        assert s["cost_seconds"] == pytest.approx(first["stages"][name]["seconds"], abs=1e-3), name
+    total = sum(s["seconds"] for s in first["stages"].values())
+    assert first["timing"]["cost_s"] == pytest.approx(total, abs=2e-3)
+    assert second["timing"]["cost_s"] == pytest.approx(total, abs=2e-3)
+    # this run's own seconds are the lookups: measured 0.1-0.2 s against ~10 s of work on the 2-core box
+    assert second["timing"]["this_run_s"] < 0.2 * total, second["timing"]
+
+
+def test_cached_rerun_report_and_index_show_the_original_seconds(cached_rerun):
+    out, first, _, stdout = cached_rerun
+    total = sum(s["seconds"] for s in first["stages"].values())
+    report = (out / "cow" / "report.html").read_text()
+    cost_cell = re.search(r'id="total-cost">([^<]+)<', report).group(1)
+    assert float(cost_cell) == pytest.approx(total, rel=1e-3, abs=0.01), (cost_cell, total)
+    this_run = float(re.search(r'id="total-this-run">this run ([^ ]+) s<', report).group(1))
+    assert this_run < 0.2 * total, (this_run, total)
+    # the longest stage's row shows its producing run's seconds (4 significant digits)
+    name, longest = max(first["stages"].items(), key=lambda kv: kv[1]["seconds"])
+    row = re.search(rf'<td>{name}</td><td class="ok">cached</td><td class="num">([^<]+)</td>', report).group(1)
+    assert float(row) == pytest.approx(longest["seconds"], rel=1e-3), (name, row)
+    index = (out / "index.html").read_text()
+    seconds = re.search(r'data-id="cow"[^>]*data-seconds="([^"]+)"', html.unescape(index)).group(1)
+    assert float(seconds) == pytest.approx(total, rel=1e-3, abs=0.01), (seconds, total)
+    rows = json.loads((out / "library.json").read_text())["assets"]
+    assert rows[0]["cost_seconds"] == pytest.approx(total, abs=2e-3) and rows[0]["seconds"] < total, rows[0]
+    assert f"(cost {total:.1f} s)" in stdout, stdout
+
+
+def test_cached_rerun_eval_runtime_is_the_cost_of_the_result(cached_rerun, prefect_server, bpy_python, tmp_path):
+    out, first, _, _ = cached_rerun
+    total = sum(s["seconds"] for n, s in first["stages"].items() if n != "evaluate")
+    proc = subprocess.run([sys.executable, "-m", "castex.cli", "eval", str(out / "cow"), "-o", str(tmp_path / "ev"),
+                           "--samples", "1", "--resolution", "64", "--set", "eval.denoise=false",
+                           "--feature-extractor", "random"], capture_output=True, text=True, timeout=1800, cwd=REPO,
+                          env=prefect_server.client_env())
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "ev" / "results.csv").read_text())))
+    assert float(rows[0]["runtime_s"]) == pytest.approx(total, abs=2e-3), (rows[0], total)
