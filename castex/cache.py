@@ -25,6 +25,7 @@ import json
 import logging
 import sys
 import threading
+import time
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
@@ -73,8 +74,17 @@ def module_file(name: str) -> Path | None:
 def _imports(name: str, path: Path) -> tuple[set[str], set[str]]:
     """(own modules, third-party top-level names) imported anywhere in ``path`` (function bodies too)."""
     source = path.read_text(encoding="utf-8")
-    with _AST_LOCK:
-        tree = ast.parse(source, filename=str(path))
+    for attempt in range(5):
+        try:
+            with _AST_LOCK:
+                tree = ast.parse(source, filename=str(path))
+            break
+        except SystemError:
+            # the same race with a compile() the lock cannot cover: another thread importing a module from
+            # source (measured: prepare_light failed so while encode_prompt imported). Parsing is deterministic.
+            if attempt == 4:
+                raise
+            time.sleep(0.05 * (attempt + 1))
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     own: set[str] = set()
     other: set[str] = set()

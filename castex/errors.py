@@ -58,6 +58,11 @@ class StageError(CastexError):
     exit_code = 1
 
 
+class StageTimeout(StageError, TimeoutError):
+    """A stage ran past its ``orchestration.stage_timeout_s`` and stopped at a step boundary (a TimeoutError:
+    Prefect's task engine records it as its own ``TimedOut`` state)."""
+
+
 class DiskFull(CastexError):
     """ENOSPC/EDQUOT while writing an output: not retried (it would fail the same way), exit 1."""
 

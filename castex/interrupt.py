@@ -14,16 +14,50 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+import time
 from pathlib import Path
 from typing import Callable, Iterator, TypeVar
 
-from .errors import Interrupted
+from .errors import Interrupted, StageTimeout
 
 T = TypeVar("T")
 
 _requested = threading.Event()
 _signal_name: list[str] = []
 _timers: list[threading.Timer] = []  # the pending grace-time KeyboardInterrupts
+_deadline = threading.local()  # .value: (monotonic deadline, limit s, stage) of the stage run by this thread
+
+
+@contextlib.contextmanager
+def stage_deadline(stage: str, limit_s: float | None, remaining_s: float | None = None) -> Iterator[None]:
+    """Give the stage this thread runs ``limit_s`` seconds (``orchestration.stage_timeout_s``; ``remaining_s``
+    of them left): its optimization loop stops at the first step boundary past it, with a checkpoint.
+
+    Why not only Prefect's ``timeout_seconds``: stages run in worker threads, where Prefect cannot interrupt
+    them (measured: a 20 s limit let stage_1 run on for minutes), and an interruption mid-step could not
+    leave a checkpoint anyway. A no-op with ``limit_s`` None."""
+    previous = getattr(_deadline, "value", None)
+    if limit_s is not None:
+        left = float(limit_s if remaining_s is None else remaining_s)
+        _deadline.value = (time.monotonic() + left, float(limit_s), stage)
+    try:
+        yield
+    finally:
+        _deadline.value = previous
+
+
+def past_deadline() -> bool:
+    """True once the stage this thread runs is past its :func:`stage_deadline`."""
+    value = getattr(_deadline, "value", None)
+    return value is not None and time.monotonic() >= value[0]
+
+
+def timed_out(step: int, total: int, checkpoint) -> StageTimeout:
+    """The error a stage raises at its safe point past its deadline (after writing ``checkpoint``): one line."""
+    _, limit, stage = _deadline.value
+    return StageTimeout(f"stage {stage} ran past its timeout of {limit:g} s at step {step} of {total} "
+                        f"(checkpoint {checkpoint}); raise it and run again: the stage resumes from there",
+                        setting=f"orchestration.stage_timeout_s.{stage}")
 
 
 def requested() -> bool:

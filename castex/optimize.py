@@ -348,6 +348,9 @@ def optimize_textures(
         if interrupt.requested():  # SIGINT/SIGTERM: stop at this step boundary, resumable (castex.interrupt)
             bar.close()
             raise interrupt.interrupted(stage_name, step, cfg.steps, save_checkpoint(step) if step > start else "kept")
+        if interrupt.past_deadline():  # orchestration.stage_timeout_s: same safe point, resumable
+            bar.close()
+            raise interrupt.timed_out(step, cfg.steps, save_checkpoint(step) if step > start else "kept")
         frac = step / max(cfg.steps - 1, 1)
         views = sample_views(cfg.views_per_step, render_cfg, generator).to(device)
         # one visibility pass per view serves the current maps and the frozen condition (stage II)

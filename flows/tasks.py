@@ -35,6 +35,7 @@ from prefect.states import Completed
 from prefect.tasks import exponential_backoff
 
 from castex.cache import read_record, record_path, record_seconds, write_record
+from castex import interrupt
 from castex.config import CastexConfig
 from castex.errors import CastexError
 from castex.stages import dag
@@ -115,7 +116,9 @@ def run_stage(stage: str, asset_id: str, static_key: str, sources: dict[str, str
     view = dag.project_config(full, decl)  # the stage sees only the fields it declares
     files = {role: Path(p) for role, p in inputs.items()}
     call = lambda cfg: impl(files, cfg, out, {**params, "resume": resume, "run_key": key})  # noqa: E731
-    result = _halving_views_on_oom(call, view, decl.oom_section) if decl.oom_section else call(view)
+    limit = full.orchestration.stage_timeout_s.get(stage)
+    with interrupt.stage_deadline(stage, limit, None if limit is None else limit - (time.perf_counter() - started)):
+        result = _halving_views_on_oom(call, view, decl.oom_section) if decl.oom_section else call(view)
     outputs = {name: str(p) for name, p in result.items() if p is not None}
     missing = [w for w in decl.writes if w not in outputs]
     if missing:

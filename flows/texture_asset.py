@@ -37,7 +37,7 @@ from prefect.futures import as_completed
 from prefect.states import Cancelled, Failed
 
 from castex.config import CastexConfig, load_config
-from castex.errors import CastexError, Interrupted, StageError
+from castex.errors import CastexError, Interrupted, StageError, StageTimeout
 from castex.io import write_text_atomic
 from castex.stages import dag
 
@@ -124,7 +124,8 @@ def _collect(futures: dict[str, Any], names: dict[Any, str], rec: StageRecorder,
                 future.result()
                 raise CastexError(f"stage {name} ended {state.name}")
             except BaseException as exc:  # noqa: BLE001 - the stage's own exception, re-raised below
-                if state.name == "TimedOut" and name in (timeouts or {}):
+                if state.name == "TimedOut" and name in (timeouts or {}) and not isinstance(exc, StageTimeout):
+                    # Prefect's own timeout (a stage without step boundaries): its message names no setting
                     exc = timed_out(name, timeouts[name])
                 rec.failed(name, state, round(time.perf_counter() - started, 3), exc)
                 errors[name] = exc

@@ -54,7 +54,7 @@ def test_settings_files_send_a_cli_run_to_their_server(prefect_server, spot_obj,
         proc = subprocess.run([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
                                "--preset", "smoke", *overrides], cwd=project, env=env, capture_output=True, text=True,
                               timeout=1500)
-        assert proc.returncode == 0, (source, proc.stdout[-2000:], proc.stderr[-3000:])
+        assert proc.returncode == 0, (source, proc.stdout[-2000:], proc.stderr[-8000:])
         got = runs_for(prefect_server, out)
         assert len(got) == n, (source, [r["name"] for r in got])
         assert {r["state_type"] for r in got} == {"COMPLETED"}, (source, got)

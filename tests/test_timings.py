@@ -46,14 +46,14 @@ def cached_rerun(prefect_server, spot_obj, tmp_path_factory):
     manifest = root / "assets.csv"
     manifest.write_text("id,mesh,prompt\n" f"cow,{spot_obj},a cow\n")
     out = root / "lib"
-    batch(prefect_server, manifest, out)
+    first_proc = batch(prefect_server, manifest, out)
     first = manifest_of(out / "cow")
     second_proc = batch(prefect_server, manifest, out)
-    return out, first, manifest_of(out / "cow"), second_proc.stdout
+    return out, first, manifest_of(out / "cow"), second_proc.stdout, first_proc.stderr
 
 
 def test_cached_rerun_manifest_keeps_the_cost_of_the_result(cached_rerun):
-    _, first, second, _ = cached_rerun
+    _, first, second, _, _ = cached_rerun
     assert {s["status"] for s in first["stages"].values()} == {"completed"}, first["stages"]
     assert {s["status"] for s in second["stages"].values()} == {"cached"}, second["stages"]
     for name, s in first["stages"].items():  # a computing run: this run's seconds are the cost
@@ -68,7 +68,7 @@ def test_cached_rerun_manifest_keeps_the_cost_of_the_result(cached_rerun):
 
 
 def test_cached_rerun_report_and_index_show_the_original_seconds(cached_rerun):
-    out, first, _, stdout = cached_rerun
+    out, first, _, stdout, _ = cached_rerun
     total = sum(s["seconds"] for s in first["stages"].values())
     report = (out / "cow" / "report.html").read_text()
     cost_cell = re.search(r'id="total-cost">([^<]+)<', report).group(1)
@@ -88,7 +88,7 @@ def test_cached_rerun_report_and_index_show_the_original_seconds(cached_rerun):
 
 
 def test_cached_rerun_eval_runtime_is_the_cost_of_the_result(cached_rerun, prefect_server, bpy_python, tmp_path):
-    out, first, _, _ = cached_rerun
+    out, first, _, _, _ = cached_rerun
     total = sum(s["seconds"] for n, s in first["stages"].items() if n != "evaluate")
     proc = subprocess.run([sys.executable, "-m", "castex.cli", "eval", str(out / "cow"), "-o", str(tmp_path / "ev"),
                            "--samples", "1", "--resolution", "64", "--set", "eval.denoise=false",
@@ -97,3 +97,9 @@ def test_cached_rerun_eval_runtime_is_the_cost_of_the_result(cached_rerun, prefe
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     rows = list(csv.DictReader(io.StringIO((tmp_path / "ev" / "results.csv").read_text())))
     assert float(rows[0]["runtime_s"]) == pytest.approx(total, abs=2e-3), (rows[0], total)
+
+
+def test_batch_progress_bars_name_the_asset(cached_rerun):
+    """Issue #26 item 8: a batch's optimization bars say whose stage they count (castex.log.progress_bar)."""
+    *_, first_stderr = cached_rerun
+    assert "cow · stage_1:" in first_stderr and "cow · stage_2:" in first_stderr, first_stderr[-2000:]

@@ -31,6 +31,7 @@ import yaml
 from ..config import EvalConfig
 from ..errors import InputError
 from ..export.manifest import timing
+from ..log import progress_bar
 from ..io import read_json, write_json_atomic
 from ..stages import evaluate
 from .metrics import IMAGE_SUFFIXES, build_extractor, features_of_files, fid_kid_from_features
@@ -170,7 +171,13 @@ def evaluate_runs(
     methods = []
     for arg in runs:
         assets = find_run_assets(Path(arg))
-        views = [f for a in assets for f in ensure_rendered(a.glb, a.run_dir, cfg, log)]
+        views = []
+        # one bar per method, naming it: rendering takes seconds to minutes per asset (issue #26)
+        with progress_bar(len(assets), f"eval render {Path(arg).resolve().name}", unit="asset") as bar:
+            for a in assets:
+                bar.set_postfix_str(a.name)
+                views += ensure_rendered(a.glb, a.run_dir, cfg, log)
+                bar.update(1)
         times = [t for t in (runtime_seconds(a.run_dir) for a in assets) if t is not None]
         sizes = sorted({run_size(a.run_dir) for a in assets})
         methods.append({"method": Path(arg).resolve().name, "path": str(arg), "assets": [a.name for a in assets],
