@@ -33,9 +33,9 @@ def stage_deadline(stage: str, limit_s: float | None, remaining_s: float | None 
     """Give the stage this thread runs ``limit_s`` seconds (``orchestration.stage_timeout_s``; ``remaining_s``
     of them left): its optimization loop stops at the first step boundary past it, with a checkpoint.
 
-    Why not only Prefect's ``timeout_seconds``: stages run in worker threads, where Prefect cannot interrupt
-    them (measured: a 20 s limit let stage_1 run on for minutes), and an interruption mid-step could not
-    leave a checkpoint anyway. A no-op with ``limit_s`` None."""
+    Why not only Prefect's ``timeout_seconds``: stages run in worker threads, where Prefect can stop them
+    only by an exception injected mid-step (Prefect warns so itself), which cannot leave a checkpoint of
+    that step. A no-op with ``limit_s`` None."""
     previous = getattr(_deadline, "value", None)
     if limit_s is not None:
         left = float(limit_s if remaining_s is None else remaining_s)

@@ -23,7 +23,17 @@ from test_prefect_server import _deploy_all, _deploy_env, _sets
 
 pytestmark = pytest.mark.slow
 
+# Measured (prefect 3.9.8, this box): the worker turns SIGTERM into its own SIGINT and cancels its flow-run
+# task; Prefect's process cleanup terminates the child (SIGTERM) and then awaits it under that cancellation,
+# where anyio's Process.aclose closes the asyncio transport, i.e. SIGKILLs the child at once. castex's stage
+# had just checkpointed (step 16 of 150) but the process died before the manifest and the Cancelled state:
+# no manifest.json, the flow run stays RUNNING on the server. Documented in docs/prefect.md; a Prefect cancel
+# (tests/test_prefect_server.py) is the way that keeps everything.
+KNOWN_GAP = ("SIGTERM to a Prefect process worker SIGKILLs its flow-run process right after SIGTERM "
+             "(anyio Process.aclose under cancellation): no manifest, run left RUNNING")
 
+
+@pytest.mark.xfail(strict=True, reason=KNOWN_GAP, raises=(FileNotFoundError, AssertionError))
 def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resumes(prefect_server, spot_obj,
                                                                                    tiny_cache, tmp_path):
     server = prefect_server
