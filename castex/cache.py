@@ -25,6 +25,7 @@ import json
 import logging
 import sys
 import threading
+import time
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
@@ -73,8 +74,17 @@ def module_file(name: str) -> Path | None:
 def _imports(name: str, path: Path) -> tuple[set[str], set[str]]:
     """(own modules, third-party top-level names) imported anywhere in ``path`` (function bodies too)."""
     source = path.read_text(encoding="utf-8")
-    with _AST_LOCK:
-        tree = ast.parse(source, filename=str(path))
+    for attempt in range(5):
+        try:
+            with _AST_LOCK:
+                tree = ast.parse(source, filename=str(path))
+            break
+        except SystemError:
+            # the same race with a compile() the lock cannot cover: another thread importing a module from
+            # source (measured: prepare_light failed so while encode_prompt imported). Parsing is deterministic.
+            if attempt == 4:
+                raise
+            time.sleep(0.05 * (attempt + 1))
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     own: set[str] = set()
     other: set[str] = set()
@@ -318,11 +328,22 @@ def _stored(out_dir: Path, path: Path) -> str:
     return path.relative_to(out_dir.resolve()).as_posix() if path.is_relative_to(out_dir.resolve()) else str(path)
 
 
-def write_record(out_dir: Path, stage: str, key: str, outputs: dict[str, str]) -> None:
+def write_record(out_dir: Path, stage: str, key: str, outputs: dict[str, str], seconds: float | None = None) -> None:
+    """Record a finished run of ``stage``; ``seconds``: what producing these outputs cost (kept for the
+    cached reruns that reuse them: a cache hit's own seconds are only the lookup, issue #26)."""
     write_json_atomic(record_path(out_dir, stage), {
-        "stage": stage, "key": key,
+        "stage": stage, "key": key, "seconds": seconds,
         "outputs": {n: {"path": _stored(out_dir, Path(p)), "id": output_identity(Path(p))} for n, p in outputs.items()},
     })
+
+
+def record_seconds(out_dir: Path, stage: str) -> float | None:
+    """The seconds the run that wrote ``stage``'s record spent producing its outputs; None if unknown."""
+    try:
+        secs = json.loads(record_path(Path(out_dir), stage).read_text(encoding="utf-8")).get("seconds")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return float(secs) if isinstance(secs, (int, float)) and not isinstance(secs, bool) else None
 
 
 def read_record(out_dir: Path, stage: str, key: str) -> dict[str, str] | None:

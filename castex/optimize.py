@@ -273,6 +273,7 @@ def optimize_textures(
     resume: bool = True,
     progress: bool = True,
     stage_name: str = "stage",
+    progress_label: str | None = None,
 ) -> OptimizationResult:
     """Optimize ``init_maps`` with SDS; checkpoint and preview into ``stage_dir``.
 
@@ -335,7 +336,7 @@ def optimize_textures(
     fixed_views = preview_views(cfg.preview_views, render_cfg).to(device)
     preview_res = max(cfg.resolution, 128)
     t0 = time.perf_counter()
-    bar = progress_bar(cfg.steps, stage_name, initial=start, enabled=progress)
+    bar = progress_bar(cfg.steps, progress_label or stage_name, initial=start, enabled=progress)
     progress_log = ProgressLog(log, stage_name, cfg.steps, start)  # every 10 % / 30 s, for the Prefect UI
 
     def save_checkpoint(done: int) -> Path:
@@ -346,6 +347,9 @@ def optimize_textures(
         if interrupt.requested():  # SIGINT/SIGTERM: stop at this step boundary, resumable (castex.interrupt)
             bar.close()
             raise interrupt.interrupted(stage_name, step, cfg.steps, save_checkpoint(step) if step > start else "kept")
+        if interrupt.past_deadline():  # orchestration.stage_timeout_s: same safe point, resumable
+            bar.close()
+            raise interrupt.timed_out(step, cfg.steps, save_checkpoint(step) if step > start else "kept")
         frac = step / max(cfg.steps - 1, 1)
         views = sample_views(cfg.views_per_step, render_cfg, generator).to(device)
         # one visibility pass per view serves the current maps and the frozen condition (stage II)

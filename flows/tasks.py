@@ -34,7 +34,8 @@ from prefect.cache_policies import NO_CACHE
 from prefect.states import Completed
 from prefect.tasks import exponential_backoff
 
-from castex.cache import read_record, record_path, write_record
+from castex.cache import read_record, record_path, record_seconds, write_record
+from castex import interrupt
 from castex.config import CastexConfig
 from castex.errors import CastexError
 from castex.stages import dag
@@ -95,7 +96,10 @@ def run_stage(stage: str, asset_id: str, static_key: str, sources: dict[str, str
 
     ``upstream``: ``{stage name: that node's result}`` for every node it reads from (the flow passes
     their futures; Prefect hands the results). ``run_files``: the user's files (``run.<name>``).
-    → ``{"outputs": {name: path}, "key": key, "seconds": s}``; a cache hit is a Completed state named ``Cached``.
+    → ``{"outputs": {name: path}, "key": key, "seconds": s, "cost_seconds": c}``; a cache hit is a Completed
+    state named ``Cached``. ``seconds``: this run's time in the stage (a cache hit: the lookup);
+    ``cost_seconds``: what producing the outputs cost (a cache hit: the recorded seconds of the run that
+    produced them, None when that record predates them).
     """
     started = time.perf_counter()
     decl = dag.STAGES[stage]
@@ -104,21 +108,25 @@ def run_stage(stage: str, asset_id: str, static_key: str, sources: dict[str, str
     out = Path(out_dir)
     if resume and (outputs := read_record(out, stage, key)) is not None:
         return Completed(name="Cached", message=f"{stage}: unchanged (key {key[:12]})",
-                         data={"outputs": outputs, "key": key, "seconds": round(time.perf_counter() - started, 3)})
+                         data={"outputs": outputs, "key": key, "seconds": round(time.perf_counter() - started, 3),
+                               "cost_seconds": record_seconds(out, stage)})
     record_path(out, stage).unlink(missing_ok=True)  # not finished until the stage returns
     full = CastexConfig.model_validate(config)
     impl = dag.implementation(decl, full)
     view = dag.project_config(full, decl)  # the stage sees only the fields it declares
     files = {role: Path(p) for role, p in inputs.items()}
     call = lambda cfg: impl(files, cfg, out, {**params, "resume": resume, "run_key": key})  # noqa: E731
-    result = _halving_views_on_oom(call, view, decl.oom_section) if decl.oom_section else call(view)
+    limit = full.orchestration.stage_timeout_s.get(stage)
+    with interrupt.stage_deadline(stage, limit, None if limit is None else limit - (time.perf_counter() - started)):
+        result = _halving_views_on_oom(call, view, decl.oom_section) if decl.oom_section else call(view)
     outputs = {name: str(p) for name, p in result.items() if p is not None}
     missing = [w for w in decl.writes if w not in outputs]
     if missing:
         raise CastexError(f"stage {stage} (impl {dag.impl_name(decl, full)}) did not return {', '.join(missing)}",
                           hint="a stage implementation returns {output name: path} for every declared output")
-    write_record(out, stage, key, outputs)
-    return {"outputs": outputs, "key": key, "seconds": round(time.perf_counter() - started, 3)}
+    seconds = round(time.perf_counter() - started, 3)
+    write_record(out, stage, key, outputs, seconds=seconds)
+    return {"outputs": outputs, "key": key, "seconds": seconds, "cost_seconds": seconds}
 
 
 def stage_inputs(stage: str, sources: dict[str, str], upstream: dict[str, Any],

@@ -30,6 +30,8 @@ import yaml
 
 from ..config import EvalConfig
 from ..errors import InputError
+from ..export.manifest import timing
+from ..log import progress_bar
 from ..io import read_json, write_json_atomic
 from ..stages import evaluate
 from .metrics import IMAGE_SUFFIXES, build_extractor, features_of_files, fid_kid_from_features
@@ -62,17 +64,16 @@ def find_run_assets(path: Path) -> list[Asset]:
 
 
 def runtime_seconds(run_dir: Path) -> float | None:
-    """Seconds the run spent in its stages (``manifest.json``), ``evaluate`` excluded; None if unknown."""
+    """What the run's result cost in its stages (``manifest.json``: each stage's cost of the result, so a
+    cached rerun still counts the seconds of the run that produced it), ``evaluate`` excluded; None if unknown."""
     path = Path(run_dir) / "manifest.json"
     if not path.is_file():
         return None
     try:
         stages = read_json(path).get("stages") or {}
-        secs = [float(s["seconds"]) for name, s in stages.items()
-                if name != "evaluate" and isinstance(s, dict) and s.get("seconds") is not None]
+        return timing(stages, exclude=("evaluate",))["cost_s"]
     except (ValueError, TypeError, KeyError, AttributeError):
         return None
-    return sum(secs) if secs else None
 
 
 def run_size(run_dir: Path) -> str:
@@ -170,7 +171,13 @@ def evaluate_runs(
     methods = []
     for arg in runs:
         assets = find_run_assets(Path(arg))
-        views = [f for a in assets for f in ensure_rendered(a.glb, a.run_dir, cfg, log)]
+        views = []
+        # one bar per method, naming it: rendering takes seconds to minutes per asset (issue #26)
+        with progress_bar(len(assets), f"eval render {Path(arg).resolve().name}", unit="asset") as bar:
+            for a in assets:
+                bar.set_postfix_str(a.name)
+                views += ensure_rendered(a.glb, a.run_dir, cfg, log)
+                bar.update(1)
         times = [t for t in (runtime_seconds(a.run_dir) for a in assets) if t is not None]
         sizes = sorted({run_size(a.run_dir) for a in assets})
         methods.append({"method": Path(arg).resolve().name, "path": str(arg), "assets": [a.name for a in assets],
