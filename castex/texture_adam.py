@@ -20,7 +20,12 @@ Plain Adam keeps two fp32 moments per texel channel: at 4096² with all four map
 - with ``fused=True`` each map is updated the moment its gradient is complete
   (``register_post_accumulate_grad_hook``) and its gradient is freed, so at most
   one map's gradient exists at a time; the update runs over row chunks, so no
-  full-size temporaries are made.
+  full-size temporaries are made. A map sampled by castex's renderer
+  (castex.render.texture_sampling.sample_maps) does not even get a gradient tensor:
+  the sampler hands over a :class:`~castex.render.texture_sampling.MapGradient` that makes
+  the gradient in row blocks, and each chunk updates the map as it is made (issue #23's
+  memory goal: no full-size gradient in the step). That needs the sampling to be the map's only
+  differentiable use in the backward; a second use raises instead of updating twice.
 
 State is a dict of tensors per parameter (``step``, ``exp_avg``, ``exp_avg_sq``),
 so ``state_dict()`` serializes with safetensors like the maps do. A non-finite
@@ -35,6 +40,8 @@ import random
 from typing import Iterable
 
 import torch
+
+from .render.texture_sampling import GRAD_SINK_ATTR, MapGradient
 
 CHUNK_ELEMENTS = 1 << 20  # ~1M values per chunk: 4 MiB fp32 temporaries
 
@@ -60,10 +67,31 @@ class TextureAdam(torch.optim.Optimizer):
         self.fused = bool(fused)
         self.nonfinite: list[int] = []  # indices (in param order) of maps skipped since the last zero_grad
         self._hooks = []
+        self._sunk: set[int] = set()  # id() of maps updated from a sampler's MapGradient in this backward
         if self.fused:
             for group in self.param_groups:
                 for p in group["params"]:
                     self._hooks.append(p.register_post_accumulate_grad_hook(self._apply_now))
+                    # the renderer's sampler looks this up on the leaf (newest optimizer wins)
+                    setattr(p, GRAD_SINK_ATTR, self._sink_for(p))
+
+    def _sink_for(self, p: torch.Tensor):
+        def sink(grad: MapGradient) -> None:
+            self._apply_lazy(p, grad)
+        return sink
+
+    def _apply_lazy(self, p: torch.Tensor, grad: MapGradient) -> None:
+        """The sampler's sink: update ``p`` chunk by chunk from a gradient made on demand."""
+        if id(p) in self._sunk:
+            raise RuntimeError("TextureAdam(fused=True): a map was sampled twice in one backward; the in-backward "
+                               "update needs one sample_maps call per map and step (or use fused=False)")
+        self._sunk.add(id(p))
+        group = self._group_of(p)
+        with torch.no_grad():
+            if self.block_of(p, group["block"]) > 1:
+                self._update(p, grad.dense(), group)
+            else:
+                self._update(p, grad, group)
 
     def _apply_now(self, p: torch.Tensor) -> None:
         """The fused hook: update ``p`` from its finished gradient and free it.
@@ -72,6 +100,9 @@ class TextureAdam(torch.optim.Optimizer):
         (and LR schedulers write the new ones)."""
         grad, p.grad = p.grad, None
         if grad is not None:
+            if id(p) in self._sunk:
+                raise RuntimeError("TextureAdam(fused=True): a map the renderer's sampler already updated in this "
+                                   "backward got a second gradient from another use; use fused=False for such a loss")
             self._update(p, grad, self._group_of(p))
 
     def _group_of(self, p: torch.Tensor) -> dict:
@@ -82,6 +113,7 @@ class TextureAdam(torch.optim.Optimizer):
 
     def zero_grad(self, set_to_none: bool = True) -> None:
         self.nonfinite = []
+        self._sunk.clear()
         super().zero_grad(set_to_none=set_to_none)
 
     @torch.no_grad()
@@ -96,6 +128,7 @@ class TextureAdam(torch.optim.Optimizer):
                 if p.grad is not None:
                     grad, p.grad = p.grad, None
                     self._update(p, grad, group)
+        self._sunk.clear()
         return loss
 
     # --- the update -------------------------------------------------------------------
@@ -152,9 +185,16 @@ class TextureAdam(torch.optim.Optimizer):
         dst.copy_(bits.bitwise_and_(-65536).view(torch.float32).view(dst.shape))
 
     @torch.no_grad()
-    def _update(self, p: torch.Tensor, grad: torch.Tensor, group: dict) -> None:
-        flat = grad.reshape(-1)  # finiteness checked in chunks: a full-size bool mask is 48 MiB for a 4K kd map
-        if not all(bool(torch.isfinite(flat[s:s + CHUNK_ELEMENTS]).all()) for s in range(0, flat.numel(), CHUNK_ELEMENTS)):
+    def _update(self, p: torch.Tensor, grad: "torch.Tensor | MapGradient", group: dict) -> None:
+        """Adam on ``p`` from ``grad``: a tensor, or (block 1) a MapGradient read in flat chunks."""
+        lazy = isinstance(grad, MapGradient)
+        if lazy:  # its bound proves finiteness (always, in practice), else one extra pass looks
+            finite = grad.finite or all(bool(torch.isfinite(c).all()) for c in grad.flat_chunks(CHUNK_ELEMENTS))
+        else:
+            flat = grad.reshape(-1)  # finiteness checked in chunks: a full-size bool mask is 48 MiB for a 4K kd map
+            finite = all(bool(torch.isfinite(flat[s:s + CHUNK_ELEMENTS]).all())
+                         for s in range(0, flat.numel(), CHUNK_ELEMENTS))
+        if not finite:
             self.nonfinite.append(self._param_index(p))
             return
         state = self._init_state(p, group["block"])
@@ -166,13 +206,18 @@ class TextureAdam(torch.optim.Optimizer):
         m_all, v_all = state["exp_avg"], state["exp_avg_sq"]
         b = self.block_of(p, group["block"])
         if b == 1:  # any shape: flat chunks
-            pf, gf, mf, vf = p.view(-1), grad.reshape(-1), m_all.view(-1), v_all.view(-1)
+            pf, mf, vf = p.view(-1), m_all.view(-1), v_all.view(-1)
             seed = (int(t) * 1_000_003 + self._param_index(p)) * 65_537
-            for s in range(0, pf.numel(), CHUNK_ELEMENTS):
+            if lazy:
+                chunks = grad.flat_chunks(CHUNK_ELEMENTS)
+            else:
+                gf = grad.reshape(-1)
+                chunks = (gf[s:s + CHUNK_ELEMENTS] for s in range(0, pf.numel(), CHUNK_ELEMENTS))
+            for s, g in zip(range(0, pf.numel(), CHUNK_ELEMENTS), chunks, strict=True):
                 sl = slice(s, s + CHUNK_ELEMENTS)
-                m = mf[sl].float().lerp_(gf[sl], 1.0 - beta1)
+                m = mf[sl].float().lerp_(g, 1.0 - beta1)
                 mf[sl].copy_(m)
-                v = vf[sl].float().mul_(beta2).addcmul_(gf[sl], gf[sl], value=1.0 - beta2)
+                v = vf[sl].float().mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
                 self._store_v(vf[sl], v, seed + s // CHUNK_ELEMENTS)
                 denom = v.sqrt().div_(bc2_sqrt).add_(group["eps"])  # the update uses the unrounded fp32 v
                 pf[sl].addcdiv_(m, denom, value=-step_size)

@@ -187,31 +187,308 @@ def _level_size(n: int, level: int) -> int:
     return n
 
 
+# Levels below this one are never held whole during a ``sample_maps`` forward or backward: they are
+# built (forward) and their gradients summed (backward) in row blocks of the base map; this level and
+# the coarser ones are held whole (at 4096², 8 channels: 8 MiB for level 3, against 128 MiB for level 1).
+FIRST_WHOLE_LEVEL = 3
+BLOCK_ELEMENTS = 1 << 21  # base-map values (all maps' channels) per row block: 8 MiB fp32
+# The attribute a leaf map may carry to take its gradient in row blocks instead of as one tensor
+# (castex.texture_adam sets it with ``fused=True``): ``sink(grad: MapGradient)``; the backward then
+# returns no gradient for that map.
+GRAD_SINK_ATTR = "_castex_grad_sink"
+
+
 def sample_maps(texs: list[torch.Tensor], taps: MipTaps) -> torch.Tensor:
     """Sample several maps of one size at the same taps → ``[P, ΣC]`` (channels in order).
 
     Level 0 is gathered from each map directly (when any point needs it); level 1 and
-    coarser are built on the stacked level 1 of all maps, so each is gathered once.
+    coarser are built on the stacked channels of all maps, so each is gathered once.
+    The values are those of :func:`build_mip_chain` + :meth:`MipTaps.apply` per map, bit for bit.
+
+    Why a hand-written autograd Function (issue #23): sampling is linear in the maps, so its
+    backward needs only the taps, and a map's gradient is the tap gradients scattered into the
+    levels and pushed down by the transposed box filter. Autograd of the plain pyramid kept every
+    level's gradient and several full-size map gradients alive at once (445 MiB of the 4K step's
+    peak); here the levels finer than ``FIRST_WHOLE_LEVEL`` exist only as row blocks, forward and
+    backward, and a map with a gradient sink (fused TextureAdam) is updated block by block, so no
+    full-size gradient is ever made.
     """
-    channels = [t.shape[-1] for t in texs]
-    total = sum(channels)
-    out = texs[0].new_zeros((taps.num_points, total))
     if not taps.levels:
-        return out
-    stacked: list[torch.Tensor] = []
-    if taps.num_levels > 1:
-        # Each map is downsampled on its own, then the quarter-size level 1 is stacked: the
-        # backward then produces one full-size map gradient at a time (autograd runs each
-        # map's downsample node separately), which lets a fused optimizer (castex.texture_adam)
-        # update and free each map before the next gradient exists.
-        stacked = build_mip_chain(torch.cat([downsample2x(t) for t in texs], -1), taps.num_levels - 1)
-    for level, rows, index, weight in taps.levels:
-        if level == 0:
-            vals = torch.cat([_gather_level(t, index, weight) for t in texs], -1)
-        else:
-            vals = _gather_level(stacked[level - 1], index, weight)
-        out = out.index_add(0, rows, vals)
+        return texs[0].new_zeros((taps.num_points, sum(t.shape[-1] for t in texs)))
+    return _SampleMaps.apply(taps, *texs)
+
+
+def _upsample_t(g: torch.Tensor, rows: int, cols: int) -> torch.Tensor:
+    """Transposed 2×2 box (with :func:`downsample2x`'s edge padding) of a coarse block ``[r, c, C]`` onto
+    the finer block ``[rows, cols, C]`` it was built from (``rows`` < 2r only on the last block of an odd
+    level; ``cols`` < 2c when the level's width is odd). Same arithmetic as the autograd of
+    ``downsample2x``: broadcast copy, × 0.25, then the padded column and row added onto the edge."""
+    r, c, ch = g.shape
+    out = g.new_empty((r * 2, c * 2, ch))
+    out.view(r, 2, c, 2, ch).copy_(g[:, None, :, None, :].expand(r, 2, c, 2, ch))
+    out.mul_(0.25)
+    if cols < 2 * c:
+        out[:, cols - 1] += out[:, cols]
+        out = out[:, :cols]
+    if rows < 2 * r:
+        out[rows - 1] += out[rows]
+        out = out[:rows]
     return out
+
+
+def _box_block(x: torch.Tensor, last: bool) -> torch.Tensor:
+    """:func:`downsample2x` of a row block ``[R, W, C]`` of a level (R even unless ``last``, the level's
+    final block): the same padding and the same additions, so the block of the next level is bit-equal
+    to the rows of the whole-level downsample."""
+    h, w = x.shape[:2]
+    if h % 2:
+        assert last, "only the last block of a level may have an odd row count"
+        x = torch.cat([x, x[-1:]], 0)
+    if w % 2:
+        x = torch.cat([x, x[:, -1:]], 1)
+    return _Box2x2.forward(None, x.contiguous())
+
+
+@dataclass
+class _Scatter:
+    """One level's tap corners sorted by destination texel (stable: equal texels keep the order
+    autograd's ``index_add_`` summed them in): ``index [m]`` into the level's flat texels, ``src
+    [m, ΣC]`` the corner gradients (backward) or the positions ``pos [m]`` in the corner list (forward)."""
+
+    index: torch.Tensor
+    order: torch.Tensor
+
+    @classmethod
+    def of(cls, index: torch.Tensor) -> "_Scatter":
+        flat = index.reshape(-1)
+        order = torch.argsort(flat, stable=True)
+        return cls(flat[order], order)
+
+    def span(self, lo: int, hi: int) -> tuple[int, int]:
+        """Positions in the sorted list of the corners landing on flat texels ``[lo, hi)``."""
+        a = int(torch.searchsorted(self.index, lo))
+        b = int(torch.searchsorted(self.index, hi))
+        return a, b
+
+
+def _level_shapes(h: int, w: int, levels: int) -> list[tuple[int, int]]:
+    return [(_level_size(h, l), _level_size(w, l)) for l in range(levels)]
+
+
+def _block_rows(h: int, w: int, channels: int, align: int) -> int:
+    """Base-map rows per block: about BLOCK_ELEMENTS values, a multiple of ``align`` (2^levels blocked)."""
+    rows = max(1, BLOCK_ELEMENTS // max(1, w * channels))
+    return max(align, rows // align * align)
+
+
+def _weighted_sum(vals: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """The 4-term sum of :func:`_gather_level` on gathered corners ``[n, 4, C]`` (same order)."""
+    w = weight.to(vals.dtype).unsqueeze(-1)
+    return vals[:, 0] * w[:, 0] + vals[:, 1] * w[:, 1] + vals[:, 2] * w[:, 2] + vals[:, 3] * w[:, 3]
+
+
+class _SampleMaps(torch.autograd.Function):
+    """``sample_maps`` with a backward that never holds a full-size level or map gradient (see there)."""
+
+    @staticmethod
+    def forward(ctx, taps: MipTaps, *texs: torch.Tensor) -> torch.Tensor:
+        channels = [t.shape[-1] for t in texs]
+        total = sum(channels)
+        h, w = texs[0].shape[:2]
+        deepest = taps.num_levels - 1
+        shapes = _level_shapes(h, w, deepest + 1)
+        blocked = min(deepest, FIRST_WHOLE_LEVEL - 1)  # levels 1..blocked exist only as row blocks
+        whole_from = blocked + 1  # levels ≥ this are held whole (when deepest reaches them)
+        by_level = {lv[0]: lv for lv in taps.levels}
+        vals: dict[int, torch.Tensor] = {}
+        if 0 in by_level:
+            _, rows, index, weight = by_level[0]
+            vals[0] = torch.cat([_gather_level(t, index, weight) for t in texs], -1)
+        whole: list[torch.Tensor] = []
+        if deepest >= 1:
+            corners = {l: torch.empty((by_level[l][2].numel(), total), dtype=texs[0].dtype, device=texs[0].device)
+                       for l in range(1, blocked + 1) if l in by_level}
+            scatters = {l: _Scatter.of(by_level[l][2]) for l in corners}
+            top = None
+            if whole_from <= deepest:
+                hw, ww = shapes[whole_from]
+                top = texs[0].new_empty((hw, ww, total))
+            align = 1 << (whole_from if top is not None else blocked)
+            step = _block_rows(h, w, total, align)
+            for a in range(0, h, step):
+                b = min(h, a + step)
+                last = b == h
+                cur = torch.cat([_box_block(t[a:b], last) for t in texs], -1)  # level 1 rows
+                for l in range(1, blocked + 1):
+                    r0 = a >> l
+                    wl = shapes[l][1]
+                    if l in corners:
+                        sc = scatters[l]
+                        i0, i1 = sc.span(r0 * wl, (r0 + cur.shape[0]) * wl)
+                        corners[l][sc.order[i0:i1]] = cur.reshape(-1, total)[sc.index[i0:i1] - r0 * wl]
+                    if l < blocked or top is not None:
+                        cur = _box_block(cur, last)
+                if top is not None:
+                    r0 = a >> whole_from
+                    top[r0:r0 + cur.shape[0]] = cur
+            for l, cv in corners.items():
+                vals[l] = _weighted_sum(cv.view(-1, 4, total), by_level[l][3])
+            if top is not None:
+                whole = build_mip_chain(top, deepest - whole_from + 1)
+                for l in range(whole_from, deepest + 1):
+                    if l in by_level:
+                        _, rows, index, weight = by_level[l]
+                        vals[l] = _gather_level(whole[l - whole_from], index, weight)
+        out = texs[0].new_zeros((taps.num_points, total))
+        for level, rows, index, weight in taps.levels:
+            out = out.index_add(0, rows, vals[level])
+        ctx.taps = taps
+        ctx.meta = (h, w, channels, texs[0].dtype, texs[0].device)
+        ctx.sinks = [getattr(t, GRAD_SINK_ATTR, None) if t.is_leaf and t.requires_grad else None for t in texs]
+        return out
+
+    @staticmethod
+    def backward(ctx, g_out: torch.Tensor):
+        taps: MipTaps = ctx.taps
+        h, w, channels, dtype, device = ctx.meta
+        grads = _MapGradients(taps, g_out, h, w, channels)
+        result: list[torch.Tensor | None] = [None]
+        for m, sink in enumerate(ctx.sinks):
+            if not ctx.needs_input_grad[m + 1]:
+                result.append(None)
+            elif sink is not None:
+                sink(grads.of(m))
+                result.append(None)
+            else:
+                result.append(grads.of(m).dense())
+        return tuple(result)
+
+
+class _MapGradients:
+    """The gradients of all maps of one ``sample_maps`` call, from the tap gradients (see MapGradient)."""
+
+    def __init__(self, taps: MipTaps, g_out: torch.Tensor, h: int, w: int, channels: list[int]):
+        self.h, self.w, self.channels = h, w, channels
+        total = sum(channels)
+        self.total = total
+        self.dtype, self.device = g_out.dtype, g_out.device
+        deepest = taps.num_levels - 1
+        self.shapes = _level_shapes(h, w, deepest + 1)
+        self.blocked = min(deepest, FIRST_WHOLE_LEVEL - 1)
+        whole_from = self.blocked + 1
+        self.finite = bool(torch.isfinite(g_out).all()) and \
+            bool((g_out.detach().abs().double().sum(0) < 1e36).all())
+        # corner gradients per level: g_out[rows] · weight, point-major as _gather_level's autograd makes them
+        src: dict[int, torch.Tensor] = {}
+        self.scatter: dict[int, _Scatter] = {}
+        for level, rows, index, weight in taps.levels:
+            gv = g_out.index_select(0, rows)  # [n, ΣC]
+            wv = weight.to(gv.dtype)
+            corner = torch.stack([gv * wv[:, k:k + 1] for k in range(4)], 1).view(-1, total)  # [n·4, ΣC]
+            if level <= self.blocked:
+                sc = _Scatter.of(index)
+                self.scatter[level] = sc
+                src[level] = corner[sc.order]
+            else:
+                src[level] = (index.reshape(-1), corner)
+        self.src = src
+        self.top: torch.Tensor | None = None  # gradient of level whole_from, whole [h, w, ΣC]
+        if whole_from <= deepest:
+            g = None
+            for l in range(deepest, whole_from - 1, -1):
+                hl, wl = self.shapes[l]
+                acc = None
+                if l in src:
+                    idx, corner = src[l]
+                    acc = corner.new_zeros((hl * wl, total)).index_add_(0, idx, corner).view(hl, wl, total)
+                if g is not None:
+                    up = _upsample_t(g, hl, wl)
+                    acc = up if acc is None else acc + up
+                g = acc if acc is not None else g_out.new_zeros((hl, wl, total))
+            self.top = g
+        self.align = 1 << (whole_from if self.top is not None else self.blocked)
+
+    def of(self, m: int) -> "MapGradient":
+        c0 = sum(self.channels[:m])
+        return MapGradient(self, slice(c0, c0 + self.channels[m]))
+
+    def _scatter_block(self, level: int, r0: int, r1: int, cs: slice) -> torch.Tensor:
+        hl, wl = self.shapes[level]
+        c = cs.stop - cs.start
+        acc = torch.zeros(((r1 - r0) * wl, c), dtype=self.dtype, device=self.device)
+        if level in self.scatter:
+            sc = self.scatter[level]
+            i0, i1 = sc.span(r0 * wl, r1 * wl)
+            if i1 > i0:
+                acc.index_add_(0, sc.index[i0:i1] - r0 * wl, self.src[level][i0:i1, cs])
+        return acc.view(r1 - r0, wl, c)
+
+    def block(self, a: int, b: int, cs: slice) -> torch.Tensor:
+        """The gradient of base rows ``[a, b)`` (``a`` aligned) for channels ``cs`` → ``[b - a, W, C]``."""
+        last = b == self.h
+        g = None
+        top_level = self.blocked + 1 if self.top is not None else None
+        if top_level is not None:
+            r0 = a >> top_level
+            r1 = self.shapes[top_level][0] if last else b >> top_level
+            g = self.top[r0:r1, :, cs]
+        for l in range(self.blocked, -1, -1):
+            hl, wl = self.shapes[l]
+            r0 = a >> l
+            r1 = hl if last else b >> l
+            acc = self._scatter_block(l, r0, r1, cs)
+            if g is not None:
+                acc = acc + _upsample_t(g, r1 - r0, wl)
+            g = acc
+        return g
+
+
+class MapGradient:
+    """The gradient of one ``[H, W, C]`` map from a :func:`sample_maps` call, made on demand in row
+    blocks (the transposed pyramid, levels finer than ``FIRST_WHOLE_LEVEL`` never whole).
+
+    ``finite``: True when every value is finite for certain (the incoming gradient is finite and
+    its absolute sum per channel, a bound on any texel's gradient, is far from overflow); False
+    means "check" (read the chunks once to see), not "non-finite"."""
+
+    def __init__(self, owner: _MapGradients, cs: slice):
+        self._o, self._cs = owner, cs
+        self.shape = (owner.h, owner.w, cs.stop - cs.start)
+        self.finite = owner.finite
+
+    def blocks(self):
+        """``(a, b, grad [b - a, W, C])`` for consecutive base-row blocks covering the map."""
+        o = self._o
+        step = _block_rows(o.h, o.w, self.shape[2] * 2, o.align)
+        for a in range(0, o.h, step):
+            b = min(o.h, a + step)
+            yield a, b, o.block(a, b, self._cs)
+
+    def flat_chunks(self, n: int):
+        """The flattened gradient in consecutive pieces of ``n`` values (the last one shorter)."""
+        pending: list[torch.Tensor] = []
+        have = 0
+        for _, _, blk in self.blocks():
+            flat = blk.reshape(-1)
+            while flat.numel():
+                take = min(n - have, flat.numel())
+                pending.append(flat[:take])
+                have += take
+                flat = flat[take:]
+                if have == n:
+                    yield pending[0] if len(pending) == 1 else torch.cat(pending)
+                    pending, have = [], 0
+        if have:
+            yield pending[0] if len(pending) == 1 else torch.cat(pending)
+
+    def dense(self) -> torch.Tensor:
+        """The whole gradient ``[H, W, C]``."""
+        out = None
+        for a, b, blk in self.blocks():
+            if out is None:
+                out = blk.new_empty(self.shape)
+            out[a:b] = blk
+        return out
 
 
 def sample_trilinear(tex: torch.Tensor, uv: torch.Tensor, lod: torch.Tensor | None) -> torch.Tensor:
