@@ -18,6 +18,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from castex.render.texture_sampling import make_taps, sample_maps
 from castex.texture_adam import TextureAdam
 
 REPO = Path(__file__).resolve().parents[1]
@@ -143,3 +144,62 @@ def test_peak_memory_of_a_full_step_grows_at_most_1536_mib_from_1k_to_4k_maps():
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert result["growth_MiB"] <= 1536, result
+
+
+def _sampled_fit(fused: bool, texs: list[torch.Tensor], steps: int = 4) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(5)
+    opt = TextureAdam(texs, lr=0.05, fused=fused)
+    for _ in range(steps):
+        taps = make_taps(torch.rand(2000, 2, generator=g), torch.rand(2000, generator=g) * 5, tuple(texs[0].shape[:2]))
+        loss = (sample_maps(texs, taps) * torch.randn(2000, 8, generator=g)).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return [t.detach().clone() for t in texs]
+
+
+def test_fused_texture_adam_takes_the_samplers_gradient_in_blocks_and_never_a_full_size_tensor(monkeypatch):
+    """Issue #23's memory goal: with fused TextureAdam, the renderer's sampler hands each map's gradient
+    over in row blocks (castex.render.texture_sampling.MapGradient) and no full-size gradient exists.
+    Known answers: the maps equal (bit for bit) those of the unfused optimizer, which gets whole
+    gradients from autograd; the largest single allocation of a backward + step (torch profiler) stays
+    below one map (measured: 128000 B, the [2000, 8] float64 bound check, vs a 786432 B kd map), while the
+    unfused step allocates a whole map gradient; a map used twice in one backward raises."""
+    import castex.render.texture_sampling as ts
+    import castex.texture_adam as ta
+    from torch.profiler import ProfilerActivity, profile
+
+    monkeypatch.setattr(ts, "BLOCK_ELEMENTS", 1 << 14)
+    monkeypatch.setattr(ta, "CHUNK_ELEMENTS", 1 << 14)
+    torch.manual_seed(6)
+    init = [torch.rand(256, 256, c) for c in (3, 1, 1, 3)]
+    fused = _sampled_fit(True, [t.clone().requires_grad_(True) for t in init])
+    plain = _sampled_fit(False, [t.clone().requires_grad_(True) for t in init])
+    assert all(torch.equal(a, b) for a, b in zip(fused, plain))
+    assert min((a - b).abs().max() for a, b in zip(fused, init)) > 0.05  # the maps moved
+
+    map_bytes = 256 * 256 * 3 * 4
+    largest = {}
+    for is_fused in (True, False):
+        texs = [t.clone().requires_grad_(True) for t in init]
+        opt = TextureAdam(texs, lr=0.05, fused=is_fused)
+        for step in range(2):  # the first step makes the state and the dither table; the second is measured
+            taps = make_taps(torch.rand(2000, 2), torch.rand(2000) * 5, (256, 256))
+            loss = (sample_maps(texs, taps) * torch.randn(2000, 8)).sum()
+            opt.zero_grad()
+            with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+                loss.backward()
+                assert all(p.grad is None for p in texs) == is_fused
+                opt.step()
+        largest[is_fused] = max(e.nbytes() for e in prof.profiler.kineto_results.events() if e.name() == "[memory]")
+    assert largest[True] < map_bytes / 4, largest
+    assert largest[False] >= map_bytes, largest
+
+    texs = [t.clone().requires_grad_(True) for t in init]
+    opt = TextureAdam(texs, lr=0.05, fused=True)
+    taps = make_taps(torch.rand(10, 2), None, (256, 256))
+    with pytest.raises(RuntimeError, match="sampled twice"):
+        (sample_maps(texs, taps).sum() + sample_maps(texs, taps).sum()).backward()
+    opt.zero_grad()
+    with pytest.raises(RuntimeError, match="second gradient"):
+        (sample_maps(texs, taps).sum() + texs[0].sum()).backward()

@@ -108,3 +108,58 @@ def test_lod_and_mips_on_a_non_square_map():
     torch.testing.assert_close(chain[3], tex.view(8, 8, 32, 8, 1).mean((1, 3)))
     out = sample_trilinear(tex, _texel_centre_uv(8, 32), torch.full((256,), 3.0, dtype=torch.float64))
     torch.testing.assert_close(out, chain[3].reshape(-1, 1))
+
+
+def _autograd_sample_maps(texs, taps):
+    """The pre-#23 sample_maps, a reference: the whole stacked pyramid through plain autograd."""
+    from castex.render.texture_sampling import _gather_level, downsample2x
+
+    out = texs[0].new_zeros((taps.num_points, sum(t.shape[-1] for t in texs)))
+    stacked = build_mip_chain(torch.cat([downsample2x(t) for t in texs], -1), taps.num_levels - 1) \
+        if taps.num_levels > 1 else []
+    for level, rows, index, weight in taps.levels:
+        vals = torch.cat([_gather_level(t, index, weight) for t in texs], -1) if level == 0 \
+            else _gather_level(stacked[level - 1], index, weight)
+        out = out.index_add(0, rows, vals)
+    return out
+
+
+def test_blocked_sample_maps_equals_the_autograd_pyramid(monkeypatch):
+    """sample_maps builds levels 1–2 and makes gradients in row blocks (issue #23's memory goal).
+    Known answer: the plain-autograd pyramid, on random maps, UVs (some off the map) and LODs up to
+    past the chain, with blocks from one per map down to 8 rows. Forward bit-identical; gradients
+    bit-identical on even sizes, ≤ 1e-6 on odd ones (measured max 9.5e-7: the edge fold adds three
+    terms in another order)."""
+    import castex.render.texture_sampling as ts
+
+    torch.manual_seed(3)
+    for block in (1 << 21, 60):
+        monkeypatch.setattr(ts, "BLOCK_ELEMENTS", block)
+        for (h, w), lod_max in (((64, 64), 9.0), ((128, 32), 3.0), ((37, 53), 9.0), ((5, 9), 3.0), ((64, 64), 0.0)):
+            texs = [torch.rand(h, w, c, requires_grad=True) for c in (3, 1, 1, 3)]
+            uv = torch.rand(700, 2) * 1.2 - 0.1
+            taps = make_taps(uv, torch.rand(700) * lod_max if lod_max else None, (h, w))
+            ref, new = _autograd_sample_maps(texs, taps), ts.sample_maps(texs, taps)
+            assert torch.equal(ref, new), (h, w, block)
+            g = torch.randn_like(ref)
+            for a, b in zip(torch.autograd.grad(ref, texs, g), torch.autograd.grad(new, texs, g)):
+                if h % 2 == 0 and w % 2 == 0:
+                    assert torch.equal(a, b), (h, w, block, (a - b).abs().max())
+                else:
+                    assert (a - b).abs().max() <= 1e-6, (h, w, block)
+                    assert a.abs().max() > 0.1  # not a vacuous zero gradient
+
+
+def test_gradcheck_blocked_sample_maps_in_float64(monkeypatch):
+    """The blocked backward against finite differences: a 16×12 and an odd 11×7 map, LODs to past
+    the chain (whole levels ≥ 3 and blocked levels 1–2 both sampled), blocks of 4 rows."""
+    import castex.render.texture_sampling as ts
+
+    monkeypatch.setattr(ts, "BLOCK_ELEMENTS", 16)
+    torch.manual_seed(4)
+    for h, w in ((16, 12), (11, 7)):
+        texs = [torch.rand(h, w, c, dtype=torch.float64, requires_grad=True) for c in (2, 1)]
+        uv, lod = torch.rand(30, 2, dtype=torch.float64), torch.rand(30, dtype=torch.float64) * 4.5
+        taps = make_taps(uv, lod, (h, w))
+        assert taps.num_levels >= 4 or min(h, w) < 8
+        assert torch.autograd.gradcheck(lambda a, b: ts.sample_maps([a, b], taps), tuple(texs))
