@@ -107,7 +107,12 @@ class PBRMaps:
             if n in names:
                 getattr(self, n).clamp_(0.0, 1.0)
         if "normal" in names:
-            unit = lambda: self.normal.div_(self.normal.norm(dim=-1, keepdim=True).clamp_min(1e-8))  # noqa: E731
+            def unit() -> None:  # in row blocks: a whole-map norm is 2 × 64 MiB of temporaries at 4096² (issue #23)
+                n = self.normal
+                rows = max(1, (1 << 20) // max(1, n.shape[1]))
+                for r0 in range(0, n.shape[0], rows):
+                    blk = n[r0:r0 + rows]
+                    blk.div_(blk.norm(dim=-1, keepdim=True).clamp_min_(1e-8))
             if normal_order == "normalize-clamp":
                 unit()
             self.normal[..., :2].clamp_(-0.5, 0.5)
