@@ -129,21 +129,23 @@ def test_state_is_small_typed_tensors_and_a_safetensors_round_trip_resumes_exact
 
 
 @pytest.mark.slow
-def test_peak_memory_of_a_full_step_grows_at_most_1536_mib_from_1k_to_4k_maps():
-    """`bench/perf.py --memory --sizes 1024,4096` (tiny model, 8 views, all four maps, fused TextureAdam).
+def test_peak_memory_of_a_full_step_grows_at_most_1024_mib_from_1k_to_4k_maps():
+    """`bench/perf.py --memory --sizes 1024,4096` (tiny model, 8 views, all four maps, fused TextureAdam):
+    issue #23's goal, ≤ 1024 MiB growth.
 
     The acceptance itself, one measured step per size (the reduced 512² → 2048² variant does
-    not scale: at 2K glibc keeps more freed heap per texel, 412 MiB measured vs a scaled bound
-    of 384). Measured on the 2-core CPU (peak RSS): 1418 and 1452 MiB in two runs with the 2×2-block second
-    moment (RSS peaks move by a few tens of MiB between runs of the same code); 1405 MiB with the per-texel
-    bf16 one (issue #23, 2026-12-21, load ~13); plain Adam before: 2399 MiB. Issue #23's goal, 1024 MiB, is
-    not met: the step's own transients (mip-level gradients, one full map gradient) dominate."""
+    not scale: glibc keeps more freed heap per texel at 2K). What must grow: the maps (8 fp32
+    channels, 480 MiB) and the state (bf16 m and v, 480 MiB), 960 MiB. Measured on the 2-core CPU
+    (peak RSS, load ~24, 2026-12-23): 963.5 MiB with the blocked sampler (castex.render.texture_sampling:
+    no whole level-1/2 pyramid, no full-size gradient; the fused optimizer takes row blocks) and the
+    row-blocked normal renormalisation; 1074 MiB with the sampler alone; 1373 MiB before both (1405 on
+    2026-12-21); plain Adam: 2399 MiB. RSS peaks move by a few tens of MiB between runs of the same code."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.run([sys.executable, str(REPO / "bench" / "perf.py"), "--memory", "--sizes", "1024,4096",
                            "--steps", "1", "--json"], capture_output=True, text=True, env=env, timeout=1500)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert result["growth_MiB"] <= 1536, result
+    assert result["growth_MiB"] <= 1024, result
 
 
 def _sampled_fit(fused: bool, texs: list[torch.Tensor], steps: int = 4) -> list[torch.Tensor]:
