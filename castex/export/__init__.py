@@ -43,6 +43,7 @@ class ExportContext:
     names: Any  # castex.names.AssetNames (untyped: keeps castex.export free of import cycles)
     profile: Any  # castex.export.profiles.ExportProfile
     metadata: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # what an exporter could not keep (export.json, the log)
     _geometry: dict[str, "np.ndarray"] | None = field(default=None, repr=False)
     _files: dict[str, Path] | None = field(default=None, repr=False)
 

@@ -38,6 +38,7 @@ import numpy as np
 from .. import __version__
 from ..io import _json_default, write_bytes_atomic
 from ..mesh import MeshData
+from .nodes import node_layout, node_warning
 
 # glTF enums
 _FLOAT, _UINT = 5126, 5125
@@ -148,6 +149,7 @@ def build_glb(
     face_materials: np.ndarray | None = None,
     metadata: dict[str, Any] | None = None,
     params: list[dict[str, Any] | None] | None = None,
+    layout: dict[str, Any] | None = None,
 ) -> bytes:
     """GLB bytes for ``geometry`` (from :func:`export_geometry`) and one PNG texture set per material slot.
 
@@ -162,6 +164,9 @@ def build_glb(
     map), ``emissive`` / ``occlusion`` images may be given, and the flags (``doubleSided``, ``alphaMode``,
     ``alphaCutoff``), ``emissiveFactor`` and ``KHR_texture_transform`` (UVs written through its inverse) are
     written. None: castex's own material (all three textures, factors 1, single-sided).
+
+    ``layout`` (:func:`castex.export.nodes.node_layout`): the input's nodes and meshes, each primitive with its
+    own mesh-local vertex accessors; None: one node ``names.node`` and one mesh ``names.mesh``.
     """
     from .profiles import gltf_profile
 
@@ -208,20 +213,27 @@ def build_glb(
         accessors.append(acc)
         return len(accessors) - 1
 
-    attrs = {
-        "POSITION": attribute(pos, "VEC3", with_bounds=True),
-        "NORMAL": attribute(nrm, "VEC3"),
-        "TANGENT": attribute(tan, "VEC4"),
-        "TEXCOORD_0": attribute(uv, "VEC2"),
-    }
-    primitives = []
-    for m in range(len(materials)):
-        idx = faces[slot_of == m].reshape(-1)
-        if not idx.size:
-            continue
-        view = buf.add(idx.tobytes(), _ELEMENT_ARRAY_BUFFER)
+    def indices(idx: np.ndarray) -> int:
+        view = buf.add(np.ascontiguousarray(idx, dtype=np.uint32).reshape(-1).tobytes(), _ELEMENT_ARRAY_BUFFER)
         accessors.append({"bufferView": view, "componentType": _UINT, "count": int(idx.size), "type": "SCALAR"})
-        primitives.append({"attributes": attrs, "indices": len(accessors) - 1, "material": m, "mode": _TRIANGLES})
+        return len(accessors) - 1
+
+    if layout is not None:
+        gltf_meshes = _layout_meshes(layout, uv, attribute, indices)
+    else:
+        attrs = {
+            "POSITION": attribute(pos, "VEC3", with_bounds=True),
+            "NORMAL": attribute(nrm, "VEC3"),
+            "TANGENT": attribute(tan, "VEC4"),
+            "TEXCOORD_0": attribute(uv, "VEC2"),
+        }
+        primitives = []
+        for m in range(len(materials)):
+            idx = faces[slot_of == m].reshape(-1)
+            if not idx.size:
+                continue
+            primitives.append({"attributes": attrs, "indices": indices(idx), "material": m, "mode": _TRIANGLES})
+        gltf_meshes = [{"name": names.mesh, "primitives": primitives}]
 
     image_names = {f.key: f.name for f in gltf_profile().files}  # the GLB's images always follow glTF's packing
     slot_image = {"base_color": image_names["albedo"], "metallic_roughness": image_names["orm"],
@@ -262,9 +274,9 @@ def build_glb(
     doc = {
         "asset": asset,
         "scene": 0,
-        "scenes": [{"name": names.node, "nodes": [0]}],
-        "nodes": [{"name": names.node, "mesh": 0}],
-        "meshes": [{"name": names.mesh, "primitives": primitives}],
+        "scenes": [{"name": names.node, "nodes": [0]}] if layout is None else [layout["scene"]],
+        "nodes": [{"name": names.node, "mesh": 0}] if layout is None else layout["nodes"],
+        "meshes": gltf_meshes,
         "materials": gltf_materials,
         "samplers": [{"magFilter": _LINEAR, "minFilter": _LINEAR_MIPMAP_LINEAR, "wrapS": _REPEAT, "wrapT": _REPEAT}],
         "images": images,
@@ -279,6 +291,28 @@ def build_glb(
     if used_extensions:
         doc["extensionsUsed"] = sorted(used_extensions)
     return pack_glb(doc, bytes(buf.data))
+
+
+def _layout_meshes(layout: dict[str, Any], uv: np.ndarray, attribute, indices) -> list[dict[str, Any]]:
+    """The glTF meshes of a node layout: one set of accessors per piece (shared by its primitives), mesh-local
+    positions / normals / tangents, the file UVs ``uv`` ``[V, 2]`` (glTF convention) of the piece's vertices."""
+    out = []
+    for mesh in layout["meshes"]:
+        written: dict[int, dict[str, int]] = {}
+        primitives = []
+        for prim in mesh["primitives"]:
+            piece = prim["piece"]
+            if id(piece) not in written:
+                written[id(piece)] = {
+                    "POSITION": attribute(piece["positions"].astype(np.float32), "VEC3", with_bounds=True),
+                    "NORMAL": attribute(piece["normals"].astype(np.float32), "VEC3"),
+                    "TANGENT": attribute(piece["tangents"].astype(np.float32), "VEC4"),
+                    "TEXCOORD_0": attribute(uv[piece["vertices"]], "VEC2"),
+                }
+            primitives.append({"attributes": written[id(piece)], "indices": indices(prim["faces"]),
+                               "material": prim["slot"], "mode": _TRIANGLES})
+        out.append({**({"name": mesh["name"]} if "name" in mesh else {}), "primitives": primitives})
+    return out
 
 
 def _kept_material(p: dict[str, Any], textures: dict[str, bytes], first: int, name: str
@@ -456,6 +490,9 @@ def export_glb(ctx) -> dict[str, Path]:
     """Exporter ``glb``: ``asset.glb``, one primitive + material per slot, embedded 8-bit textures, ``asset.extras``."""
     path = Path(ctx.out_dir) / "asset.glb"
     textures, params = glb_materials(ctx)
+    layout, notes = node_layout(ctx.mesh, ctx.geometry)  # the input's node tree (castex.export.nodes)
+    if (warning := node_warning(notes)) and warning not in ctx.warnings:
+        ctx.warnings.append(warning)
     data = build_glb(ctx.geometry, textures, ctx.names,
-                     face_materials=ctx.mesh.face_materials, metadata=ctx.metadata, params=params)
+                     face_materials=ctx.mesh.face_materials, metadata=ctx.metadata, params=params, layout=layout)
     return {"glb": write_bytes_atomic(path, data)}

@@ -33,17 +33,23 @@ import numpy as np
 
 from .. import __version__
 from ..io import write_text_atomic
+from .nodes import obj_objects
 
 
 def obj_text(geometry: dict[str, np.ndarray], mtl_name: str, materials: list[str], *, object_name: str,
-             face_materials: np.ndarray | None = None) -> str:
+             face_materials: np.ndarray | None = None, objects: list[tuple[str, np.ndarray]] | None = None) -> str:
     """OBJ file text for ``geometry`` (positions/normals/uvs ``[V, *]``, faces ``[F, 3]``).
 
     ``materials``: the material name of each slot; ``face_materials`` ``[F]`` each face's slot (None: slot 0).
+    ``objects``: the input's objects, ``(name, face indices)`` each (:func:`castex.export.nodes.obj_objects`),
+    written as one ``o`` each after the shared ``v``/``vt``/``vn`` lines; None: one ``o object_name``.
     """
     out = io.StringIO()
     out.write(f"# castex {__version__}\n")
     out.write(f"mtllib {mtl_name}\n")
+    if objects is not None:
+        _objects_text(out, geometry, materials, face_materials, objects)
+        return out.getvalue()
     out.write(f"o {object_name}\n")
     # %.9g keeps float64 positions to ~1e-9 relative, far under the 1e-5 the tests hold
     np.savetxt(out, geometry["positions"], fmt="v %.9g %.9g %.9g")
@@ -58,6 +64,24 @@ def obj_text(geometry: dict[str, np.ndarray], mtl_name: str, materials: list[str
             out.write(f"usemtl {name}\n")
             np.savetxt(out, group, fmt="f %d/%d/%d %d/%d/%d %d/%d/%d")
     return out.getvalue()
+
+
+def _objects_text(out: io.StringIO, geometry: dict[str, np.ndarray], materials: list[str],
+                  face_materials: np.ndarray | None, objects: list[tuple[str, np.ndarray]]) -> None:
+    """The vertex lines once, then per object ``o name`` and its faces by material (global 1-based indices)."""
+    np.savetxt(out, geometry["positions"], fmt="v %.9g %.9g %.9g")
+    np.savetxt(out, geometry["uvs"], fmt="vt %.9g %.9g")
+    np.savetxt(out, geometry["normals"], fmt="vn %.7g %.7g %.7g")
+    corners = np.repeat(geometry["faces"].astype(np.int64) + 1, 3, axis=1)  # i/i/i per corner
+    f = len(corners)
+    slots = np.zeros(f, dtype=np.int64) if face_materials is None else np.asarray(face_materials, dtype=np.int64)
+    for name, sel in objects:
+        out.write(f"o {name}\n")
+        for m, material in enumerate(materials):
+            group = corners[sel[slots[sel] == m]]
+            if len(group):
+                out.write(f"usemtl {material}\n")
+                np.savetxt(out, group, fmt="f %d/%d/%d %d/%d/%d %d/%d/%d")
 
 
 def mtl_text(materials: list[tuple]) -> str:
@@ -79,13 +103,15 @@ def mtl_text(materials: list[tuple]) -> str:
 
 
 def write_obj(obj_path: str | Path, geometry: dict[str, np.ndarray], materials: list[tuple[str, dict[str, str]]],
-              *, object_name: str, face_materials: np.ndarray | None = None) -> dict[str, Path]:
+              *, object_name: str, face_materials: np.ndarray | None = None,
+              objects: list[tuple[str, np.ndarray]] | None = None) -> dict[str, Path]:
     """Write ``obj_path`` and the ``.mtl`` beside it atomically; return ``{"obj": ..., "mtl": ...}``."""
     obj_path = Path(obj_path)
     mtl_path = obj_path.with_suffix(".mtl")
     write_text_atomic(mtl_path, mtl_text(materials))
     write_text_atomic(obj_path, obj_text(geometry, mtl_path.name, [m[0] for m in materials],
-                                         object_name=object_name, face_materials=face_materials))
+                                         object_name=object_name, face_materials=face_materials,
+                                         objects=objects))
     return {"obj": obj_path, "mtl": mtl_path}
 
 
@@ -120,4 +146,5 @@ def export_obj(ctx) -> dict[str, Path]:
             keys[key] = path.relative_to(ctx.out_dir).as_posix()
         materials.append((ctx.names.material(slot), keys, constants))
     return write_obj(Path(ctx.out_dir) / "asset.obj", ctx.geometry, materials, object_name=ctx.names.node,
-                     face_materials=ctx.mesh.face_materials)
+                     face_materials=ctx.mesh.face_materials,
+                     objects=obj_objects(ctx.mesh, len(ctx.geometry["faces"])))  # the input's o/g objects

@@ -56,6 +56,9 @@ class MeshData:
     smooth_groups: ``[F]`` int64 OBJ smoothing group per face as the file's ``s`` lines
     give it (0 = ``s off`` / ``s 0``: flat; k = ``s k``), None when the file has no ``s``
     line (glTF, PLY); it only matters when the file has no normals. meta: free-form provenance.
+    face_sources: ``[F]`` int64 per face, the index into ``meta["scene_tree"]["sources"]`` of the input
+    (node, mesh, primitive) it came from (:mod:`castex.mesh.nodes`), so the export can write the surface
+    back under the input's nodes; None when the input's node tree is not kept.
     """
 
     positions: np.ndarray
@@ -69,6 +72,7 @@ class MeshData:
     face_materials: np.ndarray | None = None
     material_textures: list[dict[str, np.ndarray]] = field(default_factory=list)
     smooth_groups: np.ndarray | None = None
+    face_sources: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.positions = np.ascontiguousarray(self.positions, dtype=np.float64)
@@ -95,6 +99,10 @@ class MeshData:
             self.smooth_groups = np.ascontiguousarray(self.smooth_groups, dtype=np.int64).reshape(-1)
             if len(self.smooth_groups) != len(self.faces):
                 raise ValueError(f"smooth_groups must be [F={len(self.faces)}], got {self.smooth_groups.shape}")
+        if self.face_sources is not None:
+            self.face_sources = np.ascontiguousarray(self.face_sources, dtype=np.int64).reshape(-1)
+            if len(self.face_sources) != len(self.faces):
+                raise ValueError(f"face_sources must be [F={len(self.faces)}], got {self.face_sources.shape}")
 
     def texture_sets(self) -> list[dict[str, np.ndarray]]:
         """The source images of every material slot (``num_materials`` dicts, slot → ``[H, W, C]`` uint8)."""
@@ -132,7 +140,7 @@ class MeshData:
             "to_original": self.to_original,
             "meta_json": np.frombuffer(_dump_meta(self.meta), dtype=np.uint8),
         }
-        for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups"):
+        for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups", "face_sources"):
             if getattr(self, name) is not None:
                 arrays[name] = getattr(self, name)
         for slot, image in self.textures.items():
@@ -150,7 +158,7 @@ class MeshData:
         try:
             with np.load(path, allow_pickle=False) as data:
                 kw: dict[str, Any] = {k: data[k] for k in ("positions", "faces", "to_original")}
-                for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups"):
+                for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups", "face_sources"):
                     kw[name] = data[name] if name in data else None
                 kw["textures"] = {k[len("texture_"):]: data[k] for k in data.files if k.startswith("texture_")}
                 count = int(data["material_texture_count"]) if "material_texture_count" in data else 0

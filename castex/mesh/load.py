@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io import check_regular_if_present, loads_json, resolve_inside
+from . import nodes as nodes_mod
 from .data import MeshData
 
 log = logging.getLogger(__name__)
@@ -75,6 +76,7 @@ def load_mesh(path: str | Path) -> MeshData:
             if p["normals"] is None:
                 p["smooth_groups"] = np.zeros(len(p["faces"]), dtype=np.int64)
     mesh = _merge_parts(parts, path, warn_list)
+    scene_tree, face_sources = _scene_tree(path, ext, scene, parts, warn_list)
 
     meta: dict[str, Any] = {
         "source": str(path),
@@ -101,6 +103,8 @@ def load_mesh(path: str | Path) -> MeshData:
     # export keeps those verbatim (castex.names.AssetNames.kept)
     meta["file_material_names"] = [n for n in names if n in file_order]
     meta["nodes"] = _scene_nodes(scene)
+    if scene_tree is not None:
+        meta["scene_tree"] = scene_tree
 
     # the source images of every material slot
     sets: list[dict[str, np.ndarray]] = [{} for _ in names]
@@ -144,8 +148,24 @@ def load_mesh(path: str | Path) -> MeshData:
     return MeshData(
         positions=mesh.positions, faces=mesh.faces, uvs=uvs, normals=mesh.normals,
         textures=sets[0] if single else {}, meta=meta, face_materials=face_materials,
-        material_textures=[] if single else sets, smooth_groups=mesh.smooth_groups,
+        material_textures=[] if single else sets, smooth_groups=mesh.smooth_groups, face_sources=face_sources,
     )
+
+
+def _scene_tree(path: Path, ext: str, scene, parts: list[dict[str, Any]], warn_list: list[str]
+                ) -> tuple[dict[str, Any] | None, np.ndarray | None]:
+    """The input's node tree and ``[F]`` source per face (:mod:`castex.mesh.nodes`), None for PLY / an OBJ
+    without objects; a glTF tree that cannot be matched is named in a warning."""
+    if ext in (".gltf", ".glb"):
+        tree, per_part, notes = nodes_mod.gltf_scene_tree(_gltf_json(path), parts, dict(scene.graph.transforms.parents))
+        warn_list.extend(notes)
+        if tree is None:
+            return None, None
+        return tree, np.concatenate([np.full(len(p["faces"]), s, dtype=np.int64) for p, s in zip(parts, per_part)])
+    if ext == ".obj":
+        tree, per_part = nodes_mod.obj_scene_tree(path, parts)
+        return (None, None) if tree is None else (tree, np.concatenate(per_part))
+    return None, None
 
 
 def _file_material_order(path: Path, ext: str) -> list[str]:
@@ -270,6 +290,7 @@ def _scene_parts(scene, path: Path) -> list[dict[str, Any]]:
         mat_name = getattr(material, "name", None) or "default"
         parts.append({
             "name": str(node), "positions": pos, "faces": faces, "uvs": uv, "normals": normals,
+            "geometry": str(geom_name), "transform": transform,  # the node tree's source (castex.mesh.nodes)
             "material": mat_name, "material_info": {"name": mat_name, "faces": int(len(faces))},
             # trimesh gives the primitives of one glTF material the same object: the slot's identity
             # (names may repeat or be missing, e.g. two unnamed materials are both "default")

@@ -157,6 +157,7 @@ def normalize_mesh(mesh: MeshData, target_extent: float = 2.0) -> MeshData:
         meta=meta,
         face_materials=None if mesh.face_materials is None else mesh.face_materials.copy(),
         material_textures=[dict(t) for t in mesh.material_textures],
+        face_sources=None if mesh.face_sources is None else mesh.face_sources.copy(),
     )
 
 
@@ -316,6 +317,7 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
     new_normals = None if file_normals is None else file_normals[vsrc]
     # pymeshlab keeps each surviving face's index (fsrc), so its material follows it
     fmat = None if mesh.face_materials is None else mesh.face_materials[fsrc]
+    fsources = None if mesh.face_sources is None else mesh.face_sources[fsrc]  # the node tree's (castex.mesh.nodes)
     if fmat is not None:
         # a vertex of faces of two materials (welded above) becomes one copy per material:
         # each material has its own UVs, so the two sides never share a vertex
@@ -353,6 +355,8 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
         # the file's hard edges were kept fixed and normals re-averaged within each smooth patch
         # (_decimate); without file normals they are computed below by angle
         vsrc = None  # decimation creates new vertices: no index map to the input
+        if fsources is not None:
+            fsources = _nearest_face_sources(mesh, pos, fac)
         report["warnings"].append("decimation changed the topology: vertex order and count are not the input's")
 
     # faces that became degenerate only through welding/decimation
@@ -363,6 +367,7 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
     if not keep.all():
         fac = fac[keep]
         fmat = None if fmat is None else fmat[keep]
+        fsources = None if fsources is None else fsources[keep]
         fgroups = None if fgroups is None else fgroups[keep]
         steps["remove_degenerate_after_merge"] = {"faces_removed": int((~keep).sum())}
     if len(fac) == 0:
@@ -385,7 +390,8 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
             steps["split_hard_edges"] = {"vertices_added": int(len(pos) - before)}
     cleaned = MeshData(positions=pos, faces=fac, uvs=new_uvs, normals=normals,
                        to_original=mesh.to_original, textures=dict(mesh.textures), meta=meta,
-                       face_materials=fmat, material_textures=[dict(t) for t in mesh.material_textures])
+                       face_materials=fmat, material_textures=[dict(t) for t in mesh.material_textures],
+                       face_sources=fsources)
     if len(fac) > limit:
         raise InputError(f"still has {len(fac)} faces after decimation, more than mesh.max_faces={limit}",
                          path=src, hint=f"use --set mesh.decimate_to={limit}")
@@ -401,6 +407,17 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
     report["to_original"] = out.to_original.tolist()
     report["normalize"] = out.meta["normalize"]
     return out, report
+
+
+def _nearest_face_sources(mesh: MeshData, pos: np.ndarray, fac: np.ndarray) -> np.ndarray:
+    """``[F']`` node-tree source of each decimated face: the source of the input face whose centroid is nearest
+    (decimation keeps no face map; a collapse near a node boundary may move a face across it, which the export's
+    instance check then sees)."""
+    from scipy.spatial import cKDTree
+
+    before = mesh.positions[mesh.faces].mean(axis=1)
+    _, nearest = cKDTree(before).query(pos[fac].mean(axis=1))
+    return mesh.face_sources[nearest]
 
 
 def _merge_exact(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray | None, normals: np.ndarray | None,

@@ -366,13 +366,17 @@ def unwrap_mesh(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) -> tuple[M
     ``cfg.merge_materials``: all faces in one atlas, ``face_materials`` None.
     → (mesh with uvs and tangents on every vertex, JSON-able report).
     """
+    sources = mesh.face_sources  # every path keeps the face order: the node tree's source per face carries over
     if mesh.face_materials is not None and mesh.num_materials > 1:
         if not cfg.merge_materials:
-            return unwrap_per_material(mesh, cfg, texture_size)
+            out, report = unwrap_per_material(mesh, cfg, texture_size)
+            out.face_sources = sources
+            return out, report
         mesh = MeshData(positions=mesh.positions, faces=mesh.faces, uvs=mesh.uvs, normals=mesh.normals,
                         tangents=mesh.tangents, to_original=mesh.to_original, textures={}, meta=dict(mesh.meta))
     out, report = _unwrap_one(mesh, cfg, texture_size)
     report["merge_materials"] = bool(cfg.merge_materials)
+    out.face_sources = sources
     return out, report
 
 

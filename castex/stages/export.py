@@ -189,6 +189,8 @@ def run(uv_mesh: Path, maps: Path, cfg: ExportConfig, out_dir: Path, *, metadata
             keyed.update({k: Path(p).relative_to(staging).as_posix() for k, p in written.items()})
             timings["previews"] = time.perf_counter() - t
 
+        for note in ctx.warnings:
+            log.warning("%s", note)
         rel = {p.relative_to(staging).as_posix() for p in staging.rglob("*") if p.is_file()}
         _publish(staging, out_dir, last=["asset.glb"])
     finally:
@@ -203,7 +205,7 @@ def run(uv_mesh: Path, maps: Path, cfg: ExportConfig, out_dir: Path, *, metadata
                  {"metadata": extras, **info, "vertices": mesh.num_vertices, "faces": mesh.num_faces,
                   "asset_id": names.asset_id, "profile": profile.name, "normal_convention": profile.normal_convention,
                   "names": {"node": names.node, "mesh": names.mesh}, "materials": materials,
-                  "warnings": list(names.warnings), "timings_s": timings}, config=cfg)
+                  "warnings": [*names.warnings, *ctx.warnings], "timings_s": timings}, config=cfg)
     return {**outputs, "report": report_path}
 
 
