@@ -232,6 +232,52 @@ def parent_child(folder: Path) -> Path:
     return d.save(folder / "parent_child.glb")
 
 
+def matrix_mirror(folder: Path) -> Path:
+    """A mesh of two primitives (two materials) used by a node given as a ``matrix`` (rotation, non-uniform scale,
+    translation) and by a mirrored node (negative scale: its winding flips), under an empty parent."""
+    g = __import__("pygltflib")
+    d = _Doc()
+    geo = cube()
+    red = d.material(name="Red", pbrMetallicRoughness=_pbr(baseColorFactor=[0.8, 0.1, 0.1, 1.0], metallicFactor=0.0,
+                                                           roughnessFactor=0.5))
+    blue = d.material(name="Blue", pbrMetallicRoughness=_pbr(baseColorFactor=[0.1, 0.1, 0.8, 1.0],
+                                                             metallicFactor=0.0, roughnessFactor=0.5))
+    uv = geo["uvs"].copy()
+    uv[:, 1] = 1.0 - uv[:, 1]
+    attrs = dict(POSITION=d.accessor(geo["positions"], "VEC3"), NORMAL=d.accessor(geo["normals"], "VEC3"),
+                 TEXCOORD_0=d.accessor(uv, "VEC2"))
+    prims = [g.Primitive(attributes=g.Attributes(**attrs), indices=d.accessor(faces, "SCALAR", indices=True),
+                         material=mat, mode=4) for faces, mat in ((geo["faces"][:4], red), (geo["faces"][4:], blue))]
+    d.doc.meshes.append(g.Mesh(name="Panel", primitives=prims))
+    c, s_ = np.cos(0.4), np.sin(0.4)
+    matrix = np.array([[c * 1.5, -s_, 0, 0.5], [s_ * 1.5, c, 0, 0.0], [0, 0, 0.75, 0.25], [0, 0, 0, 1]])
+    plate = d.node("Plate", 0, root=False, matrix=matrix.T.reshape(-1).tolist())  # glTF: column-major
+    mirror = d.node("Plate Mirrored", 0, root=False, translation=[-2.0, 0.0, 0.0], scale=[-1.0, 1.0, 1.0])
+    d.node("Rig", children=[plate, mirror], rotation=[0.0, 0.0, 0.0, 1.0])
+    return d.save(folder / "matrix_mirror.glb")
+
+
+def obj_groups(folder: Path) -> Path:
+    """OBJ with two ``o`` objects (one with a ``g`` inside) sharing one ``v`` list, two materials, ``vn``."""
+    geo = cube()
+    out = io.StringIO()
+    out.write("mtllib groups.mtl\n")
+    np.savetxt(out, np.concatenate([geo["positions"], geo["positions"] + [2.0, 0.0, 0.0]]), fmt="v %.6f %.6f %.6f")
+    np.savetxt(out, geo["uvs"], fmt="vt %.6f %.6f")
+    np.savetxt(out, geo["normals"], fmt="vn %.6f %.6f %.6f")
+    f = geo["faces"] + 1
+    out.write("o Lid\nusemtl Metal\n")
+    for a, b, c in f:
+        out.write(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}\n")
+    out.write("o Base Box\ng base_group\nusemtl Wood\n")
+    for a, b, c in f:
+        out.write(f"f {a + 24}/{a}/{a} {b + 24}/{b}/{b} {c + 24}/{c}/{c}\n")
+    (folder / "groups.obj").write_text(out.getvalue())
+    (folder / "groups.mtl").write_text("newmtl Metal\nKd 0.7 0.7 0.7\nPr 0.3\nPm 1.0\n\n"
+                                       "newmtl Wood\nKd 0.6 0.4 0.2\nPr 0.8\nPm 0.0\n")
+    return folder / "groups.obj"
+
+
 def alpha_mask(folder: Path) -> Path:
     d = _Doc()
     rgba = _image(16, 16, 4, 6)
@@ -304,4 +350,5 @@ CASES = {
     "texture_transform": texture_transform, "second_uv": second_uv_set, "vertex_colours": vertex_colours,
     "instancing": instancing, "parent_child": parent_child, "alpha_mask": alpha_mask, "emissive": emissive,
     "double_sided_open": double_sided_open, "obj_smoothing_kd": obj_smoothing_kd, "obj_textured": obj_textured,
+    "matrix_mirror": matrix_mirror, "obj_groups": obj_groups,
 }

@@ -27,7 +27,6 @@ GLB_CASES = [c for c in CASES if not c.startswith("obj_")]
 NEEDS = {  # (check, case) -> the feature the case still needs
     ("material", "second_uv"): "needs TEXCOORD_1 (texCoord 1) read and written back",
     ("material", "vertex_colours"): "needs COLOR_0 read (initial albedo) and written back",
-    **{("nodes", c): "needs the input's node tree and names in the GLB export" for c in GLB_CASES},
 }
 
 MATERIAL_FIELDS = ("base_color_factor", "metallic_factor", "roughness_factor", "emissive_factor", "alpha_mode",
@@ -131,18 +130,98 @@ def test_identity_keeps_vertices_normals_and_uvs(corpus, case):
         assert dist.max() < 1e-6, f"{path}: a vertex is {dist.max():.2e} from the input's"
 
 
+def _gltf_tree(doc) -> list[tuple]:
+    """Per node: name, children's names, TRS and matrix as stored, its mesh's name, which node first uses that mesh
+    (instancing: two nodes sharing a mesh name the same first user), its primitives' material names."""
+    first_user: dict[int, str] = {}
+    for n in doc.nodes:
+        if n.mesh is not None:
+            first_user.setdefault(n.mesh, n.name)
+    out = []
+    for n in doc.nodes:
+        mesh = None
+        if n.mesh is not None:
+            m = doc.meshes[n.mesh]
+            mesh = (m.name, first_user[n.mesh], [None if p.material is None else doc.materials[p.material].name
+                                                  for p in m.primitives])
+        out.append((n.name, [doc.nodes[c].name for c in n.children], n.translation, n.rotation, n.scale, n.matrix,
+                    mesh))
+    return out
+
+
+def _node_surfaces(path: Path) -> dict[str, np.ndarray]:
+    """World-space ``[3 F, 6]`` corner positions + normals per node name (trimesh places every node)."""
+    import trimesh
+
+    scene = trimesh.load(str(path), force="scene", process=False)
+    out: dict[str, list] = {}
+    for node in scene.graph.nodes_geometry:
+        transform, geom = scene.graph[node]
+        g = scene.geometry[geom]
+        a = np.asarray(transform)[:3, :3]
+        pos = np.asarray(g.vertices) @ a.T + np.asarray(transform)[:3, 3]
+        nrm = np.asarray(g.vertex_normals) @ np.linalg.inv(a)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        parent = scene.graph.transforms.parents.get(node)
+        if len(scene.geometry) and parent not in (None, scene.graph.base_frame) and str(node).startswith(
+                f"{parent}_") and parent not in scene.graph.nodes_geometry:
+            node = parent  # a mesh of several primitives: trimesh's frame per primitive under the node
+        corners = np.asarray(g.faces).reshape(-1)  # the surface: unreferenced vertices are not part of it
+        out.setdefault(str(node), []).append(np.concatenate([pos[corners], nrm[corners]], axis=1))
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def _same_surfaces(before: dict[str, np.ndarray], after: dict[str, np.ndarray], tol: float, what) -> None:
+    from scipy.spatial import cKDTree
+
+    assert sorted(after) == sorted(before), what
+    for name, ref in before.items():
+        got = after[name]
+        assert len(got) == len(ref), (what, name)
+        for x, y in ((got, ref), (ref, got)):
+            dist, _ = cKDTree(y).query(x)
+            assert dist.max() < tol, f"{what}: node {name!r} is {dist.max():.2e} from the input's"
+
+
 @pytest.mark.parametrize("case", _marked("nodes", GLB_CASES))
 def test_identity_keeps_the_node_tree_and_names(corpus, case):
+    """Issue #21 items 3–4: the GLB has the input's nodes (names, hierarchy, TRS / matrix verbatim), its meshes
+    (names, sharing, one primitive per input primitive with its material's name) and, node by node, the same
+    world-space positions and normals (1e-6, up to vertex order); no node-tree warning."""
     import pygltflib
 
     a, b = (pygltflib.GLTF2().load(str(p)) for p in (corpus[case]["input"], corpus[case]["glb"]))
-
-    def tree(doc):
-        return [(n.name, [doc.nodes[c].name for c in n.children], None if n.mesh is None else doc.meshes[n.mesh].name,
-                 n.translation, n.rotation, n.scale, n.matrix) for n in doc.nodes]
-
-    assert tree(b) == tree(a)
+    assert _gltf_tree(b) == _gltf_tree(a)
+    assert [s.nodes for s in b.scenes] == [s.nodes for s in a.scenes]
     assert [m.name for m in b.materials] == [m.name for m in a.materials]
+    assert len(b.meshes) == len(a.meshes)  # instancing: a shared mesh is written once
+    _same_surfaces(_node_surfaces(corpus[case]["input"]), _node_surfaces(corpus[case]["glb"]), 1e-6, case)
+    export_report = json.loads((corpus[case]["glb"].parent / "export.json").read_text())
+    assert not [w for w in export_report.get("warnings", []) if w.startswith("node tree")], export_report["warnings"]
+
+
+def test_obj_objects_come_back_as_nodes_and_o_lines(corpus):
+    """An OBJ's ``o`` objects: one root node + mesh each in the GLB, named as the objects, in the file's order,
+    with their own faces (world positions within 1e-6); the exported OBJ has the same ``o`` lines."""
+    import pygltflib
+    import trimesh
+
+    entry = corpus["obj_groups"]
+    doc = pygltflib.GLTF2().load(str(entry["glb"]))
+    assert [(n.name, doc.meshes[n.mesh].name, n.children) for n in doc.nodes] == [("Lid", "Lid", []),
+                                                                                   ("Base Box", "Base Box", [])]
+    assert doc.scenes[0].nodes == [0, 1]
+    assert [[doc.materials[p.material].name for p in doc.meshes[n.mesh].primitives] for n in doc.nodes] == [
+        ["Metal"], ["Wood"]]
+    lines = [ln for ln in entry["obj"].read_text().splitlines() if ln.startswith("o ")]
+    assert lines == ["o Lid", "o Base Box"]
+    glb = _node_surfaces(entry["glb"])
+    boxes = {"Lid": 0.0, "Base Box": 2.0}  # the second object is the cube moved by +2 in x
+    for name, dx in boxes.items():
+        centre = glb[name][:, :3].mean(axis=0)
+        assert np.abs(centre - [dx, 0.0, 0.0]).max() < 1e-6, (name, centre)
+    split = trimesh.load(str(entry["obj"]), force="scene", process=False, split_object=True, group_material=False)
+    assert sorted(len(g.faces) for g in split.geometry.values()) == [12, 12]
 
 
 def test_the_corpus_outputs_pass_the_khronos_validator(corpus, gltf_validate):

@@ -136,8 +136,9 @@ def gltf_scene_tree(doc: dict[str, Any], parts: list[dict[str, Any]], parents: d
     return tree, part_source, notes
 
 
-def obj_objects(path: Path) -> dict[frozenset, str] | None:
-    """An OBJ's object per triangle: ``{frozenset of the 3 corner positions: object name}``; None without ``o``/``g``.
+def obj_objects(path: Path) -> tuple[dict[frozenset, str | None], list[str | None]] | None:
+    """An OBJ's object per triangle: ``{frozenset of the 3 corner positions: object name}`` and the names in the
+    file's order of first use (None: faces before the first object); None without ``o``/``g``.
 
     Hand-written because trimesh's OBJ reader groups faces by material, not by object. Objects are the ``o``
     lines; a file without any ``o`` line uses its ``g`` groups instead (Blender's importer with "split by
@@ -149,6 +150,8 @@ def obj_objects(path: Path) -> dict[frozenset, str] | None:
     by_g: dict[frozenset, str] = {}
     obj, grp = None, None
     seen_o = seen_g = False
+    order_o: list[str | None] = []
+    order_g: list[str | None] = []
     with open(path, "rb") as f:
         for line in f:
             if line.startswith(b"v "):
@@ -171,29 +174,30 @@ def obj_objects(path: Path) -> dict[frozenset, str] | None:
                     except IndexError:
                         continue
                     by_o[key], by_g[key] = obj, grp
+                    for order, name in ((order_o, obj), (order_g, grp)):
+                        if name not in order:
+                            order.append(name)
     if seen_o:
-        return by_o
-    return by_g if seen_g else None
+        return by_o, order_o
+    return (by_g, order_g) if seen_g else None
 
 
 def obj_scene_tree(path: Path, parts: list[dict[str, Any]]) -> tuple[dict[str, Any] | None, list[np.ndarray] | None]:
     """The OBJ's objects as a tree of root nodes (one mesh each) and per part ``[F]`` source indices; (None, None)
     when the file names no object."""
     try:
-        table = obj_objects(path)
+        found = obj_objects(path)
     except (ValueError, IndexError, OSError):  # malformed lines: trimesh's reading stands, one node
         return None, None
-    if table is None:
+    if found is None:
         return None, None
+    table, order = found
     per_part = []
     for p in parts:
         tri = p["positions"][p["faces"]]
         per_part.append([table.get(frozenset(map(tuple, t.tolist()))) for t in tri])
-    names: list[str | None] = []
-    for labels in per_part:
-        for name in labels:
-            if name not in names:
-                names.append(name)
+    used = {name for labels in per_part for name in labels}
+    names = [n for n in order if n in used] + [n for n in used if n not in order]  # the file's order
     label = [path.stem if n is None else n for n in names]
     tree = {
         "kind": "obj",
