@@ -324,12 +324,32 @@ def test_blender_sees_the_same_world_space_positions_and_normals(corpus, blender
             assert dist.max() < 1e-5, f"{path}: {dist.max():.2e}"
 
 
-@pytest.mark.parametrize("case", _marked("nodes", GLB_CASES))
+@pytest.mark.parametrize("case", _marked("nodes", CASES))
 def test_blender_sees_the_same_objects_hierarchy_and_slots(corpus, blender, case):
+    """Blender 5 imports input and output(s) as the same objects (name, type, parent's name, material slot names)
+    and, object by object, the same world-space corner positions and normals (1e-5, up to corner order)."""
+    from scipy.spatial import cKDTree
+
     def tree(objects):
         return sorted((o["name"], o["type"], o["parent"], tuple(o.get("slots", ()))) for o in objects)
 
-    assert tree(blender[str(corpus[case]["glb"])]) == tree(blender[str(corpus[case]["input"])])
+    def corners(objects):
+        return {o["name"]: np.concatenate([np.asarray(o["corner_positions"]), np.asarray(o["corner_normals"])], 1)
+                for o in objects if o["type"] == "MESH"}
+
+    entry = corpus[case]
+    before = blender[str(entry["input"])]
+    for path in _outputs(case, entry):
+        after = blender[str(path)]
+        assert tree(after) == tree(before), path
+        # `s off` without vn: Blender guesses the normals (the geometry test holds the file's meaning)
+        width = 3 if case == "obj_smoothing_kd" else 6
+        ref, got = corners(before), corners(after)
+        for name in ref:
+            assert len(got[name]) == len(ref[name]), (path, name)
+            for x, y in ((got[name], ref[name]), (ref[name], got[name])):
+                dist, _ = cKDTree(y[:, :width]).query(x[:, :width])
+                assert dist.max() < 1e-5, f"{path}: object {name!r} is {dist.max():.2e} from the input's"
 
 
 # ----------------------------------------------------------------- item 6: refine trains only what it is asked
