@@ -244,10 +244,13 @@ def matrix_mirror(folder: Path) -> Path:
                                                              metallicFactor=0.0, roughnessFactor=0.5))
     uv = geo["uvs"].copy()
     uv[:, 1] = 1.0 - uv[:, 1]
-    attrs = dict(POSITION=d.accessor(geo["positions"], "VEC3"), NORMAL=d.accessor(geo["normals"], "VEC3"),
-                 TEXCOORD_0=d.accessor(uv, "VEC2"))
-    prims = [g.Primitive(attributes=g.Attributes(**attrs), indices=d.accessor(faces, "SCALAR", indices=True),
-                         material=mat, mode=4) for faces, mat in ((geo["faces"][:4], red), (geo["faces"][4:], blue))]
+    prims = []
+    for faces, mat in ((geo["faces"][:4], red), (geo["faces"][4:], blue)):  # each primitive its own vertices
+        used, local = np.unique(faces, return_inverse=True)
+        attrs = dict(POSITION=d.accessor(geo["positions"][used], "VEC3"),
+                     NORMAL=d.accessor(geo["normals"][used], "VEC3"), TEXCOORD_0=d.accessor(uv[used], "VEC2"))
+        prims.append(g.Primitive(attributes=g.Attributes(**attrs), material=mat, mode=4,
+                                 indices=d.accessor(local.reshape(-1, 3), "SCALAR", indices=True)))
     d.doc.meshes.append(g.Mesh(name="Panel", primitives=prims))
     c, s_ = np.cos(0.4), np.sin(0.4)
     matrix = np.array([[c * 1.5, -s_, 0, 0.5], [s_ * 1.5, c, 0, 0.0], [0, 0, 0.75, 0.25], [0, 0, 0, 1]])

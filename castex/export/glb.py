@@ -8,8 +8,9 @@ checks under our control (the tests require 0 errors and 0 warnings).
 
 What the file holds (DESIGN §5):
 
-- one node, one mesh and one triangle primitive per material slot, all sharing one
-  set of vertex accessors POSITION, NORMAL, TANGENT (xyz unit, w = ±1 handedness)
+- the input's node tree when it has one (:mod:`castex.export.nodes`: its nodes, meshes and primitives, each
+  primitive with its own mesh-local accessors), else one node, one mesh and one triangle primitive per
+  material slot, all sharing one set of vertex accessors POSITION, NORMAL, TANGENT (xyz unit, w = ±1 handedness)
   and TEXCOORD_0 (glTF's top-left UV origin: ``(u, 1 - v)`` of castex's
   OBJ-convention UVs, each slot's UVs in its own texture's [0, 1]²), uint32 indices
   per primitive (the slot's faces, in the mesh's face order);
@@ -20,8 +21,8 @@ What the file holds (DESIGN §5):
   (R = occlusion 1.0, G = roughness, B = metallic; linear), normalTexture
   (tangent space, OpenGL/+Y convention as glTF requires, linear), all through one
   sampler (LINEAR / LINEAR_MIPMAP_LINEAR, REPEAT);
-- names from the asset's templates (:mod:`castex.names`): node ``<id>``,
-  mesh ``SM_<id>``, materials ``M_<id>[_<slot>]``, images ``T_<id>[_<slot>]_<Map>``;
+- names from the asset's templates (:mod:`castex.names`): node ``<id>`` and
+  mesh ``SM_<id>`` (only without an input tree: else the input's), materials ``M_<id>[_<slot>]``, images ``T_<id>[_<slot>]_<Map>``;
 - ``asset.generator`` = ``castex <version>`` and ``asset.extras`` = the run's
   metadata (prompt, seed, castex version, ...).
 """

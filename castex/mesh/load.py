@@ -44,7 +44,8 @@ def load_mesh(path: str | Path) -> MeshData:
     Returns a :class:`MeshData` whose ``positions`` are in the file's coordinates
     (node transforms of a glTF scene applied), quads/n-gons triangulated, every
     primitive concatenated into one mesh (the hierarchy is flattened; ``meta["nodes"]``
-    records it). Several materials: ``face_materials`` ``[F]`` indexes
+    records it, and ``meta["scene_tree"]`` + ``face_sources`` let the export write it back:
+    :mod:`castex.mesh.nodes`). Several materials: ``face_materials`` ``[F]`` indexes
     ``meta["material_names"]`` (distinct names in first use along the faces) and
     ``material_textures[m]`` holds material m's images; one material:
     ``face_materials`` None and its images in ``textures``. ``meta`` records: ``source``,

@@ -1,0 +1,145 @@
+"""Issue #21 items 3–4: the input's node tree in the export, where it cannot stay shared, and names.
+
+The identity round trip of the tree is in tests/test_roundtrip_corpus.py (nodes checks); here: the fallbacks
+(re-unwrapped instances become separate meshes, named in one warning), the name rule, the node-frame mapping's
+closed form, the npz carrying the per-face sources, and an OBJ without objects staying one node.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import gltf_corpus
+
+
+def _export(src: Path, run: Path, uv_mode: str = "keep") -> dict:
+    from castex.config import load_config
+    from castex.stages import export, import_asset, load, preprocess, unwrap
+
+    cfg = load_config("smoke")
+    cfg = cfg.model_copy(update={"mesh": cfg.mesh.model_copy(update={"merge_close_vertices": False})})
+    ecfg = cfg.export.model_copy(update={"contact_sheet": False, "turntable": False})
+    mesh = unwrap.run(preprocess.run(load.run(src, run)["mesh"], cfg.mesh, run)["mesh"],
+                      cfg.unwrap.model_copy(update={"mode": uv_mode}), cfg.texture.size, run)["mesh"]
+    imported = import_asset.run(mesh, cfg, run)
+    written = export.run(mesh, imported["maps"], ecfg, run / "out", metadata={})
+    return {"glb": Path(written["glb"]), "obj": Path(written["obj"]), "mesh": Path(mesh),
+            "report": json.loads((run / "out" / "export.json").read_text())}
+
+
+def _world_corners(path: Path) -> dict[str, np.ndarray]:
+    import trimesh
+
+    scene = trimesh.load(str(path), force="scene", process=False)
+    out = {}
+    for node in scene.graph.nodes_geometry:
+        transform, geom = scene.graph[node]
+        g = scene.geometry[geom]
+        pos = np.asarray(g.vertices) @ np.asarray(transform)[:3, :3].T + np.asarray(transform)[:3, 3]
+        out[str(node)] = pos[np.asarray(g.faces).reshape(-1)]
+    return out
+
+
+def test_reunwrapped_instances_become_separate_meshes_named_in_one_warning(tmp_path):
+    """xatlas unwraps the two instances of one mesh apart (their UVs differ): the GLB keeps both nodes (names,
+    TRS), gives each its own mesh (same name), says so once in export.json, and the surfaces stay in place."""
+    import pygltflib
+    from scipy.spatial import cKDTree
+
+    src = gltf_corpus.instancing(tmp_path)
+    out = _export(src, tmp_path / "run", uv_mode="xatlas")
+    doc = pygltflib.GLTF2().load(str(out["glb"]))
+    assert [(n.name, n.translation, n.scale) for n in doc.nodes] == [("Left", [-1.0, 0.0, 0.0], None),
+                                                                      ("Right", [1.0, 0.0, 0.0], [0.5, 0.5, 0.5])]
+    assert [m.name for m in doc.meshes] == ["SharedCube", "SharedCube"] and doc.nodes[0].mesh != doc.nodes[1].mesh
+    notes = [w for w in out["report"]["warnings"] if w.startswith("node tree")]
+    assert len(notes) == 1 and "'SharedCube' is no longer shared by node(s) 'Right'" in notes[0], notes
+    before, after = _world_corners(src), _world_corners(out["glb"])
+    assert sorted(after) == sorted(before)
+    for name in before:  # xatlas may split vertices at new seams: compare the surfaces' corners
+        dist, _ = cKDTree(before[name]).query(after[name])
+        assert dist.max() < 1e-6, name
+
+
+def test_kept_uvs_keep_the_instance_shared_and_the_npz_carries_the_sources(tmp_path):
+    from castex.mesh import MeshData
+
+    out = _export(gltf_corpus.instancing(tmp_path), tmp_path / "run")
+    mesh = MeshData.load(out["mesh"])
+    assert mesh.face_sources is not None and sorted(set(mesh.face_sources.tolist())) == [0, 1]
+    sources = mesh.meta["scene_tree"]["sources"]
+    assert sorted((s["node"], s["mesh"]) for s in sources) == [(0, 0), (1, 0)]
+    import pygltflib
+
+    doc = pygltflib.GLTF2().load(str(out["glb"]))
+    assert len(doc.meshes) == 1 and doc.nodes[0].mesh == doc.nodes[1].mesh == 0
+    assert not [w for w in out["report"]["warnings"] if w.startswith("node tree")]
+
+
+def test_node_names_are_verbatim_unless_blender_would_refuse_them(tmp_path):
+    """Spaces, dots and Unicode stay; a control character becomes ``_`` and a name over 63 bytes is cut, both
+    named in the one node-tree warning."""
+    import pygltflib
+
+    d = gltf_corpus._Doc()
+    m = d.material(name="M", pbrMetallicRoughness=gltf_corpus._pbr(metallicFactor=0.0))
+    long = "Ä" * 40  # 80 UTF-8 bytes
+    d.node("Wheel.001 ü", d.mesh(gltf_corpus.cube(), m, "bad\tmesh"))
+    d.node(long, d.mesh(gltf_corpus.cube(), m, "ok"), translation=[3.0, 0.0, 0.0])
+    src = d.save(tmp_path / "names.glb")
+    out = _export(src, tmp_path / "run")
+    doc = pygltflib.GLTF2().load(str(out["glb"]))
+    assert doc.nodes[0].name == "Wheel.001 ü" and doc.meshes[doc.nodes[0].mesh].name == "bad_mesh"
+    assert doc.meshes[doc.nodes[1].mesh].name == "ok"
+    cut = doc.nodes[1].name
+    assert cut != long and len(cut.encode()) <= 63 and cut.startswith("Ä" * 28)
+    (note,) = [w for w in out["report"]["warnings"] if w.startswith("node tree")]
+    assert "mesh name 'bad\\tmesh' exported as 'bad_mesh'" in note and f"node name {long!r}" in note
+
+
+@pytest.mark.parametrize("det_sign", [1.0, -1.0])
+def test_to_node_frame_inverts_the_loaders_mapping(det_sign):
+    """Closed form: the loader places a node's vertices by ``W`` and normals by ``A⁻ᵀ`` (then flips a mirrored
+    node's winding); :func:`to_node_frame` returns the file's local positions and normals exactly (1e-12) and a
+    tangent frame whose bitangent is the world one mapped by ``A⁻¹``."""
+    from castex.export.nodes import to_node_frame
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(3, 3))
+    if np.sign(np.linalg.det(a)) != det_sign:
+        a[:, 0] *= -1
+    world = np.eye(4)
+    world[:3, :3], world[:3, 3] = a, rng.normal(size=3)
+    local_p = rng.normal(size=(50, 3))
+    local_n = rng.normal(size=(50, 3))
+    local_n /= np.linalg.norm(local_n, axis=1, keepdims=True)
+    world_p = local_p @ a.T + world[:3, 3]
+    world_n = local_n @ np.linalg.inv(a)
+    world_n /= np.linalg.norm(world_n, axis=1, keepdims=True)
+    t = np.cross(world_n, rng.normal(size=(50, 3)))
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    w = np.where(rng.random(50) < 0.5, -1.0, 1.0)
+    pos, nrm, tan = to_node_frame(world_p, world_n, np.concatenate([t, w[:, None]], 1), world)
+    np.testing.assert_allclose(pos, local_p, atol=1e-12)
+    np.testing.assert_allclose(nrm, local_n, atol=1e-12)
+    assert np.abs(np.sum(tan[:, :3] * nrm, axis=1)).max() < 1e-12
+    b_local = (w[:, None] * np.cross(world_n, t)) @ np.linalg.inv(a).T
+    assert (np.sum(np.cross(nrm, tan[:, :3]) * b_local, axis=1) * tan[:, 3] > 0).all()
+
+
+def test_an_obj_without_objects_stays_one_node_named_by_the_template(tmp_path):
+    import pygltflib
+
+    geo = gltf_corpus.cube()
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in geo["positions"]]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in geo["uvs"]]
+    lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in geo["faces"] + 1]
+    (tmp_path / "plain.obj").write_text("\n".join(lines) + "\n")
+    out = _export(tmp_path / "plain.obj", tmp_path / "run")
+    doc = pygltflib.GLTF2().load(str(out["glb"]))
+    assert [n.name for n in doc.nodes] == ["plain"] and [m.name for m in doc.meshes] == ["SM_plain"]
+    assert [ln for ln in out["obj"].read_text().splitlines() if ln.startswith("o ")] == ["o plain"]
