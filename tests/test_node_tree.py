@@ -135,7 +135,9 @@ def test_an_obj_without_objects_stays_one_node_named_by_the_template(tmp_path):
     import pygltflib
 
     geo = gltf_corpus.cube()
-    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in geo["positions"]]
+    (tmp_path / "plain.mtl").write_text("newmtl Paint\nKd 0.5 0.5 0.5\nPr 0.5\nPm 0\n")
+    lines = ["mtllib plain.mtl", "usemtl Paint"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in geo["positions"]]
     lines += [f"vt {u:.6f} {v:.6f}" for u, v in geo["uvs"]]
     lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in geo["faces"] + 1]
     (tmp_path / "plain.obj").write_text("\n".join(lines) + "\n")

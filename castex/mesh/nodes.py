@@ -13,8 +13,8 @@ and per face (``MeshData.face_sources`` ``[F]``) the index of the source it came
 file's own, verbatim (TRS or matrix exactly as given). A glTF mesh used by two nodes is two sources (one per node)
 with the same ``mesh``: the export writes it once when both instances still match.
 
-An OBJ's ``o`` objects (or, in a file without ``o``, its ``g`` groups) become one root node + mesh each, named
-after the object; faces before the first one belong to an object named after the file's stem (Blender's rule).
+An OBJ's ``o`` objects (or, in a file without ``o``, its ``g`` groups when there are two or more) become one
+root node + mesh each, named after the object; faces before the first one belong to an object named after the file's stem (Blender's rule).
 """
 
 from __future__ import annotations
@@ -141,10 +141,14 @@ def obj_objects(path: Path) -> tuple[dict[frozenset, str | None], list[str | Non
     file's order of first use (None: faces before the first object); None without ``o``/``g``.
 
     Hand-written because trimesh's OBJ reader groups faces by material, not by object. Objects are the ``o``
-    lines; a file without any ``o`` line uses its ``g`` groups instead (Blender's importer with "split by
-    group"). Triangles are matched to trimesh's by their corner positions, as the smoothing groups are
+    lines; a file without any ``o`` line whose faces lie in two or more ``g`` groups uses the groups instead
+    (Blender's importer with "split by group"). Triangles are matched to trimesh's by their corner positions, as the smoothing groups are
     (:func:`castex.mesh.load._obj_smooth_groups`).
     """
+    with open(path, "rb") as f:  # most OBJs name no object: skip the per-face pass over a big file
+        head = b"\n" + f.read()
+    if b"\no " not in head and b"\ng " not in head:
+        return None
     verts: list[tuple[float, float, float]] = []
     by_o: dict[frozenset, str] = {}
     by_g: dict[frozenset, str] = {}
@@ -179,7 +183,10 @@ def obj_objects(path: Path) -> tuple[dict[frozenset, str | None], list[str | Non
                             order.append(name)
     if seen_o:
         return by_o, order_o
-    return (by_g, order_g) if seen_g else None
+    used = {name for name in by_g.values()}
+    # a lone `g` (Maya's `g default` + one mesh group, as Spot has) names no objects: Blender's importer makes
+    # one object of it too; only two or more groups with faces are objects of their own
+    return (by_g, order_g) if seen_g and len(used) > 1 else None
 
 
 def obj_scene_tree(path: Path, parts: list[dict[str, Any]]) -> tuple[dict[str, Any] | None, list[np.ndarray] | None]:
