@@ -145,3 +145,39 @@ def test_an_obj_without_objects_stays_one_node_named_by_the_template(tmp_path):
     doc = pygltflib.GLTF2().load(str(out["glb"]))
     assert [n.name for n in doc.nodes] == ["plain"] and [m.name for m in doc.meshes] == ["SM_plain"]
     assert [ln for ln in out["obj"].read_text().splitlines() if ln.startswith("o ")] == ["o plain"]
+
+
+def test_decimated_instances_keep_their_nodes_and_come_apart_with_the_warning(tmp_path):
+    """Decimation keeps no face map: each new face takes the node of the nearest old face, so both nodes keep
+    their part of the surface (sheet A at z ∈ [0, 0.1], B moved +2 in z), no longer one shared mesh (warned)."""
+    import pygltflib
+
+    from castex.config import load_config
+    from castex.stages import export, import_asset, load, preprocess, unwrap
+
+    d = gltf_corpus._Doc()
+    m = d.material(name="M", pbrMetallicRoughness=gltf_corpus._pbr(metallicFactor=0.0))
+    sheet = d.mesh(gltf_corpus.grid(8), m, "Sheet")
+    d.node("A", sheet)
+    d.node("B", sheet, translation=[0.0, 0.0, 2.0])
+    src = d.save(tmp_path / "dec.glb")
+    cfg = load_config("smoke")
+    cfg = cfg.model_copy(update={"mesh": cfg.mesh.model_copy(update={"merge_close_vertices": False,
+                                                                      "decimate_to": 64})})
+    run = tmp_path / "run"
+    mesh = unwrap.run(preprocess.run(load.run(src, run)["mesh"], cfg.mesh, run)["mesh"],
+                      cfg.unwrap.model_copy(update={"mode": "auto"}), cfg.texture.size, run)["mesh"]
+    written = export.run(mesh, import_asset.run(mesh, cfg, run)["maps"],
+                         cfg.export.model_copy(update={"contact_sheet": False, "turntable": False}), run / "out",
+                         metadata={})
+    doc = pygltflib.GLTF2().load(str(written["glb"]))
+    assert [(n.name, n.translation) for n in doc.nodes] == [("A", None), ("B", [0.0, 0.0, 2.0])]
+    assert [x.name for x in doc.meshes] == ["Sheet", "Sheet"]
+    corners = _world_corners(written["glb"])
+    assert sum(len(c) for c in corners.values()) // 3 <= 64 + 8  # decimated (256 faces in)
+    for name, z0 in (("A", 0.0), ("B", 2.0)):
+        z = corners[name][:, 2]
+        # quadric collapse places vertices up to ~4e-4 off the curved sheet (measured); the sheets are 2 apart
+        assert len(z) and z.min() > z0 - 0.01 and z.max() < z0 + 0.11, (name, z.min(), z.max())
+    notes = [w for w in json.loads((run / "out" / "export.json").read_text())["warnings"] if w.startswith("node")]
+    assert len(notes) == 1 and "no longer shared by node(s) 'B'" in notes[0]
