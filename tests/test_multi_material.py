@@ -418,26 +418,32 @@ def test_cli_smoke_run_on_the_3_material_glb(spot3_glb, tmp_path, merge, capsys,
         assert [(e["name"], e["uv_source"]) for e in uv_report["materials"]] == [
             (f"spot3_m{k}", "input") for k in range(3)]
     doc = read_glb_json(out / "asset.glb")
-    assert len(doc["materials"]) == count and len(doc["meshes"][0]["primitives"]) == count
+    # the input's three nodes part0..2, one mesh each (#21: the node tree is the artist's); `count` materials
+    assert sorted(n["name"] for n in doc["nodes"]) == ["part0", "part1", "part2"]
+    assert len(doc["materials"]) == count and len(doc["meshes"]) == 3
+    assert sorted({p["material"] for m in doc["meshes"] for p in m["primitives"]}) == list(range(count))
     (rep,) = gltf_validate(out / "asset.glb")
     assert rep["numErrors"] == 0 and rep["numWarnings"] == 0, json.dumps(rep["messages"], indent=1)[:3000]
     # Blender (an independent glTF reader): slots and the face → slot assignment against the *input* file's
     # groups, faces matched by centroid (Blender is Z-up: glTF (x, y, z) → (x, −z, y))
     from test_export_materials import run_blender
 
-    (obj,) = run_blender(bpy_python, tmp_path, out / "asset.glb")["objects"]
-    assert len(obj["slots"]) == count
-    centroids = np.asarray(obj["centroids"])
+    objects = run_blender(bpy_python, tmp_path, out / "asset.glb")["objects"]
+    assert sorted(o["name"] for o in objects) == ["part0", "part1", "part2"]
+    assert len({s for o in objects for s in o["slots"]}) == count
+    centroids = np.concatenate([np.asarray(o["centroids"]) for o in objects])
+    face_name = np.concatenate([np.asarray(o["slots"], dtype=object)[np.asarray(o["face_slots"])] for o in objects])
     dist, idx = cKDTree(spot3_glb["centroids"]).query(np.stack([centroids[:, 0], centroids[:, 2], -centroids[:, 1]], 1))
     assert dist.max() < 1e-4 and len(centroids) == len(spot3_glb["centroids"])
     input_group = spot3_glb["groups"][idx]
-    face_slot = np.asarray(obj["face_slots"])
     if merge:
-        assert (face_slot == 0).all()
+        assert len(set(face_name.tolist())) == 1
     else:  # slot k of the export holds material_names[k]; each is one input group
         slot_group = _slot_to_group(MeshData.load(out / "mesh" / "uv.npz"), spot3_glb)
         # the input's own material names, verbatim (#21)
-        assert obj["slots"] == MeshData.load(out / "mesh" / "uv.npz").meta["material_names"]
+        names = MeshData.load(out / "mesh" / "uv.npz").meta["material_names"]
+        assert sorted({s for o in objects for s in o["slots"]}) == sorted(names)
+        face_slot = np.array([names.index(n) for n in face_name])
         np.testing.assert_array_equal(slot_group[face_slot], input_group)
     with capsys.disabled():
         print(f"\n[spot3 CLI smoke, {count} set(s), 64² texture] {seconds:.1f} s")
