@@ -8,8 +8,9 @@ checks under our control (the tests require 0 errors and 0 warnings).
 
 What the file holds (DESIGN §5):
 
-- one node, one mesh and one triangle primitive per material slot, all sharing one
-  set of vertex accessors POSITION, NORMAL, TANGENT (xyz unit, w = ±1 handedness)
+- the input's node tree when it has one (:mod:`castex.export.nodes`: its nodes, meshes and primitives, each
+  primitive with its own mesh-local accessors), else one node, one mesh and one triangle primitive per
+  material slot, all sharing one set of vertex accessors POSITION, NORMAL, TANGENT (xyz unit, w = ±1 handedness)
   and TEXCOORD_0 (glTF's top-left UV origin: ``(u, 1 - v)`` of castex's
   OBJ-convention UVs, each slot's UVs in its own texture's [0, 1]²), uint32 indices
   per primitive (the slot's faces, in the mesh's face order);
@@ -20,8 +21,8 @@ What the file holds (DESIGN §5):
   (R = occlusion 1.0, G = roughness, B = metallic; linear), normalTexture
   (tangent space, OpenGL/+Y convention as glTF requires, linear), all through one
   sampler (LINEAR / LINEAR_MIPMAP_LINEAR, REPEAT);
-- names from the asset's templates (:mod:`castex.names`): node ``<id>``,
-  mesh ``SM_<id>``, materials ``M_<id>[_<slot>]``, images ``T_<id>[_<slot>]_<Map>``;
+- names from the asset's templates (:mod:`castex.names`): node ``<id>`` and
+  mesh ``SM_<id>`` (only without an input tree: else the input's), materials ``M_<id>[_<slot>]``, images ``T_<id>[_<slot>]_<Map>``;
 - ``asset.generator`` = ``castex <version>`` and ``asset.extras`` = the run's
   metadata (prompt, seed, castex version, ...).
 """
@@ -39,6 +40,7 @@ from .. import __version__
 from ..io import _json_default, loads_json, write_bytes_atomic
 from ..mesh import MeshData
 from ..mesh.unwrap import vertex_slots
+from .nodes import node_layout, node_warning
 
 # glTF enums
 _FLOAT, _UINT = 5126, 5125
@@ -151,6 +153,7 @@ def build_glb(
     face_materials: np.ndarray | None = None,
     metadata: dict[str, Any] | None = None,
     params: list[dict[str, Any] | None] | None = None,
+    layout: dict[str, Any] | None = None,
 ) -> bytes:
     """GLB bytes for ``geometry`` (from :func:`export_geometry`) and one PNG texture set per material slot.
 
@@ -165,6 +168,9 @@ def build_glb(
     map), ``emissive`` / ``occlusion`` images may be given, and the flags (``doubleSided``, ``alphaMode``,
     ``alphaCutoff``), ``emissiveFactor`` and ``KHR_texture_transform`` (UVs written through its inverse) are
     written. None: castex's own material (all three textures, factors 1, single-sided).
+
+    ``layout`` (:func:`castex.export.nodes.node_layout`): the input's nodes and meshes, each primitive with its
+    own mesh-local vertex accessors; None: one node ``names.node`` and one mesh ``names.mesh``.
     """
     from .profiles import gltf_profile
 
@@ -214,22 +220,29 @@ def build_glb(
         accessors.append(acc)
         return len(accessors) - 1
 
-    attrs = {
-        "POSITION": attribute(pos, "VEC3", with_bounds=True),
-        "NORMAL": attribute(nrm, "VEC3"),
-        "TANGENT": attribute(tan, "VEC4"),
-        "TEXCOORD_0": attribute(uv, "VEC2"),
-    }
-    for key, arr in extra.items():  # the input's other UV sets and its vertex colours
-        attrs[key] = attribute(arr, "VEC4" if key.startswith("COLOR_") else "VEC2")
-    primitives = []
-    for m in range(len(materials)):
-        idx = faces[slot_of == m].reshape(-1)
-        if not idx.size:
-            continue
-        view = buf.add(idx.tobytes(), _ELEMENT_ARRAY_BUFFER)
+    def indices(idx: np.ndarray) -> int:
+        view = buf.add(np.ascontiguousarray(idx, dtype=np.uint32).reshape(-1).tobytes(), _ELEMENT_ARRAY_BUFFER)
         accessors.append({"bufferView": view, "componentType": _UINT, "count": int(idx.size), "type": "SCALAR"})
-        primitives.append({"attributes": attrs, "indices": len(accessors) - 1, "material": m, "mode": _TRIANGLES})
+        return len(accessors) - 1
+
+    if layout is not None:
+        gltf_meshes = _layout_meshes(layout, uv, attribute, indices, extra)
+    else:
+        attrs = {
+            "POSITION": attribute(pos, "VEC3", with_bounds=True),
+            "NORMAL": attribute(nrm, "VEC3"),
+            "TANGENT": attribute(tan, "VEC4"),
+            "TEXCOORD_0": attribute(uv, "VEC2"),
+        }
+        for key, arr in extra.items():  # the input's other UV sets and its vertex colours
+            attrs[key] = attribute(arr, "VEC4" if key.startswith("COLOR_") else "VEC2")
+        primitives = []
+        for m in range(len(materials)):
+            idx = faces[slot_of == m].reshape(-1)
+            if not idx.size:
+                continue
+            primitives.append({"attributes": attrs, "indices": indices(idx), "material": m, "mode": _TRIANGLES})
+        gltf_meshes = [{"name": names.mesh, "primitives": primitives}]
 
     image_names = {f.key: f.name for f in gltf_profile().files}  # the GLB's images always follow glTF's packing
     slot_image = {"base_color": image_names["albedo"], "metallic_roughness": image_names["orm"],
@@ -270,9 +283,9 @@ def build_glb(
     doc = {
         "asset": asset,
         "scene": 0,
-        "scenes": [{"name": names.node, "nodes": [0]}],
-        "nodes": [{"name": names.node, "mesh": 0}],
-        "meshes": [{"name": names.mesh, "primitives": primitives}],
+        "scenes": [{"name": names.node, "nodes": [0]}] if layout is None else [layout["scene"]],
+        "nodes": [{"name": names.node, "mesh": 0}] if layout is None else layout["nodes"],
+        "meshes": gltf_meshes,
         "materials": gltf_materials,
         "samplers": [{"magFilter": _LINEAR, "minFilter": _LINEAR_MIPMAP_LINEAR, "wrapS": _REPEAT, "wrapT": _REPEAT}],
         "images": images,
@@ -331,6 +344,32 @@ def input_vertex_attributes(geometry: dict[str, Any], uv: np.ndarray, faces: np.
             if params else np.ones(count, dtype=bool)
         col[absorbed, :3] = 1.0
         out["COLOR_0"] = np.clip(col, 0.0, 1.0).astype(np.float32)
+    return out
+
+
+def _layout_meshes(layout: dict[str, Any], uv: np.ndarray, attribute, indices,
+                   extra: dict[str, np.ndarray] | None = None) -> list[dict[str, Any]]:
+    """The glTF meshes of a node layout: one set of accessors per piece (shared by its primitives), mesh-local
+    positions / normals / tangents, the file UVs ``uv`` ``[V, 2]`` (glTF convention) of the piece's vertices."""
+    out = []
+    for mesh in layout["meshes"]:
+        written: dict[int, dict[str, int]] = {}
+        primitives = []
+        for prim in mesh["primitives"]:
+            piece = prim["piece"]
+            if id(piece) not in written:
+                written[id(piece)] = {
+                    "POSITION": attribute(piece["positions"].astype(np.float32), "VEC3", with_bounds=True),
+                    "NORMAL": attribute(piece["normals"].astype(np.float32), "VEC3"),
+                    "TANGENT": attribute(piece["tangents"].astype(np.float32), "VEC4"),
+                    "TEXCOORD_0": attribute(uv[piece["vertices"]], "VEC2"),
+                    # the input's other UV sets and vertex colours (input_vertex_attributes)
+                    **{k: attribute(a[piece["vertices"]], "VEC4" if k.startswith("COLOR_") else "VEC2")
+                       for k, a in (extra or {}).items()},
+                }
+            primitives.append({"attributes": written[id(piece)], "indices": indices(prim["faces"]),
+                               "material": prim["slot"], "mode": _TRIANGLES})
+        out.append({**({"name": mesh["name"]} if "name" in mesh else {}), "primitives": primitives})
     return out
 
 
@@ -518,6 +557,9 @@ def export_glb(ctx) -> dict[str, Path]:
     """Exporter ``glb``: ``asset.glb``, one primitive + material per slot, embedded 8-bit textures, ``asset.extras``."""
     path = Path(ctx.out_dir) / "asset.glb"
     textures, params = glb_materials(ctx)
+    layout, notes = node_layout(ctx.mesh, ctx.geometry)  # the input's node tree (castex.export.nodes)
+    if (warning := node_warning(notes)) and warning not in ctx.warnings:
+        ctx.warnings.append(warning)
     data = build_glb(ctx.geometry, textures, ctx.names,
-                     face_materials=ctx.mesh.face_materials, metadata=ctx.metadata, params=params)
+                     face_materials=ctx.mesh.face_materials, metadata=ctx.metadata, params=params, layout=layout)
     return {"glb": write_bytes_atomic(path, data)}

@@ -62,6 +62,9 @@ class MeshData:
     other set back from here. colors: ``[V, 4]`` linear RGBA of glTF ``COLOR_0`` (normalized integers read as
     [0, 1]; RGB gets alpha 1) or None. Both follow the vertices through every stage that keeps an index map
     to the input (:meth:`carry_attributes`) and are dropped (with a warning) where none exists (decimation).
+    face_sources: ``[F]`` int64 per face, the index into ``meta["scene_tree"]["sources"]`` of the input
+    (node, mesh, primitive) it came from (:mod:`castex.mesh.nodes`), so the export can write the surface
+    back under the input's nodes; None when the input's node tree is not kept.
     """
 
     positions: np.ndarray
@@ -77,6 +80,7 @@ class MeshData:
     smooth_groups: np.ndarray | None = None
     uv_sets: dict[int, np.ndarray] = field(default_factory=dict)
     colors: np.ndarray | None = None
+    face_sources: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.positions = np.ascontiguousarray(self.positions, dtype=np.float64)
@@ -103,6 +107,10 @@ class MeshData:
             self.smooth_groups = np.ascontiguousarray(self.smooth_groups, dtype=np.int64).reshape(-1)
             if len(self.smooth_groups) != len(self.faces):
                 raise ValueError(f"smooth_groups must be [F={len(self.faces)}], got {self.smooth_groups.shape}")
+        if self.face_sources is not None:
+            self.face_sources = np.ascontiguousarray(self.face_sources, dtype=np.int64).reshape(-1)
+            if len(self.face_sources) != len(self.faces):
+                raise ValueError(f"face_sources must be [F={len(self.faces)}], got {self.face_sources.shape}")
         self.uv_sets = {int(k): np.ascontiguousarray(v, dtype=np.float64) for k, v in (self.uv_sets or {}).items()}
         for k, v in self.uv_sets.items():
             if v.shape != (len(self.positions), 2):
@@ -161,7 +169,7 @@ class MeshData:
             "to_original": self.to_original,
             "meta_json": np.frombuffer(_dump_meta(self.meta), dtype=np.uint8),
         }
-        for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups", "colors"):
+        for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups", "colors", "face_sources"):
             if getattr(self, name) is not None:
                 arrays[name] = getattr(self, name)
         for k, v in self.uv_sets.items():
@@ -181,7 +189,7 @@ class MeshData:
         try:
             with np.load(path, allow_pickle=False) as data:
                 kw: dict[str, Any] = {k: data[k] for k in ("positions", "faces", "to_original")}
-                for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups", "colors"):
+                for name in ("uvs", "normals", "tangents", "face_materials", "smooth_groups", "colors", "face_sources"):
                     kw[name] = data[name] if name in data else None
                 kw["uv_sets"] = {int(k[len("uvset_"):]): data[k] for k in data.files if k.startswith("uvset_")}
                 kw["textures"] = {k[len("texture_"):]: data[k] for k in data.files if k.startswith("texture_")}
