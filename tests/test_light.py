@@ -19,6 +19,7 @@ from castex.render.splitsum import (
     lookup_dfg,
     mip_roughness,
     prefilter_specular,
+    prefilter_specular_exact,
     roughness_to_level,
     sample_latlong,
     smith_g1,
@@ -123,6 +124,54 @@ def test_specular_prefilter_matches_dense_convolution():
     dense = (wgt @ src.reshape(-1, 3).double()) / wgt.sum(-1, keepdim=True)
     err = (ours.reshape(-1, 3).double() - dense).abs().max() / dense.abs().max()
     assert err < 0.03, err
+
+
+def _dense_ggx_prefilter(src: torch.Tensor, ndirs: torch.Tensor, rough: float) -> torch.Tensor:
+    """Brute force, written independently of castex: Σ L(l) D(h) max(n·l, 0) dω / Σ D max(n·l, 0) dω
+    over every texel of ``src`` (v = n, so the pdf of l is D/4 and the normalisation cancels it)."""
+    h, w = src.shape[:2]
+    theta = (torch.arange(h, dtype=torch.float64) + 0.5) * math.pi / h
+    phi = (torch.arange(w, dtype=torch.float64) + 0.5) * 2 * math.pi / w
+    t, p = torch.meshgrid(theta, phi, indexing="ij")
+    ldirs = torch.stack([torch.sin(t) * torch.sin(p), torch.cos(t), -torch.sin(t) * torch.cos(p)], -1).reshape(-1, 3)
+    row_sa = (torch.cos(theta - math.pi / (2 * h)) - torch.cos(theta + math.pi / (2 * h))) * 2 * math.pi / w
+    sa = row_sa[:, None].expand(h, w).reshape(-1)
+    a2 = rough ** 4
+    hv = torch.nn.functional.normalize(ndirs.double()[:, None] + ldirs[None], dim=-1)
+    nh = (ndirs.double()[:, None] * hv).sum(-1)
+    d = a2 / (math.pi * (nh ** 2 * (a2 - 1) + 1) ** 2)
+    wgt = d * (ndirs.double() @ ldirs.T).clamp_min(0) * sa
+    return (wgt @ src.reshape(-1, 3).double()) / wgt.sum(-1, keepdim=True)
+
+
+@pytest.mark.parametrize("rough", [0.3, 0.6])
+def test_exact_prefilter_sees_a_tiny_bright_lamp(rough):
+    """Issue #23: a dim sky with one very bright texel (the studio HDRI's lamps). The exact
+    quadrature matches brute force to 1e-3 of the peak; filtered importance sampling with the
+    same 1024 samples per texel was off by ~25 % per direction on the real studio HDRI."""
+    src = torch.full((64, 128, 3), 0.2)
+    src[20, 37] = torch.tensor([800.0, 600.0, 400.0])
+    src[41, 90:92] = 300.0
+    ours = prefilter_specular_exact(latlong_pyramid(src), rough, (16, 32))
+    assert ours is not None
+    dense = _dense_ggx_prefilter(src, latlong_dirs(16, 32).reshape(-1, 3), rough)
+    err = (ours.reshape(-1, 3).double() - dense).abs().max() / dense.abs().max()
+    assert err < 1e-3, err
+
+
+def test_rough_lookup_reads_the_exact_lobe():
+    """A rough lookup (0.6) no longer blends the 0.5 and 1.0 levels (``tail_levels``): the light's
+    specular_radiance at roughness 0.6 is the brute-force prefilter at 0.6 within 5 % of the peak
+    (measured 3.9 %; the old layout, ``num_levels=6, tail_levels=1``, is off by 36 % here)."""
+    src = torch.full((64, 128, 3), 0.2)
+    src[20, 37] = 900.0
+    light = EnvLight.from_latlong(src, base_height=32)
+    assert light.meta["spec_roughness"][-4:] == pytest.approx([0.625, 0.75, 0.875, 1.0])
+    d = torch.nn.functional.normalize(torch.randn(200, 3, generator=torch.Generator().manual_seed(1)), dim=-1)
+    dense = _dense_ggx_prefilter(src, d, 0.6)
+    got = light.specular_radiance(d, torch.full((200,), 0.6)).double()
+    err = (got - dense).abs().max() / dense.abs().max()
+    assert err < 0.05, err
 
 
 def test_mip_roughness_mapping():

@@ -14,7 +14,7 @@ Mitsuba still renders what the cache holds; it and the spot test need Mitsuba's 
 variant and Debian's ``libllvm19`` (scripts/setup.sh installs it).
 
 Thresholds sit ≤ 1.1 dB under the values measured on the 2-core dev machine (issue #23,
-shading with the dominant-direction lookup), table in the module's THRESHOLDS.
+shading with the dominant-direction lookup, exact-quadrature prefilter), table in the module's THRESHOLDS.
 """
 
 from __future__ import annotations
@@ -40,14 +40,15 @@ from mitsuba_scenes import (CAMS, ENVMAPS, MATERIALS, RES, envmap_emitter, load_
 
 SS = 4
 
-# (material, light) → asserted PSNR (dB); measured (dev box, 2026-12-21) in the comments.
-# Rough metal under studio (25.4 dB at 0.6, 33.1 at 0.3) misses issue #23's 32 / 38 dB bar:
-# the split sum's N = V = R prefilter smears its small bright lamps (docs/render.md).
+# (material, light) → asserted PSNR (dB); measured (dev box, 2026-12-23, exact-quadrature prefilter with
+# roughness tail levels) in the comments. Rough metal under studio (26.1 dB at 0.6, 34.1 at 0.3) still
+# misses issue #23's 32 / 38 dB bar: not the prefilter (now within 1e-3 of brute force) nor the DFG
+# table (A + B = quadrature to 4 digits) but the split sum's N = V = R lobe itself (docs/render.md).
 THRESHOLDS = {
     ("mirror", "mud_road"): 52.5, ("mirror", "studio"): 46.0, ("mirror", "venice"): 50.5,      # 53.5 46.9 54.5
     ("lambert", "mud_road"): 43.5, ("lambert", "studio"): 34.5, ("lambert", "venice"): 40.0,   # 49.4 40.3 46.0 (floor-bound)
-    ("metal_0.3", "mud_road"): 42.3, ("metal_0.3", "studio"): 32.0, ("metal_0.3", "venice"): 38.3,  # 43.3 33.1 39.3
-    ("metal_0.6", "mud_road"): 32.5, ("metal_0.6", "studio"): 24.5, ("metal_0.6", "venice"): 31.8,  # 33.6 25.4 32.3
+    ("metal_0.3", "mud_road"): 42.6, ("metal_0.3", "studio"): 33.0, ("metal_0.3", "venice"): 38.7,  # 43.7 34.1 39.8
+    ("metal_0.6", "mud_road"): 32.9, ("metal_0.6", "studio"): 25.0, ("metal_0.6", "venice"): 32.0,  # 34.0 26.1 32.3
 }
 
 

@@ -25,12 +25,14 @@ from .splitsum import (
     latlong_pyramid,
     mip_roughness,
     pad_latlong,
+    lobe_halfwidth,
     prefilter_specular,
+    prefilter_specular_exact,
     roughness_to_level,
     sample_padded,
 )
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3  # 3: level roughness list in meta (tail levels), exact quadrature
 
 
 # --- the light -----------------------------------------------------------------------------
@@ -58,22 +60,35 @@ class EnvLight:
     # --- construction ----------------------------------------------------------
     @classmethod
     def from_latlong(cls, image: torch.Tensor | np.ndarray, scale: float = 1.0, *, base_height: int = 128,
-                     num_levels: int = 6, samples: int | None = None, device: torch.device | str = "cpu",
-                     meta: dict[str, Any] | None = None) -> "EnvLight":
-        """Prefilter a linear lat-long radiance image ``[H, W, 3]`` (W = 2H)."""
+                     num_levels: int = 9, tail_levels: int = 4, samples: int | None = None,
+                     device: torch.device | str = "cpu", meta: dict[str, Any] | None = None) -> "EnvLight":
+        """Prefilter a linear lat-long radiance image ``[H, W, 3]`` (W = 2H).
+
+        Levels: :func:`mip_roughness` (``num_levels``, ``tail_levels`` of them above roughness 0.5).
+        Level k is ``base_height >> k`` tall, but never coarser than a quarter of its lobe's
+        halfwidth per texel (up to ``base_height``): bilinear lookups of a coarser level blur the
+        lobe again. Each level is the exact quadrature of the source
+        (:func:`prefilter_specular_exact`) where that is possible, else filtered importance
+        sampling (mirror-like levels, whose lobes are narrower than a source texel or two).
+        An explicit ``samples`` uses filtered importance sampling for every level (quick tests).
+        """
         img = torch.as_tensor(np.asarray(image, dtype=np.float32)).to(torch.float32)
         if img.ndim != 3 or img.shape[2] < 3 or img.shape[1] < 2:
             raise ValueError(f"lat-long image must be [H, W, 3], got {tuple(img.shape)}")
         img = img[..., :3].clamp_min(0.0)
         img = torch.nan_to_num(img, nan=0.0, posinf=0.0)
         chain = latlong_pyramid(img)
-        rough = mip_roughness(num_levels)
+        rough = mip_roughness(num_levels, min(tail_levels, num_levels - 1))
         specular = []
         for k, r in enumerate(rough):
-            hk = max(base_height >> k, 16) if k < num_levels - 1 else 16
-            # sharp levels are large and need few filtered samples; rough ones are small and get many
-            n_samples = samples or int(min(1024, max(64, 2 ** 21 // (2 * hk * hk))))
-            specular.append(prefilter_specular(chain, r, (hk, 2 * hk), samples=n_samples))
+            need = 1 << max(0, math.ceil(math.log2(math.pi / (lobe_halfwidth(r) / 4))))
+            hk = max(base_height >> k, min(need, base_height), 16)
+            level = None if samples else prefilter_specular_exact(chain, r, (hk, 2 * hk))
+            if level is None:
+                # sharp levels are large and need few filtered samples; rough ones are small and get many
+                n_samples = samples or int(min(1024, max(64, 2 ** 21 // (2 * hk * hk))))
+                level = prefilter_specular(chain, r, (hk, 2 * hk), samples=n_samples)
+            specular.append(level)
         irradiance = compute_irradiance(img)
         light = cls(specular, irradiance, dfg_table(), float(scale),
                     {"source_shape": list(img.shape), "spec_roughness": rough, **(meta or {})})
@@ -158,7 +173,7 @@ class EnvLight:
     def specular_radiance(self, r: torch.Tensor, roughness: torch.Tensor) -> torch.Tensor:
         """Prefiltered radiance ``[P, 3]`` in reflected directions ``r [P, 3]`` at ``roughness [P]``."""
         n_levels = len(self.specular)
-        level = roughness_to_level(roughness, n_levels)
+        level = roughness_to_level(roughness, self.meta.get("spec_roughness") or n_levels)
         l0 = torch.floor(level).detach().long().clamp(0, n_levels - 2)
         frac = (level - l0.to(level.dtype)).unsqueeze(-1)
         out = torch.zeros((r.shape[0], 3), dtype=r.dtype, device=r.device)

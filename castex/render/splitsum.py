@@ -36,6 +36,7 @@ MIN_ROUGHNESS = 0.08
 MAX_ROUGHNESS = 0.5
 DFG_SIZE = 128
 DFG_SAMPLES = 1024
+PREFILTER_WEIGHT = "n_dot_l"  # or "smith_g1": see lobe_weight
 
 
 # --- directions <-> lat-long ------------------------------------------------------------
@@ -255,6 +256,75 @@ def prefilter_specular(src_chain: list[torch.Tensor], roughness: float, out_hw: 
     return (out / n_dot_l.sum()).view(h, w, 3)
 
 
+def lobe_weight(n_dot_l: torch.Tensor, alpha: float | torch.Tensor) -> torch.Tensor:
+    """The prefilter's weight of a light direction besides D(h) (pdf D/4 when v = n): Smith's
+    G1(n·l), zero below the horizon. At normal incidence (v = n) the GGX integrand is
+    D·G1(v)·G1(l)/4 with G1(v) = 1, so this weight makes the split sum exact there
+    (Karis' n·l is not: it under-weights grazing light, rough metal read too dark, issue #23)."""
+    if PREFILTER_WEIGHT == "n_dot_l":
+        return n_dot_l.clamp_min(0.0)
+    alpha = torch.as_tensor(alpha, dtype=n_dot_l.dtype)
+    return torch.where(n_dot_l > 0, smith_g1(n_dot_l.clamp_min(1e-6), alpha), torch.zeros_like(n_dot_l))
+
+
+def lobe_halfwidth(roughness: float) -> float:
+    """Angle (radians) from the lobe axis to where the N = V = R GGX lobe falls to half its peak:
+    D(h) halves at tan²θh = α²(√2 − 1), and l = reflect(−n, h) turns by 2θh."""
+    alpha = max(roughness, 1e-3) ** 2
+    return 2.0 * math.atan(alpha * math.sqrt(math.sqrt(2.0) - 1.0))
+
+
+def prefilter_specular_exact(src_chain: list[torch.Tensor], roughness: float, out_hw: tuple[int, int],
+                             texels_per_halfwidth: float = 8.0, row_chunk: int = 8,
+                             max_elems: int = 1 << 28) -> torch.Tensor | None:
+    """GGX-prefiltered lat-long ``[h, w, 3]`` at ``roughness``: the exact quadrature
+    ``Σ L(l) D(h) max(n·l, 0) dω / Σ D(h) max(n·l, 0) dω`` over *every* texel of a source level,
+    no sampling (issue #23: importance sampling missed the studio HDRI's small, very bright lamps).
+
+    The kernel depends on n·l only, and on a lat-long grid n·l for output row i and source
+    row i' depends only on the longitude difference, so each (i, i') pair is a circular
+    cross-correlation along longitude: done with real FFTs, summed over i' in frequency space.
+    The source level is the coarsest whose texel is ≤ halfwidth / ``texels_per_halfwidth``
+    (midpoint rule on the box-filtered level). Returns None when the level's width is not a
+    multiple of the output's, when even the full-resolution source has fewer than 2 texels per
+    halfwidth (mirror-like lobes) or when ``h · hs · ws`` exceeds ``max_elems``: then use
+    :func:`prefilter_specular`.
+    """
+    h, w = out_hw
+    alpha = max(roughness, 1e-3) ** 2
+    target = lobe_halfwidth(roughness) / texels_per_halfwidth
+    src = src_chain[0]
+    for level in src_chain:
+        if math.pi / level.shape[0] <= target and level.shape[1] >= w:
+            src = level
+    hs, ws = src.shape[:2]
+    if ws % w or ws < w or math.pi / hs > target * texels_per_halfwidth / 2 or h * hs * ws > max_elems:
+        return None  # no level is fine enough for the midpoint rule (sharp lobes), or too costly
+    m = ws // w
+    src64 = src.to(torch.float64)
+    src_hat = torch.fft.rfft(src64.permute(0, 2, 1), dim=-1)  # [hs, 3, ws/2+1]
+    theta_s = (torch.arange(hs, dtype=torch.float64) + 0.5) * (math.pi / hs)
+    sa = latlong_solid_angles(hs, ws)[:, 0]  # [hs]
+    # longitude offset of kernel index k: source centre j' = k + j·m minus output centre j
+    dphi = (torch.arange(ws, dtype=torch.float64) + 0.5 - m / 2.0) * (2 * math.pi / ws)  # [ws]
+    theta_o = (torch.arange(h, dtype=torch.float64) + 0.5) * (math.pi / h)
+    out = torch.empty((h, w, 3), dtype=torch.float64)
+    a2 = alpha * alpha
+    for start in range(0, h, row_chunk):
+        to = theta_o[start:start + row_chunk]  # [r]
+        nl = (torch.cos(to)[:, None, None] * torch.cos(theta_s)[None, :, None]
+              + torch.sin(to)[:, None, None] * torch.sin(theta_s)[None, :, None] * torch.cos(dphi)[None, None])
+        nh2 = (0.5 * (1.0 + nl)).clamp_min(0.0)  # (n·h)² for h = (n + l)/|n + l|
+        den = nh2 * (a2 - 1.0) + 1.0
+        kern = (a2 / (math.pi * den * den)) * lobe_weight(nl, alpha) * sa[None, :, None]  # [r, hs, ws]
+        norm = kern.sum((1, 2))  # [r]
+        k_hat = torch.fft.rfft(kern, dim=-1)  # [r, hs, ws/2+1]
+        spec = torch.einsum("rif,icf->rcf", k_hat.conj(), src_hat)  # [r, 3, ws/2+1]
+        corr = torch.fft.irfft(spec, n=ws, dim=-1)[..., ::m]  # [r, 3, w]: c[j·m] = Σ K[k] L[k + j·m]
+        out[start:start + row_chunk] = (corr / norm[:, None, None]).permute(0, 2, 1)
+    return out.to(torch.float32)
+
+
 def compute_irradiance(src: torch.Tensor, out_hw: tuple[int, int] = (32, 64), src_h: int = 64,
                        chunk: int = 512) -> torch.Tensor:
     """``[h, w, 3]`` irradiance / π: (1/π) ∫ L(l) max(n·l, 0) dl by dense quadrature.
@@ -278,15 +348,23 @@ def compute_irradiance(src: torch.Tensor, out_hw: tuple[int, int] = (32, 64), sr
     return out.view(h, w, 3).to(torch.float32)
 
 
-def mip_roughness(num_levels: int) -> list[float]:
-    """Roughness of each specular level: 0.08 … 0.5 linearly over all but the last, 1.0 at the last."""
-    n = num_levels - 1
-    return [MIN_ROUGHNESS + (MAX_ROUGHNESS - MIN_ROUGHNESS) * i / max(n - 1, 1) for i in range(n)] + [1.0]
+def mip_roughness(num_levels: int, tail_levels: int = 1) -> list[float]:
+    """Roughness of each specular level: 0.08 … 0.5 linearly over the first ``num_levels − tail_levels``,
+    then ``tail_levels`` more spread linearly up to 1.0 (``tail_levels = 1``: nvdiffrec's and CasTex's
+    mapping, one level at 1.0; more tail levels keep rough lookups from blending 0.5 with 1.0,
+    which made rough metal 4.5 % too dark under the studio HDRI, issue #23)."""
+    n = num_levels - tail_levels
+    head = [MIN_ROUGHNESS + (MAX_ROUGHNESS - MIN_ROUGHNESS) * i / max(n - 1, 1) for i in range(n)]
+    return head + [MAX_ROUGHNESS + (1.0 - MAX_ROUGHNESS) * (i + 1) / tail_levels for i in range(tail_levels)]
 
 
-def roughness_to_level(roughness: torch.Tensor, num_levels: int) -> torch.Tensor:
-    """Continuous mip level for a roughness (inverse of :func:`mip_roughness`, piecewise linear)."""
-    top = num_levels - 2
-    lo = (roughness.clamp(MIN_ROUGHNESS, MAX_ROUGHNESS) - MIN_ROUGHNESS) / (MAX_ROUGHNESS - MIN_ROUGHNESS) * top
-    hi = (roughness.clamp(MAX_ROUGHNESS, 1.0) - MAX_ROUGHNESS) / (1.0 - MAX_ROUGHNESS) + top
-    return torch.where(roughness < MAX_ROUGHNESS, lo, hi)
+def roughness_to_level(roughness: torch.Tensor, levels: int | list[float]) -> torch.Tensor:
+    """Continuous mip level for a roughness: piecewise-linear inverse of the level roughness list
+    (``levels``; an int means :func:`mip_roughness` of that many levels)."""
+    rough = mip_roughness(levels) if isinstance(levels, int) else list(levels)
+    r = roughness.clamp(rough[0], rough[-1])
+    level = torch.zeros_like(r)
+    for k in range(len(rough) - 1):  # a few levels: a where-chain stays differentiable in roughness
+        seg = (r - rough[k]) / (rough[k + 1] - rough[k]) + k
+        level = torch.where(r >= rough[k], seg, level)
+    return level
