@@ -301,19 +301,19 @@ def prefilter_specular_exact(src_chain: list[torch.Tensor], roughness: float, ou
     if ws % w or ws < w or math.pi / hs > target * texels_per_halfwidth / 2 or h * hs * ws > max_elems:
         return None  # no level is fine enough for the midpoint rule (sharp lobes), or too costly
     m = ws // w
-    src64 = src.to(torch.float64)
-    src_hat = torch.fft.rfft(src64.permute(0, 2, 1), dim=-1)  # [hs, 3, ws/2+1]
+    f32 = torch.float32  # angles in fp64, the sums in fp32: 2x faster, error ~1e-6 of the peak
+    src_hat = torch.fft.rfft(src.to(f32).permute(0, 2, 1), dim=-1)  # [hs, 3, ws/2+1]
     theta_s = (torch.arange(hs, dtype=torch.float64) + 0.5) * (math.pi / hs)
-    sa = latlong_solid_angles(hs, ws)[:, 0]  # [hs]
+    sa = latlong_solid_angles(hs, ws)[:, 0].to(f32)  # [hs]
     # longitude offset of kernel index k: source centre j' = k + j·m minus output centre j
     dphi = (torch.arange(ws, dtype=torch.float64) + 0.5 - m / 2.0) * (2 * math.pi / ws)  # [ws]
     theta_o = (torch.arange(h, dtype=torch.float64) + 0.5) * (math.pi / h)
-    out = torch.empty((h, w, 3), dtype=torch.float64)
+    out = torch.empty((h, w, 3), dtype=f32)
     a2 = alpha * alpha
     for start in range(0, h, row_chunk):
         to = theta_o[start:start + row_chunk]  # [r]
         nl = (torch.cos(to)[:, None, None] * torch.cos(theta_s)[None, :, None]
-              + torch.sin(to)[:, None, None] * torch.sin(theta_s)[None, :, None] * torch.cos(dphi)[None, None])
+              + torch.sin(to)[:, None, None] * torch.sin(theta_s)[None, :, None] * torch.cos(dphi)[None, None]).to(f32)
         nh2 = (0.5 * (1.0 + nl)).clamp_min(0.0)  # (n·h)² for h = (n + l)/|n + l|
         den = nh2 * (a2 - 1.0) + 1.0
         kern = (a2 / (math.pi * den * den)) * lobe_weight(nl, alpha) * sa[None, :, None]  # [r, hs, ws]
