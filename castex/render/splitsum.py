@@ -276,7 +276,7 @@ def lobe_halfwidth(roughness: float) -> float:
 
 def prefilter_specular_exact(src_chain: list[torch.Tensor], roughness: float, out_hw: tuple[int, int],
                              texels_per_halfwidth: float = 8.0, row_chunk: int = 8,
-                             max_elems: int = 1 << 28) -> torch.Tensor | None:
+                             max_elems: int = 1 << 26) -> torch.Tensor | None:
     """GGX-prefiltered lat-long ``[h, w, 3]`` at ``roughness``: the exact quadrature
     ``Σ L(l) D(h) max(n·l, 0) dω / Σ D(h) max(n·l, 0) dω`` over *every* texel of a source level,
     no sampling (issue #23: importance sampling missed the studio HDRI's small, very bright lamps).
