@@ -255,16 +255,16 @@ def test_prepare_light_stage(tmp_path, sky_hdr):
 
 
 def test_prefilter_base_res_sets_the_chain_like_envlight(tmp_path):
-    """render.prefilter_base_res is cube-face pixels: lat-long base 2·res × 4·res, halving per level
-    (envlight's 512² cube faces → 1024×2048 … 64×128, then the roughness-1 level at 16×32)."""
+    """render.prefilter_base_res is cube-face pixels: lat-long base 2·res × 4·res, halving per level but
+    never coarser than a quarter lobe halfwidth per texel (up to the base), 16 rows at least: at res 32
+    the roughness 0.08 … 0.5 levels all need the base, 0.625/0.75 need 32 rows, 0.875/1.0 16."""
     from castex.config import RenderConfig
     from castex.io import read_json
     from castex.stages import prepare_light
 
     out = prepare_light.run(None, RenderConfig(envmap="builtin:studio", prefilter_base_res=32), tmp_path)
     report = read_json(out["report"])
-    assert [lv[:2] for lv in report["specular_levels"]] == [[64, 128], [32, 64], [16, 32], [16, 32], [16, 32],
-                                                             [16, 32]]
+    assert [lv[:2] for lv in report["specular_levels"]] == [[64, 128]] * 5 + [[32, 64]] * 2 + [[16, 32]] * 2
     assert report["config"]["prefilter_base_res"] == 32
 
 
