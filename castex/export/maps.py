@@ -36,6 +36,7 @@ import torch
 from ..errors import ConfigError
 from ..images import read_image, write_image  # noqa: F401  (castex's one image reader/writer)
 from ..textures import PBRMaps
+from .profiles import channel_sources, file_pixels, gltf_profile, pack, quantize
 
 SIZE_NAMES = {"1k": 1024, "2k": 2048, "4k": 4096}
 
@@ -47,19 +48,8 @@ def encode_maps(maps: PBRMaps, normal_convention: Literal["opengl", "directx"] =
     albedo ``[H, W, 3]`` sRGB; roughness, metallic ``[H, W, 1]`` linear;
     normal ``[H, W, 3]`` ``(n + 1) / 2`` (G flipped for DirectX); orm ``[H, W, 3]``.
     """
-    from .profiles import channel_sources, gltf_profile, pack
-
     sources = channel_sources(maps, normal_convention)
     return {f.key: pack(f, sources) for f in gltf_profile().files}
-
-
-def quantize(image: np.ndarray, bits: Literal[8, 16]) -> np.ndarray:
-    """``[H, W, C]`` float in [0, 1] -> uint8 / uint16 by rounding to the nearest level."""
-    if bits not in (8, 16):
-        raise ConfigError(f"bit depth must be 8 or 16, got {bits}")
-    top = (1 << bits) - 1
-    q = np.rint(np.clip(image, 0.0, 1.0) * top)
-    return q.astype(np.uint8 if bits == 8 else np.uint16)
 
 
 def decode_normal(encoded: np.ndarray, normal_convention: Literal["opengl", "directx"] = "opengl") -> np.ndarray:
@@ -120,8 +110,6 @@ def write_texture_set(maps: PBRMaps, profile, folder: str | Path, file_name, *,
     the profile's MTL uses them (``mtl_data_exr``). Returns ``{key: path}`` (``<key>_exr``
     for the EXRs).
     """
-    from .profiles import channel_sources, file_pixels, pack
-
     folder = Path(folder)
     sources = channel_sources(maps, profile.normal_convention)
     linear = None

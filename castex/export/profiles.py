@@ -147,12 +147,19 @@ def exact_channels(maps: PBRMaps, normal_convention: str, bits: int) -> dict[str
     return out
 
 
+def quantize(image: np.ndarray, bits: Literal[8, 16]) -> np.ndarray:
+    """``[H, W, C]`` float in [0, 1] -> uint8 / uint16 by rounding to the nearest level."""
+    if bits not in (8, 16):
+        raise ConfigError(f"bit depth must be 8 or 16, got {bits}")
+    top = (1 << bits) - 1
+    q = np.rint(np.clip(image, 0.0, 1.0) * top)
+    return q.astype(np.uint8 if bits == 8 else np.uint16)
+
+
 def file_pixels(file: MapFile, sources: dict[str, np.ndarray], maps: PBRMaps, normal_convention: str,
                 bits: int) -> np.ndarray:
     """``[H, W, C]`` uint8/uint16 pixels of ``file``: :func:`pack` quantized, with every channel that
     :func:`exact_channels` holds taken from the input file's pixels instead (bit-identical)."""
-    from .maps import quantize
-
     q = quantize(pack(file, sources), bits)
     exact = exact_channels(maps, normal_convention, bits)
     for i, c in enumerate(file.channels):
