@@ -55,6 +55,32 @@ def vertex_normals(positions: np.ndarray, faces: np.ndarray, weld: bool = True) 
     return out
 
 
+def split_vertex_indices(faces: np.ndarray, face_materials: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """One vertex copy per (vertex, material) pair: faces ``[F, 3]``, face_materials ``[F]`` →
+    (faces ``[F, 3]`` into the new vertices, ``[V']`` source vertex of each new vertex).
+
+    New vertices are ordered by source vertex, then material, so a mesh whose
+    vertices each belong to one material maps to itself (source = arange);
+    unused vertices are kept.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    corner_mat = np.repeat(np.asarray(face_materials, dtype=np.int64), 3)
+    unused = np.setdiff1d(np.arange(num_vertices), faces.reshape(-1))
+    pairs = np.concatenate([np.stack([faces.reshape(-1), corner_mat], axis=1),
+                            np.stack([unused, np.full(len(unused), -1)], axis=1)])
+    uniq, inverse = np.unique(pairs, axis=0, return_inverse=True)  # sorted by vertex, then material
+    inverse = inverse.reshape(-1)
+    return inverse[:faces.size].reshape(-1, 3), uniq[:, 0].copy()
+
+
+def vertex_slots(faces: np.ndarray, face_materials: np.ndarray, num_vertices: int) -> np.ndarray:
+    """``[V]`` material slot of each vertex of a mesh split by :func:`split_vertex_indices` (unused: 0).
+    (:func:`castex.materials.vertex_materials` also checks that no vertex is shared.)"""
+    out = np.zeros(num_vertices, dtype=np.int64)
+    out[np.asarray(faces).reshape(-1)] = np.repeat(np.asarray(face_materials, dtype=np.int64), 3)
+    return out
+
+
 def corner_normals(positions: np.ndarray, faces: np.ndarray, *, angle_deg: float = 180.0,
                    smooth_groups: np.ndarray | None = None) -> np.ndarray:
     """Angle-weighted normal of every face corner, smoothed only across soft edges.
@@ -319,8 +345,6 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
     if fmat is not None:
         # a vertex of faces of two materials (welded above) becomes one copy per material:
         # each material has its own UVs, so the two sides never share a vertex
-        from .unwrap import split_vertex_indices
-
         before = len(pos)
         fac, split_src = split_vertex_indices(fac, fmat, len(pos))
         pos, vsrc = pos[split_src], vsrc[split_src]
@@ -334,8 +358,6 @@ def preprocess_mesh(mesh: MeshData, cfg: MeshConfig) -> tuple[MeshData, dict[str
         # are the same vertex (merging anything else would tear or stitch UV seams, smooth a hard
         # edge, or join two materials)
         before = len(pos)
-        from .unwrap import vertex_slots
-
         vmat = None if fmat is None else vertex_slots(fac, fmat, len(pos))  # one each: split above
         pos, fac, new_uvs, new_normals, vsrc = _merge_exact(pos, fac, new_uvs, new_normals, vsrc, vmat)
         steps["merge_equal_position_and_uv"] = {"vertices_removed": before - len(pos), "faces_removed": 0}

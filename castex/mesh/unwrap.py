@@ -16,6 +16,7 @@ import numpy as np
 from ..config import UnwrapConfig
 from ..errors import InputError
 from .data import MeshData
+from .process import split_vertex_indices, vertex_normals, vertex_slots
 
 log = logging.getLogger(__name__)
 
@@ -241,32 +242,6 @@ def check_input_uvs(mesh: MeshData, cfg: UnwrapConfig, size: int = 512) -> dict[
 
 
 # --------------------------------------------------------------------------- materials
-def split_vertex_indices(faces: np.ndarray, face_materials: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
-    """One vertex copy per (vertex, material) pair: faces ``[F, 3]``, face_materials ``[F]`` →
-    (faces ``[F, 3]`` into the new vertices, ``[V']`` source vertex of each new vertex).
-
-    New vertices are ordered by source vertex, then material, so a mesh whose
-    vertices each belong to one material maps to itself (source = arange);
-    unused vertices are kept.
-    """
-    faces = np.asarray(faces, dtype=np.int64)
-    corner_mat = np.repeat(np.asarray(face_materials, dtype=np.int64), 3)
-    unused = np.setdiff1d(np.arange(num_vertices), faces.reshape(-1))
-    pairs = np.concatenate([np.stack([faces.reshape(-1), corner_mat], axis=1),
-                            np.stack([unused, np.full(len(unused), -1)], axis=1)])
-    uniq, inverse = np.unique(pairs, axis=0, return_inverse=True)  # sorted by vertex, then material
-    inverse = inverse.reshape(-1)
-    return inverse[:faces.size].reshape(-1, 3), uniq[:, 0].copy()
-
-
-def vertex_slots(faces: np.ndarray, face_materials: np.ndarray, num_vertices: int) -> np.ndarray:
-    """``[V]`` material slot of each vertex of a mesh split by :func:`split_vertex_indices` (unused: 0).
-    (:func:`castex.materials.vertex_materials` also checks that no vertex is shared.)"""
-    out = np.zeros(num_vertices, dtype=np.int64)
-    out[np.asarray(faces).reshape(-1)] = np.repeat(np.asarray(face_materials, dtype=np.int64), 3)
-    return out
-
-
 def split_vertices_by_material(mesh: MeshData) -> tuple[MeshData, np.ndarray]:
     """Copy every vertex used by faces of several materials once per material (UVs are per
     vertex and each material has its own). → (mesh, ``[V']`` source vertex of each vertex);
@@ -423,8 +398,6 @@ def _unwrap_one(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) -> tuple[M
         if res["atlases"] != 1:
             report["warnings"].append(f"xatlas produced {res['atlases']} atlases; only the first is used")
     if out.normals is None:
-        from .process import vertex_normals
-
         out.normals = vertex_normals(out.positions, out.faces)
     out.tangents = compute_tangents(out.positions, out.faces, out.uvs, out.normals)
     final = uv_stats(out.uvs, out.faces, size=min(int(texture_size), 1024))
@@ -545,8 +518,6 @@ def unwrap_per_material(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) ->
     sources = {e["uv_source"] for e in report["materials"]} - {None}
     report["uv_source"] = sources.pop() if len(sources) == 1 else "mixed"
     if out.normals is None:
-        from .process import vertex_normals
-
         out.normals = vertex_normals(out.positions, out.faces)
     out.tangents = compute_tangents(out.positions, out.faces, out.uvs, out.normals)
     stats_size = min(int(texture_size), 1024)
