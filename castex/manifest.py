@@ -33,6 +33,47 @@ from typing import Any
 
 from .errors import InputError
 
+ALLOWED_PROMPT_CONTROL = "\t\n\r"
+# the T5 (DeepFloyd IF, castex.guidance.prompts.IF_MAX_LENGTH) and CLIP (Stable Diffusion) encoders read 77 tokens
+# and drop the rest; 16 384 characters is far beyond that and keeps a run's parameters small (Prefect's API)
+ENCODER_MAX_TOKENS = 77
+MAX_PROMPT_CHARS = 16384
+
+
+def validate_prompt(prompt: Any, setting: str = "prompt") -> str:
+    """A usable prompt → the prompt with surrounding whitespace removed.
+
+    Up to :data:`MAX_PROMPT_CHARS` characters of any printable Unicode (emoji, RTL
+    scripts, combining marks); refused: non-text, text that is not valid UTF-8 (an
+    undecodable command line argument arrives as lone surrogates), control
+    characters other than tab/newline, empty, whitespace-only or
+    invisible-only (zero-width, ``Cf``) prompts, and longer prompts (the encoders
+    read only their first :data:`ENCODER_MAX_TOKENS` tokens).
+    """
+    if not isinstance(prompt, str):
+        raise InputError(f"must be text, not {type(prompt).__name__}", setting=setting, hint='e.g. "a wooden chair"')
+    try:
+        prompt.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise InputError(f"is not valid UTF-8 text (character {exc.start + 1})", setting=setting,
+                         hint="pass the prompt as UTF-8 (check the terminal's or the file's encoding)") from None
+    if len(prompt.strip()) > MAX_PROMPT_CHARS:
+        raise InputError(f"is {len(prompt.strip())} characters long, over castex's limit of {MAX_PROMPT_CHARS}", setting=setting,
+                         hint=f"shorten it: the text encoders read only the first {ENCODER_MAX_TOKENS} tokens "
+                              "(T5 for DeepFloyd IF, CLIP for Stable Diffusion) and ignore the rest")
+    for i, char in enumerate(prompt):
+        if unicodedata.category(char) == "Cc" and char not in ALLOWED_PROMPT_CONTROL:
+            raise InputError(f"contains the control character U+{ord(char):04X} (character {i + 1})", setting=setting,
+                             hint="remove control characters from the prompt")
+    text = prompt.strip()
+    if not text:
+        raise InputError("is empty", setting=setting, hint='give a description, e.g. "a wooden chair"')
+    if not any(not c.isspace() and unicodedata.category(c) != "Cf" for c in text):
+        raise InputError("holds only invisible characters (zero-width spaces, joiners, marks of direction)",
+                         setting=setting, hint='give a description, e.g. "a wooden chair"')
+    return text
+
+
 COLUMNS = ("id", "mesh", "prompt", "overrides")
 _WINDOWS_RESERVED = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(10)), *(f"lpt{i}" for i in range(10))}
 _UNSAFE_CHARS = re.compile(r'[\x00-\x1f\x7f/\\:*?"<>|]+')
@@ -182,14 +223,13 @@ def read_manifest(path: str | Path, *, allow_outside: bool = False) -> list[dict
     """Assets of a manifest as ``{"id", "mesh", "prompt", "overrides", "row"}`` dicts, validated.
 
     ``id`` is the asset's folder name (unique, safe); ``mesh`` an absolute path to
-    an existing file; ``prompt`` checked by :func:`castex.validate.validate_prompt`.
+    an existing file; ``prompt`` checked by :func:`validate_prompt`.
     Raises :class:`InputError` naming the manifest and the row.
     """
     import yaml
 
     from .config import load_yaml
     from .io import loads_json, resolve_inside
-    from .validate import validate_prompt
 
     path = Path(path)
     if path.is_dir():

@@ -12,55 +12,15 @@ the check and the run (the stages still validate their own inputs).
 from __future__ import annotations
 
 import os
-import unicodedata
 from pathlib import Path
 from typing import Any, Iterable
 
 from .errors import ConfigError, InputError
 from .io import check_regular
-
-ALLOWED_PROMPT_CONTROL = "\t\n\r"
-# the T5 (DeepFloyd IF, castex.guidance.prompts.IF_MAX_LENGTH) and CLIP (Stable Diffusion) encoders read 77 tokens
-# and drop the rest; 16 384 characters is far beyond that and keeps a run's parameters small (Prefect's API)
-ENCODER_MAX_TOKENS = 77
-MAX_PROMPT_CHARS = 16384
+from .manifest import read_manifest, validate_prompt
 
 
 # --------------------------------------------------------------------------- single values
-def validate_prompt(prompt: Any, setting: str = "prompt") -> str:
-    """A usable prompt → the prompt with surrounding whitespace removed.
-
-    Up to :data:`MAX_PROMPT_CHARS` characters of any printable Unicode (emoji, RTL
-    scripts, combining marks); refused: non-text, text that is not valid UTF-8 (an
-    undecodable command line argument arrives as lone surrogates), control
-    characters other than tab/newline, empty, whitespace-only or
-    invisible-only (zero-width, ``Cf``) prompts, and longer prompts (the encoders
-    read only their first :data:`ENCODER_MAX_TOKENS` tokens).
-    """
-    if not isinstance(prompt, str):
-        raise InputError(f"must be text, not {type(prompt).__name__}", setting=setting, hint='e.g. "a wooden chair"')
-    try:
-        prompt.encode("utf-8")
-    except UnicodeEncodeError as exc:
-        raise InputError(f"is not valid UTF-8 text (character {exc.start + 1})", setting=setting,
-                         hint="pass the prompt as UTF-8 (check the terminal's or the file's encoding)") from None
-    if len(prompt.strip()) > MAX_PROMPT_CHARS:
-        raise InputError(f"is {len(prompt.strip())} characters long, over castex's limit of {MAX_PROMPT_CHARS}", setting=setting,
-                         hint=f"shorten it: the text encoders read only the first {ENCODER_MAX_TOKENS} tokens "
-                              "(T5 for DeepFloyd IF, CLIP for Stable Diffusion) and ignore the rest")
-    for i, char in enumerate(prompt):
-        if unicodedata.category(char) == "Cc" and char not in ALLOWED_PROMPT_CONTROL:
-            raise InputError(f"contains the control character U+{ord(char):04X} (character {i + 1})", setting=setting,
-                             hint="remove control characters from the prompt")
-    text = prompt.strip()
-    if not text:
-        raise InputError("is empty", setting=setting, hint='give a description, e.g. "a wooden chair"')
-    if not any(not c.isspace() and unicodedata.category(c) != "Cf" for c in text):
-        raise InputError("holds only invisible characters (zero-width spaces, joiners, marks of direction)",
-                         setting=setting, hint='give a description, e.g. "a wooden chair"')
-    return text
-
-
 def _first_existing(path: Path) -> Path:
     """``path`` or its nearest ancestor that exists (``lstat``: a dangling link counts as existing)."""
     current = path
@@ -295,8 +255,6 @@ def validate_batch_job(manifest: str | Path, out: str | Path, preset: str, overr
     """
     from .config import load_config
     from .errors import CastexError
-    from .manifest import read_manifest
-
     if concurrency < 1:
         raise ConfigError(f"must be at least 1, not {concurrency}", setting="--concurrency",
                           hint="the number of assets processed at once, e.g. --concurrency 2")
