@@ -14,6 +14,10 @@ Plugins are registered under kind ``guidance`` and built by a factory::
 from __future__ import annotations
 
 import io
+import os
+import shutil
+import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -21,9 +25,11 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 import torch.nn.functional as F
 
+from ..cache import tree_intact, write_tree_manifest
 from ..errors import InputError
 from ..io import write_bytes_atomic
 from ..io import cache_root  # noqa: F401  (re-exported)
+from .prompts import view_variant_names
 
 EMBEDDINGS_FORMAT = 1
 
@@ -63,8 +69,6 @@ class PromptEmbeddings:
 
     def select(self, azimuth_deg: torch.Tensor, elevation_deg: torch.Tensor) -> torch.Tensor:
         """Per-view conditional embeddings ``[B, L, D]`` for azimuths/elevations ``[B]``."""
-        from .prompts import view_variant_names
-
         if set(self.cond) == {""}:
             names = [""] * int(torch.as_tensor(azimuth_deg).numel())
         else:
@@ -147,3 +151,73 @@ class Guidance(Protocol):
         views: Any = None,
         generator: torch.Generator | None = None,
     ) -> GuidanceOutput: ...
+
+
+# --------------------------------------------------------------------------- shared by the loaders and the tiny models
+# Loading is not thread-safe: transformers and diffusers build a model under a process-wide
+# "empty weights on the meta device" patch (accelerate's init_empty_weights), and their lazy
+# modules can be seen half-imported by a second thread. Both were seen here in a 2-thread library
+# run ("Unsupported device type 'meta'", "cannot import name 'T5EncoderModel'"). Every loader is
+# therefore @serialized: imports and from_pretrained under one process-wide lock (loads are rare:
+# models stay resident, castex.guidance.resident).
+FROM_PRETRAINED_LOCK = threading.RLock()
+SEED = 1234  # the tiny models' weights
+
+
+# A small built-in corpus for the tokenizer: prompt-like words and the view suffixes.
+_CORPUS = """
+a cow a horse a dog a cat a rubber duck a teapot a wooden chair a leather armchair a stone statue a bronze bust
+a ceramic vase painted blue a red sports car a vintage motorcycle a treasure chest a medieval helmet a robot
+a fox a rabbit a turtle an owl a dragon a knight a castle a lamp a shoe a sneaker a backpack a guitar a drum
+made of wood metal gold silver rust moss marble brick fabric plastic glass leather fur scales feathers
+old new shiny matte dirty clean weathered painted carved polished cracked striped spotted checkered
+red orange yellow green blue purple pink brown black white gray grey beige cyan magenta
+front view side view back view overhead view bottom view, a photo of, highly detailed, realistic, 3d render
+spot blub bob the with and of in on at from by for to
+"""
+
+
+def tiny_corpus() -> list[str]:
+    lines = [ln.strip() for ln in _CORPUS.strip().splitlines() if ln.strip()]
+    words = " ".join(lines).split()
+    # Repeat with a few shifted phrasings so Unigram sees frequent sub-words.
+    return lines * 4 + [" ".join(words[i:i + 6]) for i in range(0, len(words), 3)]
+
+
+def _round_to_fp16(model: torch.nn.Module) -> torch.nn.Module:
+    """Make every weight exactly representable in fp16 (so the fp16 files reload exactly)."""
+    with torch.no_grad():
+        for t in list(model.parameters()) + list(model.buffers()):
+            if t.is_floating_point():
+                t.copy_(t.half().float())
+    return model
+
+
+def build_once(target: Path, build: Any) -> Path:
+    """Run ``build(tmp_folder)`` once and rename the folder to ``target`` (which gets ``model_index.json``).
+
+    Built into a temporary sibling and renamed into place, under a file lock, so
+    concurrent first uses and crashes never leave a half-written folder.
+    """
+    from filelock import FileLock
+
+    if tree_intact(target):  # every file as written: a planted or edited file means a rebuild
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    from diffusers.utils import logging as dlog
+
+    dlog.set_verbosity_error()  # "modules to keep in float32" chatter while casting for the fp16 files
+    # threads of this process: the model lock (building models is not thread-safe); other processes: the file lock
+    with FROM_PRETRAINED_LOCK, FileLock(str(target) + ".lock"):
+        if tree_intact(target):
+            return target
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+        try:
+            build(tmp)
+            write_tree_manifest(tmp)
+            if target.exists():  # a stale, incomplete folder
+                shutil.rmtree(target)
+            os.replace(tmp, target)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target

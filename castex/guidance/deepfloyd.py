@@ -25,7 +25,6 @@ import functools
 import logging
 import os
 import socket
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,7 +36,7 @@ import torch.nn.functional as F
 from ..config import GuidanceConfig
 from ..device import resolve_device
 from ..errors import ConfigError, ModelError
-from .base import PromptEmbeddings
+from .base import FROM_PRETRAINED_LOCK, PromptEmbeddings
 from .sds import SDSGuidance, cfg_combine, randn
 from .tiny import TINY_MODEL_IDS, ensure_tiny_model, is_tiny_model_id
 
@@ -218,15 +217,6 @@ def weight_variant(folder: Path) -> str | None:
     """``"fp16"`` when the component folder holds fp16-variant weights (as the IF repositories do)."""
     names = [p.name for p in folder.iterdir()] if folder.is_dir() else []
     return "fp16" if any(".fp16." in n or ".fp16-" in n for n in names if n.endswith(_WEIGHT_SUFFIXES)) else None
-
-
-# Loading is not thread-safe: transformers and diffusers build a model under a process-wide
-# "empty weights on the meta device" patch (accelerate's init_empty_weights), and their lazy
-# modules can be seen half-imported by a second thread. Both were seen here in a 2-thread library
-# run ("Unsupported device type 'meta'", "cannot import name 'T5EncoderModel'"). Every loader is
-# therefore @serialized: imports and from_pretrained under one process-wide lock (loads are rare:
-# models stay resident, castex.guidance.resident).
-FROM_PRETRAINED_LOCK = threading.RLock()
 
 
 def serialized(fn):

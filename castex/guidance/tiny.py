@@ -21,40 +21,18 @@ fp16-representable values so the fp16 files reload bit-exactly in fp32.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from .base import cache_root
+from ..cache import code_version
+from .base import SEED, _round_to_fp16, build_once, cache_root, tiny_corpus
+from .tiny_sd import TINY_SD_MODEL_IDS, ensure_tiny_sd_model, tiny_sd_model_dir
 
 TINY_MODEL_IDS = {"castex/tiny-if-I": 1, "castex/tiny-if-II": 2}
 TINY_VERSION = 2  # bump when the architecture or corpus changes: a new folder is built
-SEED = 1234
 T5_DIM = 32
-
-# A small built-in corpus for the tokenizer: prompt-like words and the view suffixes.
-_CORPUS = """
-a cow a horse a dog a cat a rubber duck a teapot a wooden chair a leather armchair a stone statue a bronze bust
-a ceramic vase painted blue a red sports car a vintage motorcycle a treasure chest a medieval helmet a robot
-a fox a rabbit a turtle an owl a dragon a knight a castle a lamp a shoe a sneaker a backpack a guitar a drum
-made of wood metal gold silver rust moss marble brick fabric plastic glass leather fur scales feathers
-old new shiny matte dirty clean weathered painted carved polished cracked striped spotted checkered
-red orange yellow green blue purple pink brown black white gray grey beige cyan magenta
-front view side view back view overhead view bottom view, a photo of, highly detailed, realistic, 3d render
-spot blub bob the with and of in on at from by for to
-"""
-
-
-def tiny_corpus() -> list[str]:
-    lines = [ln.strip() for ln in _CORPUS.strip().splitlines() if ln.strip()]
-    words = " ".join(lines).split()
-    # Repeat with a few shifted phrasings so Unigram sees frequent sub-words.
-    return lines * 4 + [" ".join(words[i:i + 6]) for i in range(0, len(words), 3)]
-
 
 def tiny_vocab() -> list[tuple[str, float]]:
     """Unigram pieces with log-probability scores from :func:`tiny_corpus`, in a fixed order.
@@ -96,15 +74,6 @@ def build_tokenizer():
         single="$A </s>", pair="$A </s> $B </s>", special_tokens=[("</s>", 1)])
     return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>",
                                    model_max_length=77)
-
-
-def _round_to_fp16(model: torch.nn.Module) -> torch.nn.Module:
-    """Make every weight exactly representable in fp16 (so the fp16 files reload exactly)."""
-    with torch.no_grad():
-        for t in list(model.parameters()) + list(model.buffers()):
-            if t.is_floating_point():
-                t.copy_(t.half().float())
-    return model
 
 
 def build_text_encoder(vocab_size: int):
@@ -217,61 +186,19 @@ def save_components(components: dict[str, Any], folder: str | Path, stage: int) 
 
 def is_tiny_model_id(model_id: str) -> bool:
     """Whether ``model_id`` names a built-in tiny model (IF-shaped here, SD-shaped in :mod:`.tiny_sd`)."""
-    from .tiny_sd import TINY_SD_MODEL_IDS
-
     return model_id in TINY_MODEL_IDS or model_id in TINY_SD_MODEL_IDS
 
 
 def tiny_model_dir(model_id: str, root: Path | None = None) -> Path:
     """The model's folder, named with this module's code version (:mod:`castex.cache`)."""
-    from ..cache import code_version
-
     if model_id not in TINY_MODEL_IDS:
-        from .tiny_sd import tiny_sd_model_dir
-
         return tiny_sd_model_dir(model_id, root)
     return (root or cache_root() / "models") / f"{model_id.replace('/', '--')}-v{TINY_VERSION}-{code_version((__name__,))[:12]}"
-
-
-def build_once(target: Path, build: Any) -> Path:
-    """Run ``build(tmp_folder)`` once and rename the folder to ``target`` (which gets ``model_index.json``).
-
-    Built into a temporary sibling and renamed into place, under a file lock, so
-    concurrent first uses and crashes never leave a half-written folder.
-    """
-    from filelock import FileLock
-
-    from ..cache import tree_intact, write_tree_manifest
-
-    if tree_intact(target):  # every file as written: a planted or edited file means a rebuild
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    from diffusers.utils import logging as dlog
-
-    from .deepfloyd import FROM_PRETRAINED_LOCK
-
-    dlog.set_verbosity_error()  # "modules to keep in float32" chatter while casting for the fp16 files
-    # threads of this process: the model lock (building models is not thread-safe); other processes: the file lock
-    with FROM_PRETRAINED_LOCK, FileLock(str(target) + ".lock"):
-        if tree_intact(target):
-            return target
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-        try:
-            build(tmp)
-            write_tree_manifest(tmp)
-            if target.exists():  # a stale, incomplete folder
-                shutil.rmtree(target)
-            os.replace(tmp, target)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    return target
 
 
 def ensure_tiny_model(model_id: str, root: Path | None = None) -> Path:
     """The folder of tiny model ``model_id`` (``castex/tiny-if-I``, ``-II``, ``castex/tiny-sd*``), built on first use."""
     if model_id not in TINY_MODEL_IDS:
-        from .tiny_sd import ensure_tiny_sd_model
-
         return ensure_tiny_sd_model(model_id, root)
     stage = TINY_MODEL_IDS[model_id]
     return build_once(tiny_model_dir(model_id, root), lambda tmp: save_components(build_components(stage), tmp, stage))

@@ -34,8 +34,7 @@ from typing import Any
 
 import torch
 
-from .base import cache_root
-from .tiny import SEED, _round_to_fp16, build_once, tiny_corpus
+from .base import SEED, _round_to_fp16, build_once, cache_root, tiny_corpus
 
 TINY_SD_MODEL_IDS = {"castex/tiny-sd": 1, "castex/tiny-sd-x4": 2}
 TINY_SD_VERSION = 1  # bump when the architecture or corpus changes: a new folder is built
@@ -45,7 +44,7 @@ MAX_NOISE_LEVEL = 350  # StableDiffusionUpscalePipeline / x4-upscaling.yaml low_
 
 
 def tiny_bpe() -> tuple[dict[str, int], list[tuple[str, str]]]:
-    """(vocab, merges) of a byte-level BPE like CLIP's, over :func:`castex.guidance.tiny.tiny_corpus`.
+    """(vocab, merges) of a byte-level BPE like CLIP's, over :func:`castex.guidance.base.tiny_corpus`.
 
     Vocabulary: the 256 byte symbols, the same with the end-of-word marker
     ``</w>``, then one merge chain per corpus word (left to right, most frequent
