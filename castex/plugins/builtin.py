@@ -9,9 +9,12 @@ from __future__ import annotations
 from . import lazy, register
 
 # --- DAG stages (castex.stages.dag): the built-in implementation of every node ---
-from ..stages.dag import STAGES  # noqa: E402  (the declarations name the nodes)
+# The node names of castex.stages.dag.STAGES, in its order, written out: the registry sits below the
+# stages and must not import them (tests/test_import_structure.py checks the two lists agree).
+STAGE_NODES = ("load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "stage_1", "import_diffuse",
+               "import_asset", "stage_2", "export", "evaluate", "qa")
 
-for _stage in STAGES:
+for _stage in STAGE_NODES:
     register("stage", f"{_stage}.castex", lazy(f"castex.stages.{_stage}", "node"),
              description=f"castex's {_stage} stage (castex/stages/{_stage}.py)")
 register("stage", "stage_1.material", lazy("castex.stages.import_asset", "material_node"),
