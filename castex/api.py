@@ -28,15 +28,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from .config import CastexConfig, load_config
-from .errors import ConfigError
+from .config import CPU_GUIDANCE, CastexConfig, check_device, heavy_guidance, load_config, _deep_update, _nest, parse_override
+from .errors import ConfigError, quiet_prefect_user_errors
 from .names import source_asset_id
+from .export.manifest import MANIFEST_NAME
+from .io import read_json
+from .interrupt import guarded_run
+from .validate import validate_batch_job, validate_refine_job, validate_texture_job
+from .review import apply_decisions, read_decisions
 
 # keyword (CLI flag name) -> config path
 ALIASES = {"texture_size": "texture.size", "uv": "unwrap.mode", "device": "render.device",
            "merge_materials": "unwrap.merge_materials", "export_profile": "export.profile"}
-# guidance plugins that run in minutes on a CPU; any other (DeepFloyd IF, third-party) is GPU-sized
-CPU_GUIDANCE = ("tiny", "reference")
 
 
 @dataclass(frozen=True)
@@ -65,9 +68,6 @@ class RunResult:
     @classmethod
     def from_run(cls, out: str | Path) -> "RunResult":
         """The result of the run in folder ``out`` (which must hold a ``manifest.json``)."""
-        from .export.manifest import MANIFEST_NAME
-        from .io import read_json
-
         out = Path(out).resolve()
         manifest = out / MANIFEST_NAME
         doc = read_json(manifest)
@@ -108,8 +108,6 @@ def nested_overrides(overrides: Mapping[str, Any]) -> dict[str, Any]:
 
     Applied in order, so a later key wins over an earlier one that names the same field.
     """
-    from .config import _deep_update, _nest
-
     out: dict[str, Any] = {}
     for key, value in overrides.items():
         keys = [k for k in _dotted(key).split(".") if k]
@@ -141,52 +139,15 @@ def resolve_config(preset: str | Path = "paper", **overrides: Any) -> CastexConf
     return load_config(preset, nested_overrides(overrides))
 
 
-def heavy_guidance(cfg: CastexConfig) -> list[str]:
-    """The model ids of the enabled stages whose guidance is GPU-sized (not tiny / reference)."""
-    from .guidance.tiny import TINY_MODEL_IDS
-
-    heavy = []
-    for name in ("stage_1", "stage_2"):
-        stage = getattr(cfg, name)
-        g = stage.guidance
-        if stage.enabled and g.name not in CPU_GUIDANCE and g.model_id not in TINY_MODEL_IDS:
-            heavy.append(g.model_id)
-    return heavy
-
-
-def check_device(cfg: CastexConfig) -> None:
-    """Refuse, before any work, a run that would silently crawl on the CPU or ask for a missing GPU.
-
-    ``render.device=auto`` with GPU-sized guidance and no CUDA device: refuse unless
-    the user chose ``--device cpu`` (``render.device=cpu``) explicitly. One line,
-    so the message carries its own "what to do" (no separate hint).
-    """
-    import torch
-
-    device = str(cfg.render.device)
-    if torch.cuda.is_available():
-        return
-    if device.startswith("cuda"):
-        raise ConfigError(f"render.device: {device} was asked for but torch finds no CUDA device on this machine; "
-                          "install a CUDA build of torch (see the README) or pass --device cpu")
-    heavy = heavy_guidance(cfg)
-    if device == "auto" and heavy:
-        raise ConfigError(f"render.device: no CUDA device, and preset {cfg.preset!r} runs {' + '.join(heavy)}, "
-                          "which takes days per asset on a CPU; run on a CUDA GPU, or pass --device cpu to run on "
-                          "the CPU anyway (or --preset smoke to check the set-up)")
-
-
 def _flows(out: str | Path, verbose: bool = False):
     """Configure Prefect for ``out`` (before Prefect is imported), then import the flows package.
 
     ``verbose``: DEBUG castex logs and Prefect/Dask INFO lines on the terminal."""
-    from .errors import quiet_prefect_user_errors
-
-    importlib.import_module("castex_flows.env").configure(out, verbose=verbose)
-    importlib.import_module("castex_flows.texture_asset")
-    importlib.import_module("castex_flows.library")
+    importlib.import_module("castex_flows.env").configure(out, verbose=verbose)  # lazy: Prefect reads its settings when first imported
+    importlib.import_module("castex_flows.texture_asset")  # lazy: Prefect is imported only after configure()
+    importlib.import_module("castex_flows.library")  # lazy: Prefect is imported only after configure()
     quiet_prefect_user_errors()  # castex's errors are one line, not Prefect's tracebacks (docs/errors.md)
-    return importlib.import_module("castex_flows")
+    return importlib.import_module("castex_flows")  # lazy: Prefect is imported only after configure()
 
 
 # --------------------------------------------------------------------------- the API
@@ -201,9 +162,6 @@ def texture(mesh: str | Path, prompt: str, out: str | Path, preset: str | Path =
     ``resume=True`` reuses finished stages and checkpoints in ``out``. Raises a
     :class:`~castex.errors.CastexError` for bad input or a failed stage.
     """
-    from .interrupt import guarded_run
-    from .validate import validate_texture_job
-
     cfg = resolve_config(preset, **overrides)
     prompt = validate_texture_job(mesh, prompt, out, cfg)  # before torch and Prefect load; writes nothing on failure
     check_device(cfg)  # the one check that needs torch, last
@@ -259,9 +217,6 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
         fixed["stage_2.train_maps"] = train_maps(train)
     elif freeze_diffuse or diffuse_only:
         fixed["stage_2.train_maps"] = ["roughness", "metallic", "normal"] if freeze_diffuse else ["kd"]
-    from .interrupt import guarded_run
-    from .validate import validate_refine_job
-
     cfg = resolve_config(preset, **{**overrides, **fixed})
     prompt = validate_refine_job(mesh, prompt, diffuse, out, cfg)  # before torch is imported
     check_device(cfg)
@@ -281,14 +236,9 @@ def batch(manifest: str | Path, out: str | Path, preset: str | Path = "paper", *
     leave the manifest's folder (docs/errors.md). ``rerun="rejected"``: re-texture exactly the rows a
     review rejected (castex/review.py), the rest from the cache, the approved ones untouched.
     """
-    from .interrupt import guarded_run
-    from .validate import validate_batch_job
-
     cfg = resolve_config(preset, **overrides)  # validate the preset and overrides before starting anything
     validate_batch_job(manifest, out, str(preset), override_strings(overrides), concurrency, runner, allow_outside)
     if rerun is not None:
-        from .review import apply_decisions, read_decisions
-
         apply_decisions([], read_decisions(manifest), rerun, lambda a: 0)  # refuses a bad choice or file now
     check_device(cfg)  # needs torch: after every check that does not
     summary = guarded_run(out, lambda: _flows(out, verbose).library.texture_library(
@@ -301,8 +251,6 @@ def batch(manifest: str | Path, out: str | Path, preset: str | Path = "paper", *
 
 def overrides_from_strings(pairs: Iterable[str]) -> dict[str, Any]:
     """CLI ``--set KEY=VALUE`` strings (YAML values) as the ``{dotted key: value}`` the API takes."""
-    from .config import parse_override
-
     out: dict[str, Any] = {}
     for text in pairs:
         keys, value = parse_override(text)

@@ -17,6 +17,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigError
+from .data import BUILTIN_ENVMAPS
+from .names import check_template
+from .io import _json_depth, check_regular, read_regular
 
 PRESET_DIR = Path(__file__).parent / "presets"
 
@@ -121,8 +124,6 @@ class RenderConfig(_Section):
     @field_validator("envmap")
     @classmethod
     def _known_builtin_light(cls, value: str | None) -> str | None:
-        from .data import BUILTIN_ENVMAPS
-
         if value is not None and value.startswith("builtin:") and value not in BUILTIN_ENVMAPS:
             raise ValueError(f"unknown built-in light {value!r}; use one of {', '.join(BUILTIN_ENVMAPS)} or a file path")
         return value
@@ -254,8 +255,6 @@ class ExportNames(_Section):
 
     @model_validator(mode="after")
     def _templates(self) -> "ExportNames":
-        from .names import check_template
-
         for name in type(self).model_fields:
             try:
                 check_template(name, getattr(self, name))
@@ -465,8 +464,6 @@ def load_yaml(text: str, *, max_bytes: int = MAX_YAML_BYTES) -> Any:
     """
     if len(text) > max_bytes:
         raise yaml.YAMLError(f"the YAML text is {len(text)} characters, over castex's limit of {max_bytes}")
-    from .io import _json_depth
-
     if ("[" in text or "{" in text) and _json_depth(text.encode("utf-8", "surrogatepass")) > MAX_YAML_DEPTH:
         raise yaml.YAMLError(f"nested deeper than {MAX_YAML_DEPTH} levels")  # before PyYAML's slow scanner sees it
     return yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
@@ -513,15 +510,11 @@ def load_config(
         preset_path = PRESET_DIR / f"{preset}.yaml"
     if not preset_path.is_file():
         if preset_path.exists() and not preset_path.is_dir():  # a FIFO or device: say so (never read it)
-            from .io import check_regular
-
             check_regular(preset_path, what="preset")
         raise ConfigError(
             f"unknown preset {str(preset)!r}",
             hint=f"available presets: {', '.join(available_presets())}, or a path to a YAML file",
         )
-    from .io import read_regular
-
     try:
         data = load_yaml(read_regular(preset_path, what="preset", max_bytes=MAX_YAML_BYTES).decode("utf-8")) or {}
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
@@ -557,8 +550,45 @@ def config_from_yaml(path: str | Path) -> CastexConfig:
     """Reload a resolved ``config.yaml`` written next to an output."""
     path = Path(path)
     try:
-        from .io import read_regular
-
         return CastexConfig.model_validate(load_yaml(read_regular(path, what="config").decode("utf-8")))
     except (ValidationError, yaml.YAMLError, UnicodeDecodeError) as exc:
         raise ConfigError(f"not a valid castex config: {exc}", path=path) from exc
+
+
+# --------------------------------------------------------------------------- the device check (castex.api)
+# guidance plugins that run in minutes on a CPU; any other (DeepFloyd IF, third-party) is GPU-sized
+CPU_GUIDANCE = ("tiny", "reference")
+TINY_MODEL_IDS = {"castex/tiny-if-I": 1, "castex/tiny-if-II": 2}  # castex.guidance.tiny's models (stage I, II)
+
+
+def heavy_guidance(cfg: CastexConfig) -> list[str]:
+    """The model ids of the enabled stages whose guidance is GPU-sized (not tiny / reference)."""
+    heavy = []
+    for name in ("stage_1", "stage_2"):
+        stage = getattr(cfg, name)
+        g = stage.guidance
+        if stage.enabled and g.name not in CPU_GUIDANCE and g.model_id not in TINY_MODEL_IDS:
+            heavy.append(g.model_id)
+    return heavy
+
+
+def check_device(cfg: CastexConfig) -> None:
+    """Refuse, before any work, a run that would silently crawl on the CPU or ask for a missing GPU.
+
+    ``render.device=auto`` with GPU-sized guidance and no CUDA device: refuse unless
+    the user chose ``--device cpu`` (``render.device=cpu``) explicitly. One line,
+    so the message carries its own "what to do" (no separate hint).
+    """
+    import torch
+
+    device = str(cfg.render.device)
+    if torch.cuda.is_available():
+        return
+    if device.startswith("cuda"):
+        raise ConfigError(f"render.device: {device} was asked for but torch finds no CUDA device on this machine; "
+                          "install a CUDA build of torch (see the README) or pass --device cpu")
+    heavy = heavy_guidance(cfg)
+    if device == "auto" and heavy:
+        raise ConfigError(f"render.device: no CUDA device, and preset {cfg.preset!r} runs {' + '.join(heavy)}, "
+                          "which takes days per asset on a CPU; run on a CUDA GPU, or pass --device cpu to run on "
+                          "the CPU anyway (or --preset smoke to check the set-up)")

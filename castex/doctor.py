@@ -21,7 +21,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Literal
 
-from .config import CastexConfig
+from .config import TINY_MODEL_IDS, CastexConfig, heavy_guidance
+from .errors import CastexError
+from . import plugins
+from .eval import EVAL_INSTALL, missing_eval_packages
+from .eval.blender import find_blender_python
 
 Verdict = Literal["ok", "warn", "fail"]
 GiB = 1024 ** 3
@@ -72,7 +76,7 @@ def estimate_run_bytes(cfg: CastexConfig, materials: int = 1) -> int:
     references), uncompressed as the worst case; previews and the Prefect state are a
     few MB (measured on a smoke run, see the README's cost table).
     """
-    from .optimize import CHECKPOINT_KEEP
+    from .optimize import CHECKPOINT_KEEP  # lazy: imports torch; `castex doctor` loads before any check and reports a broken torch itself
 
     texels = cfg.texture.size ** 2 * texture_sets(cfg, materials)
     channels = {"kd": 3, "roughness": 1, "metallic": 1, "normal": 3}
@@ -108,8 +112,6 @@ def check_torch(ctx: Context) -> list[Line]:
 
 
 def _needs_gpu(cfg: CastexConfig) -> bool:
-    from .api import heavy_guidance
-
     return bool(heavy_guidance(cfg)) or str(cfg.render.device).startswith("cuda")
 
 
@@ -153,8 +155,7 @@ def _sets_text(ctx: Context) -> str:
 def check_rasterizer(ctx: Context) -> list[Line]:
     import torch
 
-    from .errors import CastexError
-    from .render.rasterizer import _plugin_available, select_backend
+    from .render.rasterizer import _plugin_available, select_backend  # lazy: imports torch; `castex doctor` loads before any check and reports a broken torch itself
 
     device = ctx.cfg.render.device
     if device == "auto":
@@ -204,8 +205,7 @@ def unreadable_weights(folder: Path) -> list[str]:
 
 def _weights_line(label: str, model_id: str, model_path: str | None, components: tuple[str, ...],
                   setting: str) -> Line:
-    from .errors import CastexError
-    from .guidance.deepfloyd import cached_model_dir, missing_parts
+    from .guidance.deepfloyd import cached_model_dir, missing_parts  # lazy: imports torch; `castex doctor` loads before any check and reports a broken torch itself
 
     hint = (f"accept the licence at https://huggingface.co/{model_id}, `hf auth login`, then "
             f"`hf download {model_id}`; or --set {setting}=DIR")
@@ -233,9 +233,8 @@ def _weights_line(label: str, model_id: str, model_path: str | None, components:
 
 def check_weights(ctx: Context) -> list[Line]:
     """Each enabled stage's guidance weights, and the text encoder that encode_prompt uses."""
-    from .guidance.deepfloyd import STAGE_COMPONENTS, TEXT_COMPONENTS
-    from .guidance.tiny import TINY_MODEL_IDS
-    from .stages.encode_prompt import text_encoder_source
+    from .guidance.deepfloyd import STAGE_COMPONENTS, TEXT_COMPONENTS  # lazy: imports torch; `castex doctor` loads before any check and reports a broken torch itself
+    from .stages.encode_prompt import text_encoder_source  # lazy: imports torch; `castex doctor` loads before any check and reports a broken torch itself
 
     lines = []
     cfg = ctx.cfg
@@ -262,8 +261,6 @@ def check_weights(ctx: Context) -> list[Line]:
 
 def check_licences(ctx: Context) -> list[Line]:
     """The licence each guidance plugin declares (``PluginInfo.license``, when the registry has it)."""
-    from . import plugins
-
     infos = {info.name: info for info in plugins.all_plugins() if info.kind == "guidance"}
     lines = []
     seen = set()
@@ -326,8 +323,6 @@ def check_mitsuba(ctx: Context) -> list[Line]:
 
 def check_eval_packages(ctx: Context) -> list[Line]:
     """FID/KID's Python packages for the configured feature extractor (found, not imported)."""
-    from .eval import EVAL_INSTALL, missing_eval_packages
-
     missing = missing_eval_packages(ctx.cfg.eval.feature_extractor)
     if missing:
         return [Line("eval packages", "fail", f"missing: {', '.join(m.replace('_', '-') for m in missing)}", EVAL_INSTALL)]
@@ -335,9 +330,6 @@ def check_eval_packages(ctx: Context) -> list[Line]:
 
 
 def check_blender(ctx: Context) -> list[Line]:
-    from .errors import CastexError
-    from .eval.blender import find_blender_python
-
     try:
         python, version = find_blender_python(ctx.cfg.eval.blender_python)
     except CastexError as exc:
@@ -350,7 +342,7 @@ def check_prefect(ctx: Context) -> list[Line]:
     reading the settings imports no Prefect)."""
     import importlib
 
-    mode = importlib.import_module("castex_flows.env").prefect_mode()
+    mode = importlib.import_module("castex_flows.env").prefect_mode()  # lazy: flows load only where Prefect is checked
     if mode["mode"] == "embedded":
         return [Line("prefect", "ok", f"embedded server, home {mode['home']}",
                      "runs stay on this machine; set PREFECT_API_URL (or a profile) to use your Prefect server")]

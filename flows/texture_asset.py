@@ -42,6 +42,11 @@ from castex.io import write_text_atomic
 from castex.stages import dag
 
 from castex_flows import runs, tasks
+from castex.export.manifest import mark_status, write_manifest
+from castex.export.report import write_report
+from castex.config import check_device
+from castex.validate import validate_refine_job, validate_texture_job
+from castex.interrupt import handling_signals
 
 log = logging.getLogger("castex.flows")
 
@@ -158,10 +163,6 @@ def _write_failed_run(out_dir: Path, rec: StageRecorder, cfg: CastexConfig, inpu
     report: what the stages before the failure left is worth looking at). A run stopped by a signal gets
     only the manifest (status ``cancelled``): it must stop within seconds, and the rerun that resumes it
     writes the report."""
-    from castex.errors import Interrupted
-    from castex.export.manifest import mark_status, write_manifest
-    from castex.export.report import write_report
-
     write_manifest(out_dir, inputs={k: v for k, v in inputs.items() if Path(v).is_file()},
                    config=cfg.model_dump(mode="json"), stages=rec.stages, outputs={}, metrics=None, prompt=prompt)
     stopped = isinstance(exc, (Interrupted, KeyboardInterrupt))
@@ -178,9 +179,6 @@ def _write_failed_run(out_dir: Path, rec: StageRecorder, cfg: CastexConfig, inpu
 
 def _finish(out_dir: Path, rec: StageRecorder, cfg: CastexConfig, inputs: dict[str, Path], outputs: dict[str, str],
             metrics: dict | None, prompt: str) -> None:
-    from castex.export.manifest import write_manifest
-    from castex.export.report import write_report
-
     write_manifest(out_dir, inputs=inputs, config=cfg.model_dump(mode="json"), stages=rec.stages,
                    outputs={k: Path(v) for k, v in outputs.items() if v and Path(v).is_file()}, metrics=metrics,
                    prompt=prompt)
@@ -192,9 +190,6 @@ def preflight(mesh: str, prompt: str, out: str, preset: str, overrides: list[str
               diffuse: str | None = None, refine: bool = False) -> tuple[CastexConfig, str]:
     """The CLI's checks, in the flow itself (deployments, a user's own flow): config, device, prompt,
     output folder, mesh (castex.validate) → (config, cleaned prompt); raises the one-line CastexError."""
-    from castex.api import check_device
-    from castex.validate import validate_refine_job, validate_texture_job
-
     cfg = load_config(preset, list(overrides or []))
     check_device(cfg)
     if not refine and not (cfg.stage_1.enabled or cfg.stage_2.enabled):
@@ -208,8 +203,6 @@ def preflight(mesh: str, prompt: str, out: str, preset: str, overrides: list[str
 def _asset(pipeline: str, mesh: str, prompt: str, out: str, preset: str, overrides: list[str] | None, resume: bool,
            asset_id: str | None, diffuse: str | None = None, refine: bool = False) -> Any:
     """The body of both asset flows (see the module docstring)."""
-    from castex.interrupt import handling_signals
-
     runs.ensure_castex_logs()
     out_dir = Path(out).resolve()
     name = asset_id or out_dir.name

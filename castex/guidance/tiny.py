@@ -27,10 +27,10 @@ from typing import Any
 import torch
 
 from ..cache import code_version
+from ..config import TINY_MODEL_IDS
 from .base import SEED, _round_to_fp16, build_once, cache_root, tiny_corpus
 from .tiny_sd import TINY_SD_MODEL_IDS, ensure_tiny_sd_model, tiny_sd_model_dir
 
-TINY_MODEL_IDS = {"castex/tiny-if-I": 1, "castex/tiny-if-II": 2}
 TINY_VERSION = 2  # bump when the architecture or corpus changes: a new folder is built
 T5_DIM = 32
 
