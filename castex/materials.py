@@ -24,7 +24,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .textures import MAP_NAMES, PBRMaps
+from .textures import MAP_NAMES, PBRMaps, linear_to_srgb, maps_from_images
+from .mesh import MeshData
 
 
 def vertex_materials(faces: np.ndarray, face_materials: np.ndarray, num_vertices: int) -> np.ndarray:
@@ -66,8 +67,6 @@ def strip_uvs(uvs: np.ndarray, faces: np.ndarray, face_materials: np.ndarray | N
 
 def strip_mesh(mesh):
     """A copy of ``mesh`` (:class:`castex.mesh.MeshData`) with :func:`strip_uvs` UVs: what the renderer is given."""
-    from .mesh import MeshData
-
     if mesh.num_materials <= 1 or mesh.uvs is None:
         return mesh
     return MeshData(positions=mesh.positions, faces=mesh.faces,
@@ -124,8 +123,6 @@ def _is_one(factor) -> bool:
 
 def _encode(name: str, value: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """The export encoding of map ``name`` (``[H, W, C]`` float) as integers of ``dtype`` (kd sRGB, others linear)."""
-    from .render.encoding import linear_to_srgb
-
     v = linear_to_srgb(value.clamp(0.0, 1.0)) if name == "kd" else value.clamp(0.0, 1.0)
     top = 255.0 if dtype == torch.uint8 else 65535.0
     return torch.round(v.double() * top).to(torch.int64).clamp(0, int(top)).to(dtype)
@@ -170,8 +167,6 @@ def export_sources(maps: PBRMaps, images: dict, params: dict | None) -> dict[str
     texture), ``"none"`` (a flat normal map the input did not have: no normal texture) or ``"map"`` (castex's
     texture, factor 1). Untrained = its :attr:`PBRMaps.encoded` pixels are exactly what the import made of the
     input (:func:`apply_factors`) at this size."""
-    from .textures import maps_from_images
-
     out = {n: "map" for n in MAP_NAMES}
     if not params or not params.get("declared", True):
         return out

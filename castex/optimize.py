@@ -23,10 +23,16 @@ import numpy as np
 import torch
 
 from . import __version__, interrupt
-from .config import OptimConfig, OptimizerConfig, RenderConfig
+from .config import OptimConfig, OptimizerConfig, RenderConfig, Stage2Config
 from .errors import StageError
-from .log import ProgressLog
-from .textures import MAP_NAMES, PBRMaps
+from .log import ProgressLog, progress_bar
+from .textures import MAP_NAMES, PBRMaps, linear_to_srgb
+from .camera import orbit_cameras, sample_training_cameras
+from .io import sha256_file, write_bytes_atomic, write_json_atomic
+from .render.encoding import guidance_render_settings, to_guidance
+from .texture_adam import TextureAdam
+from .images import write_image
+from .guidance.prompts import label_azimuth
 
 if TYPE_CHECKING:
     from .texture_adam import TextureAdam
@@ -52,8 +58,6 @@ class ViewBatch:
 
 def sample_views(n: int, render_cfg: RenderConfig, generator: torch.Generator) -> ViewBatch:
     """The paper's training distribution of views (cameras, light rotation, background)."""
-    from .camera import sample_training_cameras
-
     cameras = sample_training_cameras(n, render_cfg, generator)
     if render_cfg.rotate_light:
         rotation = torch.rand(n, generator=generator) * 360.0
@@ -80,8 +84,6 @@ def condition_views(views: ViewBatch, cfg: OptimConfig, render_cfg: RenderConfig
 
 def preview_views(n: int, render_cfg: RenderConfig, elevation_deg: float = 15.0) -> ViewBatch:
     """Fixed, evenly spaced views for previews (white background, unrotated light)."""
-    from .camera import orbit_cameras
-
     azimuth = torch.arange(n, dtype=torch.float32) * (360.0 / n)
     cameras = orbit_cameras(azimuth, torch.full((n,), elevation_deg), radius=render_cfg.radius, fov_deg=render_cfg.fov_deg)
     return ViewBatch(cameras, torch.zeros(n), torch.ones(n, 3))
@@ -111,8 +113,6 @@ class Checkpoint:
         """Write ``step_NNNNNN.safetensors`` then ``step_NNNNNN.json`` (the commit); → the JSON path."""
         from safetensors.torch import save as st_save
 
-        from .io import sha256_file, write_bytes_atomic, write_json_atomic
-
         stem = directory / f"step_{self.step:06d}"
         tensors = {f"maps.{n}": t.detach().cpu().contiguous() for n, t in self.maps.items()}
         tensors["rng"] = self.generator.detach().cpu().contiguous()
@@ -139,8 +139,6 @@ class Checkpoint:
         import json
 
         from safetensors.torch import load_file
-
-        from .io import sha256_file
 
         meta = json.loads(Path(path).read_text(encoding="utf-8"))
         if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
@@ -200,8 +198,6 @@ def _checkpoint_mismatch(ckpt: "Checkpoint", params: dict[str, torch.Tensor], ge
 def guidance_gbuffer(renderer, views: ViewBatch, resolution: int, stage_1: bool = False):
     """The one visibility pass of a step's views, at the size and supersampling the guidance render uses
     (shared by the current maps' render and stage II's frozen-condition render)."""
-    from .render.encoding import guidance_render_settings
-
     size, ss, _ = guidance_render_settings(resolution, renderer.cfg, stage_1)
     return renderer.rasterize(views.cameras, size, ss)
 
@@ -210,8 +206,6 @@ def _render_for_guidance(renderer, maps: PBRMaps, views: ViewBatch, resolution: 
                          stage_1: bool = False, gbuffer=None) -> torch.Tensor:
     """``[B, 3, H, W]`` what the guidance sees (size, LOD bias and encoding: castex.render.encoding);
     ``gbuffer``: :func:`guidance_gbuffer` of the same views, else rasterized here."""
-    from .render.encoding import guidance_render_settings, to_guidance
-
     rcfg = renderer.cfg
     size, ss, bias = guidance_render_settings(resolution, rcfg, stage_1)
     out = renderer.render(maps, views.cameras, size, light_rotation_deg=views.light_rotation_deg,
@@ -227,8 +221,6 @@ def make_texture_optimizer(params: list[torch.Tensor], lr: float, cfg: "Optimize
     updated as soon as backward finishes its gradient, so only one map's gradient exists at a time;
     ``optimizer.step()`` afterwards has nothing left to do. adam: torch.optim.Adam, as the public code.
     """
-    from .texture_adam import TextureAdam
-
     cfg = cfg or OptimizerConfig()
     if cfg.name == "adam":
         return torch.optim.Adam(params, lr=lr)
@@ -247,9 +239,6 @@ def _gradients_finite(optimizer) -> bool:
 
 def write_preview(renderer, maps: PBRMaps, views: ViewBatch, resolution: int, path: Path) -> Path:
     """Render ``views`` side by side into one sRGB PNG."""
-    from .images import write_image
-    from .render.encoding import linear_to_srgb
-
     with torch.no_grad():
         out = renderer.render(maps, views.cameras, resolution,
                               light_rotation_deg=views.light_rotation_deg, background=views.background)
@@ -281,8 +270,6 @@ def optimize_textures(
     another key are never resumed from. ``condition_maps`` (stage II) are rendered
     with the same views as the condition images and never receive gradients.
     """
-    from .log import progress_bar
-
     device = renderer.device
     ckpt_dir = stage_dir / "checkpoints"
     preview_dir = stage_dir / "previews"
@@ -328,9 +315,6 @@ def optimize_textures(
     if start == 0:  # a fresh run: previews of an earlier one (other steps, preview_every) are not of these maps
         for stale in preview_dir.glob("step_*.png"):
             stale.unlink(missing_ok=True)
-
-    from .config import Stage2Config
-    from .guidance.prompts import label_azimuth
 
     stage_1 = not isinstance(cfg, Stage2Config)
     fixed_views = preview_views(cfg.preview_views, render_cfg).to(device)

@@ -24,14 +24,15 @@ import torch
 from .config import RenderConfig
 from .mesh import MeshData
 from .optimize import ViewBatch
-from .textures import PBRMaps
+from .textures import PBRMaps, linear_to_srgb
+from .camera import eval_cameras, orbit_cameras
+from .render import Renderer
+from .mesh.unwrap import rasterize_uv
 
 
 def held_out_views(n: int = 8, radius: float = 4.4, fov_deg: float = 30.0) -> ViewBatch:
     """``n`` fixed views between the training samples' continuum: azimuth 22.5° + k·360°/n,
     elevation alternating +25° / −10°, unrotated light, white background."""
-    from .camera import orbit_cameras
-
     k = torch.arange(n, dtype=torch.float32)
     azimuth = 22.5 + k * (360.0 / n)
     elevation = torch.where(k % 2 == 0, torch.tensor(25.0), torch.tensor(-10.0))
@@ -42,8 +43,6 @@ def held_out_views(n: int = 8, radius: float = 4.4, fov_deg: float = 30.0) -> Vi
 def protocol_views(extent: float = 2.0) -> ViewBatch:
     """The 20 evaluation views of the paper's protocol (:func:`castex.camera.eval_cameras`) for a
     mesh of largest extent ``extent``: unrotated light, white background."""
-    from .camera import eval_cameras
-
     cameras = eval_cameras(extent=extent)
     n = len(cameras)
     return ViewBatch(cameras, torch.zeros(n), torch.ones(n, 3))
@@ -101,10 +100,6 @@ def score_recovery(mesh: MeshData, light, render_cfg: RenderConfig, maps: PBRMap
                    resolution: int, views: ViewBatch | None = None, device: str | torch.device = "cpu") -> RecoveryScore:
     """Compare renders of ``maps`` and ``reference`` under ``light`` on ``views`` (default: the 20
     protocol views), and the albedo in texture space (all island texels / those the views see)."""
-    from .render import Renderer
-    from .render.encoding import linear_to_srgb
-    from .mesh.unwrap import rasterize_uv
-
     views = (views or protocol_views()).to(torch.device(device))
     renderer = Renderer(mesh, light, render_cfg, device)
     outs = []

@@ -14,8 +14,22 @@ from pathlib import Path
 import torch
 
 from .io import save_torch_atomic
+from .images import resize, rgb
 
 MAP_NAMES = ("kd", "roughness", "metallic", "normal")
+
+
+# The sRGB transfer curves live here, below castex.render (whose package imports this module).
+def linear_to_srgb(x: torch.Tensor) -> torch.Tensor:
+    """sRGB transfer curve (x >= 0 expected; differentiable, gradient finite at 0)."""
+    x = x.clamp_min(0.0)
+    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(0.0031308) ** (1.0 / 2.4) - 0.055)
+
+
+def srgb_to_linear(x: torch.Tensor) -> torch.Tensor:
+    """Inverse sRGB transfer curve."""
+    x = x.clamp_min(0.0)
+    return torch.where(x <= 0.04045, x / 12.92, ((x.clamp_min(0.04045) + 0.055) / 1.055) ** 2.4)
 
 
 @dataclass
@@ -157,9 +171,6 @@ def kd_from_srgb(image, size: int | tuple[int, int] | None = None, *, linear: bo
     """
     import numpy as np
 
-    from .images import resize, rgb
-    from .render.encoding import srgb_to_linear
-
     px = rgb(_pixels(image))
     unit = _unit(px)
     if linear and px.dtype.kind == "f":
@@ -198,8 +209,6 @@ def maps_from_images(
     resized or float map does not. Returns the maps and the names of the missing ones.
     """
     import numpy as np
-
-    from .images import resize, rgb
 
     channels: dict[str, np.ndarray | None] = {"roughness": None, "metallic": None}
     if metallic_roughness is not None:

@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
-from ..render.encoding import linear_to_srgb
-from ..textures import PBRMaps
+from ..textures import PBRMaps, linear_to_srgb
+from .. import plugins
 
 SOURCES = ("base.r", "base.g", "base.b", "roughness", "metallic", "smoothness", "occlusion", "detail_mask",
            "normal.x", "normal.y", "normal.z", "zero")
@@ -210,8 +210,6 @@ def blender_profile() -> ExportProfile:
 
 def get_profile(name: str) -> ExportProfile:
     """The :class:`ExportProfile` registered as ``name`` (an instance, or a function returning one)."""
-    from .. import plugins
-
     obj = plugins.get("export_profile", name)
     profile = obj if isinstance(obj, ExportProfile) else obj()
     if not isinstance(profile, ExportProfile):

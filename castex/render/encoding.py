@@ -31,20 +31,10 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from ..textures import linear_to_srgb, srgb_to_linear  # noqa: F401  (srgb_to_linear re-exported; both live in castex.textures)
+
 if TYPE_CHECKING:  # pragma: no cover
     from ..config import RenderConfig
-
-
-def linear_to_srgb(x: torch.Tensor) -> torch.Tensor:
-    """sRGB transfer curve (x >= 0 expected; differentiable, gradient finite at 0)."""
-    x = x.clamp_min(0.0)
-    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(0.0031308) ** (1.0 / 2.4) - 0.055)
-
-
-def srgb_to_linear(x: torch.Tensor) -> torch.Tensor:
-    """Inverse sRGB transfer curve."""
-    x = x.clamp_min(0.0)
-    return torch.where(x <= 0.04045, x / 12.92, ((x.clamp_min(0.04045) + 0.055) / 1.055) ** 2.4)
 
 
 def to_guidance(rgb_linear: torch.Tensor, model_input: str = "linear", clamp: bool = False) -> torch.Tensor:
