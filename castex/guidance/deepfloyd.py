@@ -39,6 +39,7 @@ from ..errors import ConfigError, ModelError
 from .base import FROM_PRETRAINED_LOCK, PromptEmbeddings
 from .sds import SDSGuidance, cfg_combine, randn
 from .tiny import TINY_MODEL_IDS, ensure_tiny_model, is_tiny_model_id
+from .resident import RESIDENT, folder_identity
 
 log = logging.getLogger(__name__)
 
@@ -335,8 +336,6 @@ def load_if_stage(model_id: str, model_path: str | None, stage: int, device: tor
     Kept resident in this process (:mod:`castex.guidance.resident`): the next asset
     on the same worker gets the loaded model back instead of reading it again.
     """
-    from .resident import RESIDENT, folder_identity
-
     if stage not in STAGE_COMPONENTS:
         raise ConfigError(f"guidance stage must be 1 or 2, got {stage!r}")
     device = resolve_device(device)

@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from .deepfloyd import IFStage
+from .tiny import build_schedulers
 
 WIDTHS = {"M": 192, "XL": 640}
 
@@ -67,9 +69,6 @@ def random_if_stage_1(size: str, device: torch.device, dtype: torch.dtype, seed:
 def _random_stage(stage: int, model_id: str, kwargs: dict[str, Any], device: torch.device, dtype: torch.dtype,
                   seed: int):
     from diffusers import UNet2DConditionModel
-
-    from .deepfloyd import IFStage
-    from .tiny import build_schedulers
 
     with torch.device("meta"):
         unet = UNet2DConditionModel(**kwargs)

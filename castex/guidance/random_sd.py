@@ -22,6 +22,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from .stable_diffusion import DEFAULT_MAX_NOISE_LEVEL, SDModel
+from .tiny_sd import build_schedulers
 
 KINDS = {"sd21-base": 1, "x4-upscaler": 2}
 
@@ -71,9 +73,6 @@ def random_sd_model(kind: str, device: torch.device, dtype: torch.dtype, seed: i
     """A :class:`~castex.guidance.stable_diffusion.SDModel` with random true-shape UNet + VAE (``kind``:
     ``sd21-base`` or ``x4-upscaler``) and the real repositories' scheduler configs."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
-
-    from .stable_diffusion import DEFAULT_MAX_NOISE_LEVEL, SDModel
-    from .tiny_sd import build_schedulers
 
     stage = KINDS[kind]
     with torch.device("meta"):

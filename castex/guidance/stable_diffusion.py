@@ -42,6 +42,7 @@ from ..device import resolve_device
 from ..errors import ConfigError, ModelError
 from .deepfloyd import (CFGUNetGuidance, _quiet, serialized, load_scheduler, load_unet, noise_condition,
                         resolve_dtype, resolve_model_dir, upscale_condition, weight_variant)
+from .resident import RESIDENT, folder_identity
 
 log = logging.getLogger(__name__)
 
@@ -151,8 +152,6 @@ def load_sd_model(model_id: str, model_path: str | None, stage: int, device: tor
     Kept resident in this process (:mod:`castex.guidance.resident`), like IF: the
     next asset on the same worker gets the loaded model back.
     """
-    from .resident import RESIDENT, folder_identity
-
     if stage not in SD_COMPONENTS:
         raise ConfigError(f"guidance stage must be 1 or 2, got {stage!r}")
     device = resolve_device(device)

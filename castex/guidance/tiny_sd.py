@@ -35,6 +35,7 @@ from typing import Any
 import torch
 
 from .base import SEED, _round_to_fp16, build_once, cache_root, tiny_corpus
+from ..cache import code_version
 
 TINY_SD_MODEL_IDS = {"castex/tiny-sd": 1, "castex/tiny-sd-x4": 2}
 TINY_SD_VERSION = 1  # bump when the architecture or corpus changes: a new folder is built
@@ -200,8 +201,6 @@ def save_components(components: dict[str, Any], folder: str | Path, stage: int) 
 
 def tiny_sd_model_dir(model_id: str, root: Path | None = None) -> Path:
     """The model's folder, named with this module's code version (:mod:`castex.cache`), like the IF ones."""
-    from ..cache import code_version
-
     return (root or cache_root() / "models") / f"{model_id.replace('/', '--')}-v{TINY_SD_VERSION}-{code_version((__name__,))[:12]}"
 
 

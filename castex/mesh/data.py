@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io import save_npz_atomic
+from ..io import save_npz_atomic, _json_default
 
 # texture slots a loaded mesh may carry (the artist's own material)
 TEXTURE_SLOTS = ("base_color", "metallic_roughness", "normal")
@@ -166,8 +166,6 @@ class MeshData:
 
 def _dump_meta(meta: dict[str, Any]) -> bytes:
     import json
-
-    from ..io import _json_default
 
     return json.dumps(meta, default=_json_default).encode()
 

@@ -8,6 +8,8 @@ from typing import Any
 
 from .data import MeshData
 from .load import load_mesh
+from .process import topology_stats
+from .unwrap import uv_stats
 
 
 # --------------------------------------------------------------------------- inspect
@@ -26,9 +28,6 @@ def inspect_mesh(path: str | Path) -> dict[str, Any]:
 
 def mesh_report(mesh: MeshData) -> dict[str, Any]:
     """:func:`inspect_mesh`'s report for a mesh already loaded by :func:`load_mesh`."""
-    from .process import topology_stats
-    from .unwrap import uv_stats
-
     m = mesh.meta
     pos = mesh.positions
     lo, hi = pos.min(axis=0), pos.max(axis=0)

@@ -30,6 +30,8 @@ import numpy as np
 from ..errors import InputError
 from ..io import check_regular_if_present, loads_json, resolve_inside
 from .data import MeshData
+from ..images import check_budget_only as check_image, read_image, resize, to_unit
+from .material_params import apply_uv_transform, default_params
 
 log = logging.getLogger(__name__)
 
@@ -431,8 +433,6 @@ def _gltf_material_textures(path: Path) -> dict[str, dict[str, np.ndarray]]:
     several materials cannot be matched to trimesh's materials, so those are left out and the loader uses
     trimesh's 8-bit copies for them. An image that cannot be read is left out (the loader then warns that the
     declared texture could not be loaded)."""
-    from ..images import read_image
-
     doc = _gltf_json(path)
     decoded: dict[int, np.ndarray | None] = {}
 
@@ -476,8 +476,6 @@ _GLTF_KEPT_EXTENSIONS = ("KHR_texture_transform",)
 def _material_params(path: Path, ext: str, names: list[str], warn_list: list[str]) -> list[dict[str, Any]]:
     """One :func:`castex.materials.default_params`-shaped dict per slot ``names[m]``: the file's factors, flags,
     texture transform and the features castex ignores (all of them named in ONE warning appended to ``warn_list``)."""
-    from .material_params import default_params
-
     if ext in (".gltf", ".glb"):
         params, ignored = _gltf_material_params(path, names)
     elif ext == ".obj":
@@ -502,8 +500,6 @@ def _numbers(value, default: list[float]) -> list[float]:
 
 def _gltf_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, Any]], list[str]]:
     """glTF materials → params per slot (matched by unique name, or the only material), + what is ignored."""
-    from .material_params import default_params
-
     doc = _gltf_json(path)
     materials = [m for m in doc.get("materials", []) or [] if isinstance(m, dict)]
     file_names = [str(m.get("name") or "") for m in materials]
@@ -568,8 +564,6 @@ def _gltf_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, 
 
 def _obj_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, Any]], list[str]]:
     """MTL ``Kd`` / ``Ks`` / ``Pr`` / ``Pm`` / ``d`` (``Tr`` = 1 - d) constants → params per slot."""
-    from .material_params import default_params
-
     found: dict[str, dict[str, Any]] = {}
     ignored: list[str] = []
     root = path.parent
@@ -628,8 +622,6 @@ def _apply_texture_transforms(uvs: np.ndarray | None, faces: np.ndarray, ranges:
     """UVs ``[V, 2]`` (OBJ convention) with each material's ``KHR_texture_transform`` applied to its vertices, so
     castex trains on the UVs the textures are sampled at; the GLB export writes the inverse back with the
     extension (:func:`castex.materials.texture_transform_matrix`)."""
-    from .material_params import apply_uv_transform
-
     if uvs is None or not any(p.get("texture_transform") for p in params):
         return uvs
     out = uvs.copy()
@@ -827,8 +819,6 @@ def check_mesh_file(path: str | Path) -> list[str]:
 
 
 def _check_obj(path: Path) -> list[str]:
-    from ..images import check_budget_only as check_image
-
     warn_list: list[str] = []
     data = path.read_bytes()
     n_v = n_f = 0
@@ -945,8 +935,6 @@ def _check_gltf(path: Path, binary: bool) -> list[str]:
     import base64
     import json
     from urllib.parse import unquote
-
-    from ..images import check_budget_only as check_image
 
     size = path.stat().st_size
     bin_start, bin_len = 0, 0
@@ -1192,8 +1180,6 @@ def _obj_material_maps(path: Path, warn_list: list[str]) -> dict[str, dict[str, 
 
 def _read_image(path: Path) -> np.ndarray:
     """An MTL map → ``[H, W, 3|4]`` in the file's precision (:func:`castex.images.read_image`)."""
-    from ..images import read_image
-
     if not path.is_file():
         raise InputError("not found", path=path)
     return _texture_array(read_image(path))
@@ -1201,8 +1187,6 @@ def _read_image(path: Path) -> np.ndarray:
 
 def _looks_like_normal_map(img: np.ndarray) -> bool:
     """Tangent-space normal maps are bluish (z ≥ 0 → B ≥ 128) and colourful; height maps are grey."""
-    from ..images import to_unit
-
     if img.shape[2] < 3:
         return False
     rgb = to_unit(img[..., :3]).astype(np.float64)
@@ -1215,8 +1199,6 @@ def _pack_metallic_roughness(rough: np.ndarray | None, metal: np.ndarray | None)
     The dtype is the finer of the two files' (uint8 < uint16 < float32), so a 16-bit
     map keeps its precision; a map of another size is resized (in float) to the other's.
     """
-    from ..images import resize, to_unit
-
     given = [x for x in (rough, metal) if x is not None]
     ref = rough if rough is not None else metal
     h, w = ref.shape[:2]

@@ -17,6 +17,7 @@ from ..config import UnwrapConfig
 from ..errors import InputError
 from .data import MeshData
 from .process import split_vertex_indices, vertex_normals, vertex_slots
+from .. import plugins
 
 log = logging.getLogger(__name__)
 
@@ -372,8 +373,6 @@ def _unwrap_one(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) -> tuple[M
     else:
         if cfg.mode == "auto":
             report["reason_for_xatlas"] = check["reasons"]
-        from .. import plugins
-
         unwrapper = plugins.get("unwrapper", "xatlas")  # the registry's (a plugin may replace it)
         res = unwrapper(mesh.positions, mesh.faces, mesh.normals, texture_size, cfg.padding_texels)
         vm = res["vmapping"]
@@ -427,8 +426,6 @@ def unwrap_per_material(mesh: MeshData, cfg: UnwrapConfig, texture_size: int) ->
     each). Material textures are kept for materials whose UVs are kept. The report lists,
     per material, ``uv_source`` (input / xatlas) and why.
     """
-    from .. import plugins
-
     src = mesh.meta.get("source")
     count = mesh.num_materials
     names = list(mesh.meta.get("material_names") or [])

@@ -27,6 +27,8 @@ from .light import EnvLight
 from .rasterizer import make_rasterizer
 from .shading import perturb_normal, shade
 from .texture_sampling import make_taps, sample_maps, uv_lod
+from ..mesh.process import vertex_normals
+from ..mesh.unwrap import compute_tangents
 
 __all__ = ["GBuffer", "RenderOutput", "Renderer", "EnvLight", "prepare_mesh_attributes"]
 
@@ -44,9 +46,6 @@ def prepare_mesh_attributes(mesh: MeshData) -> MeshData:
     if mesh.uvs is None:
         raise InputError("the mesh has no UVs, so textures cannot be mapped onto it",
                          path=mesh.meta.get("source"), hint="run the unwrap stage (xatlas) first")
-    from ..mesh.process import vertex_normals
-    from ..mesh.unwrap import compute_tangents
-
     normals = mesh.normals if mesh.normals is not None else vertex_normals(mesh.positions, mesh.faces)
     tangents = mesh.tangents
     if tangents is None:

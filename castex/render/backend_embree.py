@@ -12,6 +12,7 @@ import torch
 
 from ..camera import Cameras
 from .gbuffer import GBuffer, pixel_rays
+from .rasterizer import module_available
 
 
 class EmbreeRasterizer:
@@ -30,8 +31,6 @@ class EmbreeRasterizer:
 
     @classmethod
     def available(cls) -> bool:
-        from .rasterizer import module_available
-
         return module_available("embreex")
 
     @torch.no_grad()

@@ -15,7 +15,9 @@ from __future__ import annotations
 import torch
 
 from ..camera import Cameras
+from ..errors import ConfigError
 from .gbuffer import GBuffer
+from .rasterizer import module_available
 
 
 class NvdiffrastRasterizer:
@@ -31,8 +33,6 @@ class NvdiffrastRasterizer:
         try:  # the first context JIT-builds nvdiffrast's CUDA plugin
             self.ctx = dr.RasterizeCudaContext(device=self.device)
         except (RuntimeError, OSError, ImportError) as exc:
-            from ..errors import ConfigError
-
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
             raise ConfigError(f"rasterizer 'nvdiffrast' could not build or load its CUDA plugin: {first}",
                               hint="it needs ninja and the CUDA toolkit's nvcc matching torch's CUDA; "
@@ -42,8 +42,6 @@ class NvdiffrastRasterizer:
 
     @classmethod
     def available(cls) -> bool:
-        from .rasterizer import module_available
-
         return module_available("nvdiffrast") and torch.cuda.is_available()
 
     @torch.no_grad()

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from ..cache import cached
-from ..errors import InputError
-from ..io import save_torch_atomic
+from ..errors import InputError, ConfigError
+from ..io import save_torch_atomic, sha256_file
 from .splitsum import (
     compute_irradiance,
     dfg_table,
@@ -91,8 +91,6 @@ class EnvLight:
         (:func:`castex.io.cache_root`, ``$CASTEX_CACHE`` or ``~/.cache/castex``), keyed by the file's content and
         the prefilter settings, so the same map is prefiltered once per machine.
         """
-        from ..io import sha256_file
-
         path = Path(path)
         image = read_envmap(path)  # validates the file even when cached
         if clip_8bit:
@@ -178,6 +176,7 @@ class EnvLight:
 
 
 from ..data import BUILTIN_ENVMAPS, ENVMAP_DIR  # noqa: E402,F401  (named training lights: castex.data)
+from ..images import read_image, rgb, to_unit
 
 PAPER_ENVMAP = "kloofendal_28d_misty_puresky_2k.hdr"  # the paper's training light (CC0, Poly Haven; not shipped)
 
@@ -193,8 +192,6 @@ def resolve_envmap(value: str | Path | None) -> Path | None:
     text = str(value)
     if text.startswith("builtin:"):
         if text not in BUILTIN_ENVMAPS:
-            from ..errors import ConfigError
-
             raise ConfigError(f"render.envmap: unknown built-in light {text!r}",
                               hint=f"use one of {', '.join(BUILTIN_ENVMAPS)} or a path to an .hdr/.exr file")
         return BUILTIN_ENVMAPS[text]
@@ -204,8 +201,6 @@ def resolve_envmap(value: str | Path | None) -> Path | None:
 def read_envmap(path: str | Path) -> np.ndarray:
     """``[H, W, 3]`` float32 linear radiance from an HDR/EXR (any format :func:`castex.images.read_image`
     reads, with its pixel budget; integer files are scaled to [0, 1])."""
-    from ..images import read_image, rgb, to_unit
-
     path = Path(path)
     if not path.is_file():
         raise InputError("environment map not found", path=path, hint="pass an existing .hdr or .exr file")

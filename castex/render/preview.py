@@ -14,6 +14,8 @@ from ..errors import InputError
 from ..mesh import MeshData
 from ..textures import PBRMaps, maps_from_images
 from .encoding import to_uint8
+from ..materials import join_material_maps
+from ..images import read_image, write_image
 
 DEFAULT_KD = 0.8
 DEFAULT_ROUGHNESS = 0.5
@@ -27,8 +29,6 @@ def maps_from_material(mesh: MeshData) -> PBRMaps:
     each one's maps at the largest set's size, side by side (:mod:`castex.materials`; render
     with :func:`castex.materials.strip_mesh`)."""
     if mesh.num_materials > 1:
-        from ..materials import join_material_maps
-
         sets = mesh.texture_sets()
         side = max([max(im.shape[:2]) for images in sets for im in images.values()] or [8])
         return join_material_maps([_maps_from_images(images, side) for images in sets])
@@ -45,8 +45,6 @@ def _maps_from_images(tex: dict, size: int | None = None) -> PBRMaps:
 def maps_from_path(path: Path) -> PBRMaps:
     """A ``maps.pt`` (:meth:`PBRMaps.save`) or a folder of ``albedo/roughness/metallic/normal`` images
     (or castex's own ``T_<id>_BaseColor/_Roughness/_Metallic/_Normal/_ORM`` files: a run's ``textures/``)."""
-    from ..images import read_image
-
     path = Path(path)
     if path.is_file() and path.suffix == ".pt":
         try:
@@ -89,6 +87,4 @@ def maps_from_path(path: Path) -> PBRMaps:
 
 def write_png(path: Path, rgb_linear: torch.Tensor) -> Path:
     """``[H, W, 3]`` linear → sRGB PNG (same encoding as the guidance input), atomically."""
-    from ..images import write_image
-
     return write_image(Path(path), to_uint8(rgb_linear).cpu().numpy(), color=True)

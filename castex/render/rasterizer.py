@@ -20,6 +20,7 @@ from typing import Callable, Protocol
 import torch
 
 from ..errors import ConfigError
+from .. import plugins
 
 AUTO_ORDER_CUDA = ("nvdiffrast", "embree", "torch")
 AUTO_ORDER_CPU = ("embree", "torch")
@@ -64,8 +65,6 @@ def select_backend(name: str, device: torch.device | str, available: Callable[[s
 
 
 def _plugin_available(name: str) -> bool:
-    from .. import plugins
-
     if name not in plugins.names("rasterizer"):
         return False
     factory = plugins.get("rasterizer", name)
@@ -79,7 +78,5 @@ def _plugin_available(name: str) -> bool:
 
 def make_rasterizer(name: str, positions: torch.Tensor, faces: torch.Tensor, device: torch.device | str):
     """Instantiate the backend ``name`` (or ``auto``) for a mesh; returns ``(backend_name, backend)``."""
-    from .. import plugins
-
     chosen = select_backend(name, device, _plugin_available)
     return chosen, plugins.get("rasterizer", chosen)(positions, faces, device)
