@@ -14,6 +14,7 @@ The per-asset stage is :mod:`castex.stages.evaluate`. Nothing here imports torch
 Blender at package import time.
 """
 
+from ..errors import ModelError
 
 # The Python packages FID/KID need (import name, what to install). torch-fidelity goes in with --no-deps: its
 # torchvision requirement would pull PyPI's CUDA torchvision, which cannot load against a CPU torch.
@@ -33,8 +34,6 @@ def missing_eval_packages(feature_extractor: str = "inception") -> list[str]:
 
 def require_eval_packages(feature_extractor: str = "inception") -> None:
     """Raise a one-line :class:`~castex.errors.ModelError` naming the install command if a package is missing."""
-    from ..errors import ModelError
-
     missing = missing_eval_packages(feature_extractor)
     if missing:
         raise ModelError(f"FID/KID need {' and '.join(m.replace('_', '-') for m in missing)}, not installed here",

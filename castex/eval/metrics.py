@@ -45,6 +45,8 @@ import torch
 from ..device import resolve_device
 from ..errors import InputError, ModelError
 from . import require_eval_packages
+from ..images import read_image
+from .protocol import get_protocol
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
 INCEPTION_FILE = "weights-inception-2015-12-05-6726825d.pth"
@@ -85,8 +87,6 @@ def load_image(path: Path, size: int, resize: str = "bicubic") -> np.ndarray:
     feature extractors see). The resize stays Pillow's: it is the protocol's (pytorch-fid).
     """
     from PIL import Image
-
-    from ..images import read_image
 
     if resize not in RESIZES:
         raise InputError(f"unknown resize filter {resize!r}", hint=f"use one of {', '.join(RESIZES)}")
@@ -379,8 +379,6 @@ def fid_kid_images(real: Sequence[Path], fake: Sequence[Path], *, weights: Path 
                    kid_subset_size: int = 1000, device: str = "auto", protocol: str = "castex",
                    preprocess: str | None = None) -> dict:
     """:func:`fid_kid` over explicit lists of files (``preprocess`` None = the protocol's)."""
-    from .protocol import get_protocol
-
     if not real or not fake:
         raise InputError(f"FID/KID need images in both sets (got {len(real)} reference and {len(fake)} generated)")
     proto = get_protocol(protocol)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io import atomic_path, sha256_file, write_json_atomic, write_text_atomic
+from ..io import atomic_path, sha256_file, write_json_atomic, write_text_atomic, read_json
 
 PREPARED_NAME = "text2tex_input.obj"
 
@@ -90,8 +90,6 @@ def prepare_manifest(manifest: str | Path, out: str | Path) -> dict:
 
 def method_inputs(run_dir: Path) -> str:
     """Which method inputs a run used, from its ``manifest.json`` (input mesh name) and ``config.yaml``."""
-    from ..io import read_json
-
     try:
         mesh = ((read_json(Path(run_dir) / "manifest.json").get("inputs") or {}).get("mesh") or {}).get("path")
     except (OSError, ValueError, AttributeError):

@@ -113,7 +113,7 @@ def write_hdr(path: str | Path, img: np.ndarray) -> Path:
 @lru_cache(maxsize=2)
 def builtin_studio_blender(height: int = STUDIO_HEIGHT) -> np.ndarray:
     """``[height, 2·height, 3]`` castex's procedural studio in Blender's lat-long orientation (read-only)."""
-    from ..render.light import procedural_studio
+    from ..render.light import procedural_studio  # lazy: imports torch; `castex eval` checks its protocol before anything renders
 
     img = castex_to_blender_latlong(procedural_studio(height).numpy())
     img.setflags(write=False)

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Iterable
 
 from ..io import write_text_atomic
+from .protocol import PROTOCOLS
 
 COLUMNS = ("method", "size", "FID", "KID×1e3 (deg 4)", "KID×1e3 (deg 3)", "runtime", "Blender")
 PAPER_BLENDER = "3.3.21"  # scripts/render_frames.sh, render_gt_frames.sh of the public code
@@ -56,8 +57,6 @@ class Row:
         by_degree = {int(k): v for k, v in (self.extra.get("kid_by_degree") or {}).items()}
         if by_degree:
             return by_degree.get(degree)
-        from .protocol import PROTOCOLS
-
         own = PROTOCOLS[self.protocol].kid_degrees[0] if self.protocol in PROTOCOLS else None
         return self.kid if degree == own else None
 
@@ -111,8 +110,6 @@ def _cells(row: Row) -> list[str]:
 
 
 def _heading(protocol: str, settings: str) -> str:
-    from .protocol import PROTOCOLS
-
     proto = PROTOCOLS.get(protocol)
     settings = settings or (proto.summary() if proto else "")
     what = proto.description if proto else "an unnamed protocol"
@@ -125,8 +122,6 @@ def _heading(protocol: str, settings: str) -> str:
 def _groups(rows: list[Row], include_paper: bool) -> list[tuple[tuple[str, str], list[Row]]]:
     """Our rows grouped by (protocol, settings) in first-seen order; the paper's rows join the
     ``paper`` protocol's group with the protocol's own settings (made if there is none)."""
-    from .protocol import PROTOCOLS
-
     groups: dict[tuple[str, str], list[Row]] = {}
     for r in rows:
         groups.setdefault((r.protocol, r.settings or (PROTOCOLS[r.protocol].summary() if r.protocol in PROTOCOLS else "")), []).append(r)

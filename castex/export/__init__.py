@@ -49,7 +49,7 @@ class ExportContext:
     @property
     def sets(self) -> list["PBRMaps"]:
         """The ``M`` texture sets ``[S, S, C]``, one per material slot (views of ``maps``)."""
-        from ..materials import split_material_maps
+        from ..materials import split_material_maps  # lazy: every castex.export.* import runs this package first (the API reads export.manifest): no torch here
 
         return split_material_maps(self.maps, len(self.names.slots))
 
@@ -57,7 +57,7 @@ class ExportContext:
     def geometry(self) -> dict[str, "np.ndarray"]:
         """Positions/normals/tangents/uvs/faces in the artist's frame (computed once)."""
         if self._geometry is None:
-            from .glb import export_geometry
+            from .glb import export_geometry  # lazy: every castex.export.* import runs this package first (the API reads export.manifest): no torch here
 
             self._geometry = export_geometry(self.mesh)
         return self._geometry
@@ -70,7 +70,7 @@ class ExportContext:
     def map_files(self) -> dict[str, Path]:
         """The profile's texture files under ``out_dir/textures`` by key, written on first use (maps and OBJ share them)."""
         if self._files is None:
-            from .maps import write_context_maps
+            from .maps import write_context_maps  # lazy: every castex.export.* import runs this package first (the API reads export.manifest): no torch here
 
             self._files = write_context_maps(self)
         return self._files

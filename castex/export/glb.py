@@ -38,6 +38,9 @@ import numpy as np
 from .. import __version__
 from ..io import _json_default, write_bytes_atomic
 from ..mesh import MeshData
+from ..mesh.process import vertex_normals
+from ..mesh.unwrap import compute_tangents
+from ..mesh.material_params import apply_uv_transform
 
 # glTF enums
 _FLOAT, _UINT = 5126, 5125
@@ -109,14 +112,10 @@ def export_geometry(mesh: MeshData) -> dict[str, np.ndarray]:
     if mesh.normals is not None:
         normals = mesh.normals
     else:
-        from ..mesh.process import vertex_normals
-
         normals = vertex_normals(mesh.positions, mesh.faces)
     normals = _unit(normals, np.tile([0.0, 1.0, 0.0], (mesh.num_vertices, 1)))
     tangents = mesh.tangents
     if tangents is None:
-        from ..mesh.unwrap import compute_tangents
-
         tangents = np.asarray(compute_tangents(mesh.positions, mesh.faces, mesh.uvs, normals), dtype=np.float64)
     pos, nrm, tan = to_original_frame(mesh.positions, normals, tangents, mesh.to_original)
     return {"positions": pos, "normals": nrm, "tangents": tan, "uvs": mesh.uvs.copy(), "faces": mesh.faces.copy()}
@@ -163,7 +162,7 @@ def build_glb(
     ``alphaCutoff``), ``emissiveFactor`` and ``KHR_texture_transform`` (UVs written through its inverse) are
     written. None: castex's own material (all three textures, factors 1, single-sided).
     """
-    from .profiles import gltf_profile
+    from .profiles import gltf_profile  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
 
     params = list(params or [None] * len(materials))
     for m, textures in enumerate(materials):
@@ -183,9 +182,7 @@ def build_glb(
     if len(slot_of) != len(faces) or (len(slot_of) and int(slot_of.max()) >= len(materials)):
         raise ValueError(f"face_materials must be [F={len(faces)}] slots < {len(materials)}")
     if any(p and p.get("texture_transform") for p in params):  # the file's UVs: the inverse of the transform
-        from ..materials import vertex_materials
-        from ..mesh.material_params import apply_uv_transform
-
+        from ..materials import vertex_materials  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
         file_uv = geometry["uvs"].astype(np.float64).copy()
         owner = vertex_materials(faces, slot_of, len(file_uv))
         for m, p in enumerate(params):
@@ -352,7 +349,7 @@ def glb_textures(ctx) -> list[dict[str, bytes]]:
 
     With the ``gltf`` profile at 8 bits the map files (when written) hold exactly these bytes: they are embedded.
     """
-    from .profiles import channel_sources, file_pixels, gltf_profile
+    from .profiles import channel_sources, file_pixels, gltf_profile  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
 
     cfg = ctx.cfg
     if ctx.profile.name == "gltf" and cfg.bit_depth == 8 and ctx.files_written:  # maps/obj ran first
@@ -394,8 +391,8 @@ def glb_materials(ctx) -> tuple[list[dict[str, bytes]], list[dict[str, Any] | No
     factor, or its factor alone; a trained one as castex's texture with factor 1 (it absorbed the factor); the
     base colour keeps the input image's alpha channel; emissive and occlusion images are the input's.
     """
-    from ..materials import export_sources
-    from .profiles import channel_sources, file_pixels, gltf_profile
+    from ..materials import export_sources  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
+    from .profiles import channel_sources, file_pixels, gltf_profile  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
 
     base = glb_textures(ctx)
     gltf = {f.key: f for f in gltf_profile().files}
@@ -445,7 +442,7 @@ def png_bytes(pixels: np.ndarray, *, color: bool = False) -> bytes:
     """Encode ``[H, W, C]`` uint8/uint16 as PNG bytes (same writer as the map files)."""
     import tempfile
 
-    from .maps import write_image
+    from .maps import write_image  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
 
     with tempfile.TemporaryDirectory() as tmp:
         path = write_image(Path(tmp) / "t.png", pixels, color=color)

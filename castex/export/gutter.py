@@ -17,6 +17,7 @@ import torch
 from scipy import ndimage
 
 from ..textures import PBRMaps
+from ..mesh.unwrap import rasterize_uv
 
 
 def default_gutter(size: int) -> int:
@@ -30,8 +31,6 @@ def island_mask(uvs: np.ndarray, faces: np.ndarray, size: int) -> np.ndarray:
     uvs ``[V, 2]`` (OBJ convention, v up), faces ``[F, 3]``; row 0 = top (v = 1).
     Uses :func:`castex.mesh.unwrap.rasterize_uv`, the same rasterization the UV checks use.
     """
-    from ..mesh.unwrap import rasterize_uv
-
     return np.asarray(rasterize_uv(uvs, faces, size)) >= 0
 
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from .. import __version__
 from ..io import write_text_atomic
+from .glb import input_material
 
 
 def obj_text(geometry: dict[str, np.ndarray], mtl_name: str, materials: list[str], *, object_name: str,
@@ -91,9 +92,7 @@ def write_obj(obj_path: str | Path, geometry: dict[str, np.ndarray], materials: 
 
 def export_obj(ctx) -> dict[str, Path]:
     """Exporter ``obj``: ``asset.obj`` + ``asset.mtl`` referencing the profile's files in ``textures/`` (written if missing)."""
-    from ..materials import export_sources
-    from .glb import input_material
-
+    from ..materials import export_sources  # lazy: imports torch; obj is loaded on the `castex export` refusal path (reexport)
     files = ctx.map_files()
     materials = []
     # an untrained map the input gave as a constant (Kd, Pr, Pm or a glTF factor) stays a constant; the

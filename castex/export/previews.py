@@ -23,6 +23,10 @@ from ..device import resolve_device
 from ..io import atomic_path
 from ..mesh import MeshData
 from ..textures import PBRMaps
+from ..render.encoding import to_uint8
+from ..camera import eval_cameras, orbit_cameras
+from ..images import write_image
+from ..render import EnvLight, Renderer
 
 GRID_COLUMNS = 5
 WHITE = (1.0, 1.0, 1.0)
@@ -32,8 +36,6 @@ WHITE = (1.0, 1.0, 1.0)
 
 def render_views(renderer, maps: PBRMaps, cameras, resolution: int, batch: int = 5) -> np.ndarray:
     """``[B, H, W, 3]`` uint8 sRGB renders on white, ``batch`` views at a time (bounded memory)."""
-    from ..render.encoding import to_uint8
-
     out = []
     dev_maps = maps.to(renderer.device)
     with torch.no_grad():
@@ -58,8 +60,6 @@ def grid(images: np.ndarray, columns: int = GRID_COLUMNS, pad: int = 2) -> np.nd
 
 def turntable_cameras(frames: int, elevation_deg: float, extent: float = 2.0):
     """``frames`` cameras evenly around +Y, at the evaluation views' distance and field of view."""
-    from ..camera import eval_cameras, orbit_cameras
-
     ev = eval_cameras(extent)
     radius = float(ev.eye[0].norm())
     azimuth = torch.arange(frames, dtype=torch.float64) * (360.0 / frames)
@@ -69,10 +69,6 @@ def turntable_cameras(frames: int, elevation_deg: float, extent: float = 2.0):
 def write_previews(mesh: MeshData, maps: PBRMaps, cfg: ExportConfig, out_dir: Path) -> dict[str, Path]:
     """Render and write the contact sheet and/or turntable (per ``cfg``) into ``out_dir``; return their paths."""
     import imageio.v3 as iio
-
-    from ..camera import eval_cameras
-    from ..images import write_image
-    from ..render import EnvLight, Renderer
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

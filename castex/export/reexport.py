@@ -21,8 +21,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..config import ExportConfig
+from ..config import ExportConfig, config_from_yaml
 from ..errors import ConfigError, InputError
+from ..io import read_json
+from .glb import read_glb_json
+from .manifest import read_manifest, write_manifest
+from .. import plugins
 
 MAPS_IN_RUN = ("stage_2/maps.pt", "stage_1/maps.pt")
 UV_MESH_IN_RUN = "mesh/uv.npz"
@@ -59,8 +63,6 @@ def resolve_source(source: Path, mesh: Path | None = None) -> tuple[Path, Path, 
 def run_export_config(run_dir: Path | None) -> ExportConfig:
     """The run's export section (from its ``config.yaml``), else the defaults."""
     if run_dir is not None and (run_dir / "config.yaml").is_file():
-        from ..config import config_from_yaml
-
         return config_from_yaml(run_dir / "config.yaml").export
     return ExportConfig()
 
@@ -69,8 +71,6 @@ def run_metadata(run_dir: Path | None) -> dict[str, Any]:
     """GLB metadata of the run's last export (prompt, seed, ...), or {}."""
     if run_dir is None:
         return {}
-    from ..io import read_json
-
     report = run_dir / "export.json"
     if report.is_file():
         try:
@@ -81,8 +81,6 @@ def run_metadata(run_dir: Path | None) -> dict[str, Any]:
             pass
     glb = run_dir / "asset.glb"
     if glb.is_file():
-        from .glb import read_glb_json
-
         try:
             return dict(read_glb_json(glb).get("asset", {}).get("extras") or {})
         except (OSError, ValueError):
@@ -92,8 +90,6 @@ def run_metadata(run_dir: Path | None) -> dict[str, Any]:
 
 def _source_light(run_dir: Path | None) -> dict[str, Any]:
     """The source run's recorded training light (``inputs.light`` of its manifest), as a manifest input."""
-    from .manifest import read_manifest
-
     try:
         light = ((read_manifest(run_dir) or {}).get("inputs") or {}).get("light") if run_dir is not None else None
     except (OSError, ValueError):
@@ -103,8 +99,6 @@ def _source_light(run_dir: Path | None) -> dict[str, Any]:
 
 def parse_formats(text: str) -> list[str]:
     """``"glb,obj"`` → ``["glb", "obj"]`` (validated against the installed exporters)."""
-    from .. import plugins
-
     names = [f.strip().lower() for f in text.split(",") if f.strip()]
     known = plugins.names("exporter")
     bad = [n for n in names if n not in known]
@@ -121,9 +115,8 @@ def reexport(source: Path, out: Path, *, formats: list[str] | None = None, mesh:
 
     ``asset_id`` names the files and datablocks; None keeps the run's (its last export's id).
     """
-    from ..stages import export as export_stage
-    from .manifest import write_manifest
-    from .report import write_report
+    from ..stages import export as export_stage  # lazy: imports torch (the export stage); `castex export` validates the job first
+    from .report import write_report  # lazy: imports torch (the export stage); `castex export` validates the job first
 
     uv_mesh, maps, run_dir = resolve_source(Path(source), mesh)
     base = run_export_config(run_dir).model_dump()

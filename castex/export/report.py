@@ -29,6 +29,11 @@ import jinja2
 from .. import __version__
 from ..io import read_json, write_bytes_atomic, write_text_atomic
 from .manifest import MANIFEST_NAME
+from ..stages.dag import STAGES
+from .loss_plot import plot_loss_curve
+from .glb import read_glb_json
+from ..camera import eval_cameras
+from ..qa import FLAGS, LEVELS, QA_REPORT, read_flags
 
 TEMPLATES = Path(__file__).parent / "templates"
 VENDOR = Path(__file__).parent / "vendor"
@@ -175,9 +180,6 @@ _PREVIEW_STEP = re.compile(r"step_(\d+)\.png")
 def optimization_stages(run_dir: Path, stages: dict[str, Any]) -> list[dict[str, Any]]:
     """Per optimization stage the run has (``<stage>/<stage>.json`` with a ``history``, in DAG order):
     its report numbers, its previews in step order and its loss curve, drawn into ``report_files/``."""
-    from ..stages.dag import STAGES
-    from .loss_plot import plot_loss_curve
-
     out = []
     for name in STAGES:
         if stages and name not in stages:  # a folder left by an earlier run with other stages on
@@ -232,8 +234,6 @@ def report_context(run_dir: Path) -> dict[str, Any]:
     meta = dict(export.get("metadata") or {})
     glb_rel = outputs.get("glb")
     if glb_rel and not meta:
-        from .glb import read_glb_json
-
         try:
             meta = dict(read_glb_json(run_dir / glb_rel).get("asset", {}).get("extras") or {})
         except (OSError, ValueError):
@@ -301,8 +301,6 @@ def front_view_orbit() -> str:
     """
     import math
 
-    from ..camera import eval_cameras
-
     x, y, z = (float(v) for v in eval_cameras(2.0).eye[0])
     r = math.sqrt(x * x + y * y + z * z)
     return f"{math.degrees(math.atan2(x, z)):.2f}deg {math.degrees(math.acos(y / r)):.2f}deg auto"
@@ -330,8 +328,6 @@ def _rel(path: str | Path | None, base: Path) -> str | None:
 
 def _qa_cells(run: Path | None, library_dir: Path) -> dict[str, Any]:
     """The qa flags of a run folder, its worst-first sort score and its diagnostic images (castex/qa)."""
-    from ..qa import FLAGS, LEVELS, QA_REPORT, read_flags
-
     flags = read_flags(run) if run is not None else None
     if not flags:
         return {"qa": None, "severity": 0, "qa_images": []}
@@ -359,8 +355,6 @@ def write_library_index(library_dir: Path, assets: list[dict], decisions: dict[s
     relative to ``library_dir``. ``decisions``: the review's ``{id: record}`` (castex/review.py); rows are
     sorted worst first (failed runs, then qa fail, warn, ok) and carry their qa flags and images.
     """
-    from ..qa import FLAGS
-
     decisions = decisions or {}
     library_dir = Path(library_dir)
     rows = []

@@ -18,6 +18,10 @@ import numpy as np
 
 from ..config import QAConfig, RenderConfig
 from ..errors import InputError
+from ..images import resize, rgb, write_image
+from ..mesh.load import load_mesh
+from ..mesh.process import normalize_mesh
+from ..io import write_json_atomic
 
 LEVELS = ("ok", "warn", "fail")
 FLAGS = ("unseen_texels", "seams", "baked_lighting", "albedo_range", "metal_reflectance", "metallic_binary",
@@ -48,8 +52,6 @@ def _small(img: np.ndarray) -> np.ndarray:
 
 
 def _png(path: Path, rgb01: np.ndarray) -> str:
-    from ..images import write_image
-
     write_image(path, (np.clip(_small(rgb01), 0, 1) * 255 + 0.5).astype(np.uint8), color=True)
     return path.name
 
@@ -58,7 +60,7 @@ def material_maps(mesh) -> list[dict[str, np.ndarray] | None]:
     """Per material: ``kd_linear [H, W, 3]``, ``metallic [H, W]``, ``normal_raw [H, W, 3]`` (decoded
     ``2c − 1``, not renormalized; absent without a normal map), ``normal_unit`` (for shading),
     ``has_metallic``; None for a material without images."""
-    from ..textures import maps_from_images
+    from ..textures import maps_from_images  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
 
     out = []
     for images in mesh.texture_sets():
@@ -72,8 +74,7 @@ def material_maps(mesh) -> list[dict[str, np.ndarray] | None]:
                  "normal_unit": maps.normal.numpy().astype(np.float64), "has_metallic": "metallic" not in missing,
                  "has_kd": "kd" not in missing}
         if images.get("normal") is not None:
-            from ..images import resize, rgb
-            from ..textures import _unit
+            from ..textures import _unit  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
 
             raw = _unit(rgb(images["normal"])).astype(np.float64) * 2 - 1
             entry["normal_raw"] = raw if raw.shape[:2] == maps.size else resize(raw, maps.size)
@@ -83,9 +84,7 @@ def material_maps(mesh) -> list[dict[str, np.ndarray] | None]:
 
 def load_asset(path: str | Path, target_extent: float = 2.0):
     """A GLB/glTF/OBJ as the normalized, attribute-complete mesh the checks read (refuses one without UVs)."""
-    from ..mesh.load import load_mesh
-    from ..mesh.process import normalize_mesh
-    from ..render import prepare_mesh_attributes
+    from ..render import prepare_mesh_attributes  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
 
     mesh = load_mesh(path)
     if mesh.uvs is None:
@@ -108,8 +107,6 @@ def check_asset(glb: str | Path, light, cfg: QAConfig, render: RenderConfig, out
 def check_maps(mesh, mats: list[dict | None], light, cfg: QAConfig, render: RenderConfig, out_dir: str | Path,
                source: str = "") -> dict[str, Any]:
     """The checks on a normalized mesh with normals/tangents/UVs and per-material maps (:func:`material_maps`)."""
-    from ..io import write_json_atomic
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -136,9 +133,9 @@ def check_maps(mesh, mats: list[dict | None], light, cfg: QAConfig, render: Rend
 def _coverage(mesh, mats, light, cfg: QAConfig, render: RenderConfig, seconds: dict) -> list[np.ndarray | None]:
     import torch
 
-    from ..camera import sample_training_cameras
-    from ..render import Renderer
-    from .metrics import sampling_weight
+    from ..camera import sample_training_cameras  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
+    from ..render import Renderer  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
+    from .metrics import sampling_weight  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
 
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(int(cfg.seed))
@@ -156,7 +153,7 @@ def _faces_of(mesh, m: int) -> np.ndarray:
 
 def _check_material(mesh, m: int, name: str, maps: dict, weight: np.ndarray, light, cfg: QAConfig,
                     render: RenderConfig, out_dir: Path, seconds: dict) -> dict[str, Any]:
-    from . import metrics as M
+    from . import metrics as M  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
 
     kd = maps["kd_linear"]
     h, w = kd.shape[:2]
@@ -247,7 +244,7 @@ def _perturb(n: np.ndarray, t4: np.ndarray, n_ts: np.ndarray) -> np.ndarray:
     (:func:`castex.render.shading.perturb_normal`, the renderer's own)."""
     import torch
 
-    from ..render.shading import perturb_normal
+    from ..render.shading import perturb_normal  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
 
     t = t4[:, :3] - n * (t4[:, :3] * n).sum(-1, keepdims=True)
     t /= np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
@@ -260,7 +257,7 @@ def _perturb(n: np.ndarray, t4: np.ndarray, n_ts: np.ndarray) -> np.ndarray:
 def _seams(mesh, m: int, maps: dict, srgb: np.ndarray, cfg: QAConfig, out_dir: Path, tag: str) -> dict[str, Any]:
     from PIL import Image, ImageDraw
 
-    from . import metrics as M
+    from . import metrics as M  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
 
     h, w = srgb.shape[:2]
     edges = M.uv_cut_edges(mesh)

@@ -16,6 +16,11 @@ import torch
 
 from ..camera import Cameras
 from ..mesh import MeshData
+from ..mesh.unwrap import _uv_coverage_pairs
+from ..render.texture_sampling import make_taps
+from ..mesh.process import weld_by_position
+from ..render.backend_embree import EmbreeRasterizer
+from ..render.shading import rotate_y
 
 # sRGB luminance weights (Rec. 709 primaries, applied to linear values)
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -37,8 +42,6 @@ def uv_texel_faces(uvs: np.ndarray, faces: np.ndarray, hw: tuple[int, int]) -> t
     Uses the unwrap stage's UV rasterizer (:func:`castex.mesh.unwrap._uv_coverage_pairs`, a square grid), at
     the larger side for a non-square map and then mapped to the map's own rows/columns.
     """
-    from ..mesh.unwrap import _uv_coverage_pairs
-
     h, w = hw
     size = max(h, w)
     best = np.full(size * size, -1, dtype=np.int64)
@@ -86,8 +89,6 @@ def sampling_weight(renderer, cameras: Cameras, resolution: int, face_materials:
     training samples: a tap of weight ``w`` at mip level ``l`` spreads ``w / 4^l`` over
     each of the ``2^l × 2^l`` level-0 texels it averages (the share of the gradient each gets).
     """
-    from ..render.texture_sampling import make_taps
-
     fm = None if face_materials is None else torch.as_tensor(face_materials, dtype=torch.long)
     grids: list[dict[int, np.ndarray]] = [dict() for _ in sizes]  # per material: level -> summed weights
     for start in range(0, len(cameras), batch):
@@ -137,8 +138,6 @@ def uv_cut_edges(mesh: MeshData, tol: float = 1e-6) -> np.ndarray:
     """UV-cut edges: ``[E, 2, 2]`` (side, endpoint) original vertex ids + ``[E, 2]`` face ids, as one
     ``[E, 6]`` int array ``(a0, b0, a1, b1, f0, f1)``: an edge of the welded mesh shared by two faces of
     the same material whose endpoints carry different UVs in the two faces (a0/a1 are the same corner)."""
-    from ..mesh.process import weld_by_position
-
     _, welded = weld_by_position(mesh.positions, mesh.faces)
     f = mesh.faces
     corners = [(0, 1), (1, 2), (2, 0)]
@@ -214,8 +213,6 @@ def ciede2000(srgb_a: np.ndarray, srgb_b: np.ndarray) -> np.ndarray:
 def ambient_occlusion(positions: np.ndarray, faces: np.ndarray, points: np.ndarray, normals: np.ndarray,
                       rays: int = 16, seed: int = 0, offset: float = 1e-3) -> np.ndarray:
     """``[N]`` unoccluded fraction of ``rays`` cosine-weighted hemisphere rays (Embree via embreex)."""
-    from ..render.backend_embree import EmbreeRasterizer
-
     scene = EmbreeRasterizer(positions, faces).scene
     rng = np.random.default_rng(seed)
     n = normals / np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
@@ -239,8 +236,6 @@ def irradiance(light, normals: np.ndarray, rotations: int = 1) -> np.ndarray:
     """``[N]`` luminance of the prefiltered diffuse irradiance/π at unit ``normals [N, 3]``
     (:meth:`castex.render.light.EnvLight.diffuse`), averaged over ``rotations`` turns of the
     light about +Y (training with ``render.rotate_light`` turns it uniformly)."""
-    from ..render.shading import rotate_y
-
     n = torch.as_tensor(normals, dtype=torch.float32)
     total = torch.zeros(len(n))
     for k in range(rotations):

@@ -36,7 +36,12 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from ..config import CastexConfig
-from ..errors import CastexError
+from ..errors import CastexError, ConfigError
+from .. import cache, plugins
+from ..io import sha256_file
+from ..mesh.load import referenced_files
+from ..data import BUILTIN_ENVMAPS
+from ..cache import digest, object_version, weights_identity
 
 BUILTIN_IMPL = "castex"
 WRAPPER_MODULES = ("castex_flows.tasks", "castex.stages.dag")  # the code every node runs through
@@ -68,16 +73,12 @@ def _guidance(cfg: CastexConfig):
 
 
 def _text_encoder_weights(cfg: CastexConfig) -> Any:
-    from ..cache import weights_identity
-
     g = _guidance(cfg)
     return weights_identity(g.text_encoder_id, g.model_path)
 
 
 def _guidance_weights(section: str) -> Callable[[CastexConfig], Any]:
     def identity(cfg: CastexConfig) -> Any:
-        from ..cache import weights_identity
-
         g = getattr(cfg, section).guidance
         return weights_identity(g.model_id, g.model_path)
 
@@ -207,8 +208,6 @@ def impl_name(stage: Stage, cfg: CastexConfig) -> str:
 
 def implementation(stage: Stage, cfg: CastexConfig) -> Callable[..., dict]:
     """The callable ``node(inputs, cfg, out_dir, params) -> {output: path}`` the config names."""
-    from .. import plugins
-
     return plugins.get("stage", f"{stage.name}.{impl_name(stage, cfg)}")
 
 
@@ -222,8 +221,6 @@ class Node:
 
 def plan(pipeline: str, cfg: CastexConfig, params: dict[str, Any], run_files: dict[str, str | Path]) -> list[Node]:
     """The nodes ``pipeline`` runs for ``cfg``, wired to their sources, each with its static key."""
-    from ..cache import code_version, digest, object_version
-
     names = [n for n in PIPELINES[pipeline]
              if not STAGES[n].enabled_field or get_field(cfg.model_dump(mode="json"), STAGES[n].enabled_field)]
     done: dict[str, Node] = {}
@@ -242,7 +239,7 @@ def plan(pipeline: str, cfg: CastexConfig, params: dict[str, Any], run_files: di
         parts = {
             "stage": name,
             "impl": {"name": impl_name(stage, cfg), **object_version(impl)},
-            "code": code_version(tuple(sorted({stage.module, *WRAPPER_MODULES, *stage.code}))),
+            "code": cache.code_version(tuple(sorted({stage.module, *WRAPPER_MODULES, *stage.code}))),
             "config": {leaf: get_field(view, leaf) for leaf in fields_read(stage)},
             "config_files": {f: file_identity(get_field(view, f)) for f in stage.config_files},
             "params": {p: params.get(p) for p in stage.params},
@@ -258,10 +255,6 @@ def plan(pipeline: str, cfg: CastexConfig, params: dict[str, Any], run_files: di
 
 def _plugin_version(kind: str, name: str) -> dict[str, str]:
     """Code identity of plugin ``name`` of ``kind`` (an unknown one is refused later, with its own message)."""
-    from .. import plugins
-    from ..cache import object_version
-    from ..errors import ConfigError
-
     try:
         return {"name": name, **object_version(plugins.get(kind, name))}
     except ConfigError:
@@ -270,14 +263,9 @@ def _plugin_version(kind: str, name: str) -> dict[str, str]:
 
 def file_identity(path: str | Path | None) -> Any:
     """Content hash of a user file and of every file its loader would discover next to it."""
-    from ..io import sha256_file
-    from ..mesh.load import referenced_files
-
     if path is None:
         return None
     if str(path).startswith("builtin:"):  # a light shipped with castex (render.envmap): hash its file too
-        from ..data import BUILTIN_ENVMAPS
-
         path = BUILTIN_ENVMAPS.get(str(path))
         if path is None:  # the procedural studio: code, covered by the stage's code version
             return "builtin"
@@ -292,9 +280,6 @@ def file_identity(path: str | Path | None) -> Any:
 
 def runtime_key(node: Node, inputs: dict[str, str | Path]) -> str:
     """The static key completed with the contents of the files the node is handed."""
-    from ..cache import digest
-    from ..io import sha256_file
-
     return digest({"static": node.key, "inputs": {r: sha256_file(p) for r, p in sorted(inputs.items())
                                                   if not node.sources[r].startswith("run.")}})
 

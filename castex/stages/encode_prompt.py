@@ -19,10 +19,12 @@ from typing import Any
 import torch
 
 from ..config import GuidanceConfig
-from ..cache import load_or_build
+from ..cache import load_or_build, entry_path, weights_identity
 from ..io import sha256_file, write_json_atomic
 from ..guidance.base import PromptEmbeddings
-from ..guidance.prompts import IF_MAX_LENGTH, view_prompts
+from ..guidance.prompts import IF_MAX_LENGTH, view_prompts, encode_texts
+from ..guidance.deepfloyd import TEXT_COMPONENTS, load_text_encoder, resolve_device, resolve_dtype, resolve_model_dir
+from ..guidance.stable_diffusion import encode_texts_clip, is_clip_text_encoder, load_clip_text_encoder
 
 def text_encoder_source(cfg: GuidanceConfig) -> tuple[str, str | None]:
     """(id, local folder or None) of the T5 encoder: ``text_encoder_id``, unless ``model_path``
@@ -38,22 +40,15 @@ def cache_entry(prompt: str, encoder_id: str, texts: dict[str, str], negative_pr
                 encoder_path: str | None = None, view_thresholds: tuple[float, float] = (45.0, 45.0),
                 cache_dir: Path | None = None) -> Path:
     """The machine-cache file of these embeddings (:mod:`castex.cache`: key = inputs + code version)."""
-    from ..cache import entry_path, weights_identity
-
     params = {"prompt": prompt, "encoder": weights_identity(encoder_id, encoder_path), "texts": texts,
               "negative": negative_prompt, "max_length": IF_MAX_LENGTH, "views": list(view_thresholds)}
     return entry_path("embeddings", params, (__name__,), suffix=".pt", root=cache_dir)
 
 
 def _encode(texts: list[str], encoder_id: str, encoder_path: str | None, device: str) -> torch.Tensor:
-    from ..guidance.deepfloyd import TEXT_COMPONENTS, load_text_encoder, resolve_device, resolve_dtype, resolve_model_dir
-    from ..guidance.prompts import encode_texts
-
     dev = resolve_device(device)
     folder = resolve_model_dir(encoder_id, encoder_path, components=TEXT_COMPONENTS,
                                setting="stage_1.guidance.model_path")
-    from ..guidance.stable_diffusion import encode_texts_clip, is_clip_text_encoder, load_clip_text_encoder
-
     if is_clip_text_encoder(folder):  # Stable Diffusion repositories: CLIP instead of T5
         tokenizer, encoder = load_clip_text_encoder(folder, dev, resolve_dtype("auto", dev))
         encode = encode_texts_clip

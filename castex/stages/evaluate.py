@@ -30,6 +30,7 @@ from ..eval.blender import find_blender, job_protocol_settings, render_glb
 from ..eval.protocol import check_protocol_hdri, get_protocol, load_views, resolve_hdri, view_names
 from ..io import read_json, sha256_file
 from . import finish_stage, start_stage
+from ..cache import code_version, digest, read_record, write_record
 
 REPORT_NAME = "eval.json"
 
@@ -56,8 +57,6 @@ RECORD = "evaluate-renders"  # castex.cache stage record, also written outside t
 def render_key(glb: Path, cfg: EvalConfig, role: str = "method") -> str:
     """What decides the renders: the GLB's and HDRI's contents, the protocol settings for ``role``,
     the version of the Blender that renders them, this code."""
-    from ..cache import code_version, digest
-
     hdri = Path(cfg.hdri).expanduser() if cfg.hdri else None
     return digest({"glb": sha256_file(glb), "protocol": protocol_settings(cfg, role),
                    "hdri": sha256_file(hdri) if hdri is not None and hdri.is_file() else str(cfg.hdri),
@@ -67,8 +66,6 @@ def render_key(glb: Path, cfg: EvalConfig, role: str = "method") -> str:
 def is_current(glb: Path, cfg: EvalConfig, out_dir: Path, role: str = "method") -> bool:
     """True when ``out_dir/eval`` already holds renders of this very GLB with these settings
     (protocol, role and Blender version included), untouched."""
-    from ..cache import read_record
-
     if not Path(glb).is_file():
         return False
     try:
@@ -138,8 +135,6 @@ def run(glb: Path, cfg: EvalConfig, out_dir: Path, role: str = "method") -> dict
     }
     outputs = {n: views_dir / n for n in names}
     finish_stage(report_path, "evaluate", {"glb": glb, "hdri": hdri}, outputs, started, body)
-    from ..cache import write_record
-
     write_record(Path(out_dir), RECORD, render_key(glb, cfg, role), {"report": report_path, "views_dir": views_dir})
     # the stage report, plus top-level paths for callers (flows hash the string values that are files)
     return read_json(report_path) | {"report": str(report_path), "views_dir": str(views_dir)}

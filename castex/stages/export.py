@@ -41,6 +41,7 @@ from ..errors import InputError
 from ..export import ExportContext
 from ..export import gutter as gutter_mod
 from ..export import maps as maps_mod
+from ..export import previews
 from ..export.profiles import get_profile
 from ..materials import join_material_maps, split_material_maps, strip_mesh
 from ..mesh import MeshData
@@ -182,8 +183,6 @@ def run(uv_mesh: Path, maps: Path, cfg: ExportConfig, out_dir: Path, *, metadata
         keyed.update({k: p.relative_to(staging).as_posix() for k, p in ctx.files_written.items()})
         if cfg.contact_sheet or cfg.turntable:
             t = time.perf_counter()
-            from ..export import previews
-
             # the renderer samples the strip: every face its own slot's set (castex.materials)
             written = previews.write_previews(strip_mesh(mesh), padded, cfg, staging / "previews")
             keyed.update({k: Path(p).relative_to(staging).as_posix() for k, p in written.items()})

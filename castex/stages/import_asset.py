@@ -29,7 +29,7 @@ from pathlib import Path
 from ..config import CastexConfig
 from ..errors import InputError
 from ..io import write_json_atomic
-from ..materials import apply_factors
+from ..materials import apply_factors, join_material_maps
 from ..mesh import MeshData
 from ..textures import MAP_NAMES, PBRMaps, maps_from_images
 
@@ -98,8 +98,6 @@ def asset_maps(mesh: MeshData, cfg: CastexConfig, source: str | Path) -> tuple[P
         missing += lacks if len(sets) == 1 else [f"{n} (material {names[m]})" for n in lacks]
     if len(built) == 1:
         return built[0], missing
-    from ..materials import join_material_maps
-
     return join_material_maps(built), missing
 
 

@@ -20,6 +20,7 @@ from ..config import CastexConfig
 from ..errors import InputError
 from ..io import write_json_atomic
 from ..textures import PBRMaps, maps_from_images
+from ..images import read_image
 
 
 def load_diffuse(path: Path, size: int | None = None) -> tuple[torch.Tensor, tuple[int, int]]:
@@ -30,8 +31,6 @@ def load_diffuse(path: Path, size: int | None = None) -> tuple[torch.Tensor, tup
 
 
 def _diffuse_maps(path: Path, size: int | None, **init) -> tuple[PBRMaps, tuple[int, int]]:
-    from ..images import read_image
-
     if not path.is_file():
         raise InputError("diffuse map not found", path=path, hint="pass --diffuse with an existing PNG/JPEG/TIFF/EXR")
     pixels = read_image(path)

@@ -18,12 +18,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..render.light import EnvLight
+from ..qa import check_asset
 
 
 def run(glb: Path, light_path: Path | None, cfg, out_dir: Path) -> dict[str, Path]:
     """→ {"report": out_dir/qa/qa.json}; ``cfg`` is the whole (projected) CastexConfig."""
-    from ..qa import check_asset
-
     folder = Path(out_dir) / "qa"
     (folder / "qa.json").unlink(missing_ok=True)  # not done until the new report is written
     light = EnvLight.load(light_path) if light_path is not None else EnvLight.default(scale=cfg.render.envmap_scale)

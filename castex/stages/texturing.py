@@ -19,8 +19,15 @@ from ..errors import InputError
 from ..io import sha256_file, write_json_atomic
 from ..mesh import MeshData
 from ..device import resolve_device
-from ..optimize import ViewBatch, optimize_textures
-from ..textures import PBRMaps
+from ..optimize import ViewBatch, optimize_textures, _render_for_guidance
+from ..textures import PBRMaps, kd_from_srgb
+from ..materials import join_material_maps, strip_mesh, strip_size
+from ..render import Renderer
+from ..mesh.load import load_mesh
+from ..mesh.process import normalize_mesh
+from ..cache import code_version, digest
+from ..guidance.base import PromptEmbeddings
+from ..render.light import EnvLight
 
 log = logging.getLogger(__name__)
 
@@ -33,9 +40,6 @@ def reference_maps(mesh: MeshData, size: int | None, roughness: float, metallic:
     Several materials: each material's base colour (resized to ``size``, default the
     first one's height) side by side, the strip of :mod:`castex.materials`.
     """
-    from ..materials import join_material_maps
-    from ..textures import kd_from_srgb
-
     sets = mesh.texture_sets()
     names = mesh.meta.get("material_names") or []
     for m, images in enumerate(sets):
@@ -61,14 +65,7 @@ def reference_target_fn(gcfg: GuidanceConfig, mesh: MeshData, render_cfg: Render
     Uses ``gcfg.reference_mesh`` (normalized like the preprocess stage does) or,
     when unset, the mesh being textured with its own material.
     """
-    from ..materials import strip_mesh
-    from ..optimize import _render_for_guidance
-    from ..render import Renderer
-
     if gcfg.reference_mesh:
-        from ..mesh.load import load_mesh
-        from ..mesh.process import normalize_mesh
-
         ref_mesh = normalize_mesh(load_mesh(gcfg.reference_mesh))
         source: str | Path = gcfg.reference_mesh
     else:
@@ -106,8 +103,6 @@ def build_guidance(opt_cfg: OptimConfig, stage: int, device: torch.device, *, me
 def initial_maps(uv_mesh: Path, cfg: CastexConfig) -> PBRMaps:
     """DESIGN §4's constant starting maps: one ``texture.size``² set per material of the mesh,
     side by side (``[S, M·S]``, :func:`castex.materials.strip_size`)."""
-    from ..materials import strip_size
-
     t = cfg.texture
     count = MeshData.load(uv_mesh).num_materials
     return PBRMaps.constant(strip_size(t.size, count), kd=t.init_kd, roughness=t.init_roughness,
@@ -138,8 +133,6 @@ def stage_run_key(stage_name: str, inputs: dict[str, Path], cfg: CastexConfig, o
     The flows pass the node's cache key instead (castex.stages.dag); this is the
     key of a stage called directly, without the DAG.
     """
-    from ..cache import code_version, digest
-
     payload = {
         "stage": stage_name,
         "code": code_version(("castex.stages.texturing", "castex.guidance", "castex.render")),
@@ -180,11 +173,6 @@ def run_optimization_stage(
     run_key: str | None = None,
 ) -> dict[str, str]:
     """Shared body of stage I / stage II / refine: writes ``<stage>/maps.pt`` and ``<stage>/<stage>.json``."""
-    from ..guidance.base import PromptEmbeddings
-    from ..materials import strip_mesh
-    from ..render import Renderer
-    from ..render.light import EnvLight
-
     stage_dir = Path(out_dir) / stage_name
     report_path = stage_dir / f"{stage_name}.json"
     report_path.unlink(missing_ok=True)  # a stage is finished iff its report exists
