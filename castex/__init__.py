@@ -21,7 +21,7 @@ def __getattr__(name: str):
         # modules, so it stays out of their code versions (castex.cache.module_closure reads imports)
         import importlib
 
-        return getattr(importlib.import_module("castex.api"), name)
+        return getattr(importlib.import_module("castex.api"), name)  # lazy: `import castex` stays cheap
     raise AttributeError(f"module 'castex' has no attribute {name!r}")
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, TypeVar
 
 from .io import cache_root, sha256_file, write_json_atomic
+from .errors import ConfigError
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -186,8 +187,6 @@ def object_version(obj: Any) -> dict[str, str]:
 def _defined_in_script(obj: Any) -> str:
     """Hash of the source of a plugin defined in a script or notebook (``__main__``, no module file to hash)."""
     import inspect
-
-    from .errors import ConfigError
 
     try:
         return hashlib.sha256(inspect.getsource(obj).encode()).hexdigest()[:20]

@@ -22,7 +22,7 @@ import typer
 
 from . import __version__
 from .data import VIEW_LIGHT_SCALE
-from .errors import CastexError, ConfigError, one_line
+from .errors import CastexError, ConfigError, one_line, InputError
 
 app = typer.Typer(
     name="castex",
@@ -51,7 +51,7 @@ def friendly_errors(fn: Callable) -> Callable:
         except KeyboardInterrupt:
             code, line = 130, "error: interrupted; run the same command again to resume from the last checkpoint"
         except Exception as exc:  # a bug or an environment failure: still one line (the traceback with --debug)
-            from .io import DISK_FULL_ERRNOS, _disk_error
+            from .io import DISK_FULL_ERRNOS, _disk_error  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
             if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:  # a write outside castex.io
                 exc = _disk_error(exc, Path(exc.filename or "-o"))
@@ -66,7 +66,7 @@ def friendly_errors(fn: Callable) -> Callable:
 
 def _build_config(preset: str, overrides: List[str], flags: Optional[dict] = None):
     """Preset, then --set overrides, then the dedicated flags (``{"texture.size": 2048}``; None = not given) win."""
-    from .config import load_config
+    from .config import load_config  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     extra = list(overrides) + [f"{key}={json.dumps(value)}" for key, value in (flags or {}).items() if value is not None]
     return load_config(preset, extra)
@@ -97,7 +97,7 @@ def _envmap_flag(envmap: Optional[Path]) -> Optional[str]:
 
 def _api_overrides(overrides: List[str], flags: dict) -> dict:
     """``--set`` strings, then the dedicated flags (None = not given), as castex.api keyword overrides."""
-    from .api import overrides_from_strings
+    from .api import overrides_from_strings  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     return {**overrides_from_strings(overrides), **{k: v for k, v in flags.items() if v is not None}}
 
@@ -134,7 +134,7 @@ def inspect(
     as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
 ) -> None:
     """Report what a mesh file holds: counts, bounds, UVs, materials, textures, topology."""
-    from .mesh.inspect import format_report, inspect_mesh
+    from .mesh.inspect import format_report, inspect_mesh  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     report = inspect_mesh(mesh)
     typer.echo(json.dumps(report, indent=2) if as_json else format_report(report))
@@ -153,8 +153,7 @@ def qa_cmd(
 ) -> None:
     """Reference-free quality flags of a textured asset (unseen texels, seams, baked lighting, PBR ranges,
     effective resolution); prints qa.json (docs/qa.md)."""
-    from .errors import InputError
-    from .mesh.load import check_mesh_file
+    from .mesh.load import check_mesh_file  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     if not asset.is_file():
         raise InputError("asset not found (or not a regular file)", path=asset, hint="pass a .glb/.gltf/.obj/.ply file")
@@ -163,8 +162,8 @@ def qa_cmd(
     out = out if out is not None else Path.cwd() / f"{asset.stem}-qa"
     if out.is_symlink() or (out.exists() and not out.is_dir()):
         raise InputError("output is not a folder", path=out, hint="pass -o with a new or existing folder")
-    from .qa import check_asset
-    from .render.light import EnvLight, resolve_envmap
+    from .qa import check_asset  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .render.light import EnvLight, resolve_envmap  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     source = resolve_envmap(cfg.render.envmap)
     light = (EnvLight.from_file(source, scale=cfg.render.envmap_scale) if source is not None
@@ -183,7 +182,7 @@ def review(
 ) -> None:
     """Serve the library's index.html on 127.0.0.1 so approve/reject decisions are saved next to the
     manifest (<manifest>.review.json); then `castex batch MANIFEST -o LIBRARY --rerun rejected`."""
-    from .review import decisions_path, library_manifest, make_server
+    from .review import decisions_path, library_manifest, make_server  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     manifest, _ = library_manifest(library)
     server = make_server(library, port)
@@ -201,7 +200,7 @@ def review(
 @friendly_errors
 def plugins() -> None:
     """List installed plugins (built-in and from the `castex.plugins` entry-point group)."""
-    from . import plugins as registry
+    from . import plugins as registry  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     rows = registry.all_plugins()
     width = max((len(r.name) for r in rows), default=4)
@@ -234,7 +233,7 @@ def render(
     rasterizer: str = typer.Option("auto", "--rasterizer", help="auto, embree, nvdiffrast, torch"),
 ) -> None:
     """Render a mesh with its textures to PNG images with castex's own renderer."""
-    from .validate import validate_render_job
+    from .validate import validate_render_job  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     if resolution < 8 or resolution > 4096:
         raise ConfigError(f"{resolution} is out of range", setting="--resolution", hint="use 8 … 4096")
@@ -242,14 +241,14 @@ def render(
 
     import torch
 
-    from .camera import eval_cameras, sample_training_cameras
-    from .config import MeshConfig, RenderConfig, UnwrapConfig
-    from .io import write_json_atomic
-    from .mesh import MeshData
-    from .render import Renderer
-    from .render.light import EnvLight
-    from .render.preview import maps_from_material, maps_from_path, write_png
-    from .stages import load, prepare_light, preprocess, unwrap
+    from .camera import eval_cameras, sample_training_cameras  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .config import MeshConfig, RenderConfig, UnwrapConfig  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .io import write_json_atomic  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .mesh import MeshData  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .render import Renderer  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .render.light import EnvLight  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .render.preview import maps_from_material, maps_from_path, write_png  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .stages import load, prepare_light, preprocess, unwrap  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     try:
         cfg = RenderConfig(device=device, rasterizer=rasterizer, supersample=supersample, envmap_scale=scale,
@@ -277,17 +276,17 @@ def render(
         if n < 1:
             raise ConfigError("--views must be at least 1")
         cams = sample_training_cameras(n, cfg, torch.Generator().manual_seed(seed))
-    from .device import resolve_device
+    from .device import resolve_device  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     dev = resolve_device(device)
     light = EnvLight.load(prepare_light.run(None, cfg, work)["light"], device=dev)
-    from .materials import strip_mesh
+    from .materials import strip_mesh  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     renderer = Renderer(strip_mesh(mesh_data), light, cfg, dev)  # one texture set per material, side by side
     maps = maps.to(dev)
     bg = torch.tensor(background, dtype=torch.float32)
     written = []
-    from .log import progress_bar
+    from .log import progress_bar  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     with torch.no_grad(), progress_bar(len(cams), "render", unit="view") as bar:
         for i in range(len(cams)):
@@ -324,7 +323,7 @@ def texture(
                                            "(default: a castex GLB's own id, else the mesh file's stem)"),
 ) -> None:
     """Texture one mesh from a prompt: the whole DAG (load → … → export)."""
-    from . import api
+    from . import api  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     result = api.texture(mesh, prompt, out, preset, resume=resume, verbose=_VERBOSE[0], asset_id=asset_id, **_api_overrides(
         overrides, {"texture_size": texture_size, "seed": seed, "uv": uv, "device": device,
@@ -355,7 +354,7 @@ def batch(
 
     Exit status: 0 all assets finished, 1 some failed (see the table), 2 bad input, 130 interrupted.
     """
-    from . import api
+    from . import api  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     summary = api.batch(manifest, out, preset, verbose=_VERBOSE[0], concurrency=concurrency, runner=runner,
                         address=address, resume=resume, allow_outside=allow_outside, rerun=rerun,
@@ -397,7 +396,7 @@ def refine(
                                            "(default: a castex GLB's own id, else the mesh file's stem)"),
 ) -> None:
     """Stage II on the mesh's own UVs: from the asset's own maps, or from another tool's diffuse map (--diffuse)."""
-    from . import api
+    from . import api  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     flags = {"device": device, "merge_materials": merge_materials or None, "render.envmap": _envmap_flag(envmap),
              "export_profile": export_profile}
@@ -426,8 +425,8 @@ def export_cmd(
     report: bool = typer.Option(True, "--report/--no-report", help="also write report.html (manifest.json is always written)"),
 ) -> None:
     """Re-export an asset from saved maps (a run folder, its maps.pt or a checkpoint)."""
-    from .export.reexport import parse_formats, reexport
-    from .validate import validate_export_job
+    from .export.reexport import parse_formats, reexport  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .validate import validate_export_job  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     validate_export_job(source, out, size)
     overrides = {"bit_depth": bit_depth, "profile": export_profile, "exr": exr, "size": size,
@@ -457,7 +456,7 @@ def eval_cmd(
     overrides: List[str] = typer.Option([], "--set", help="eval config override KEY=VALUE, e.g. eval.device=cpu"),
 ) -> None:
     """Render with Blender Cycles (the paper's or castex's protocol) and compute FID/KID."""
-    from .eval.protocol import check_protocol_hdri, get_protocol
+    from .eval.protocol import check_protocol_hdri, get_protocol  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     cfg = _build_config("paper", overrides, {"eval.feature_extractor": feature_extractor, "eval.samples": samples,
                                              "eval.hdri": str(hdri.resolve()) if hdri is not None else None,
@@ -465,10 +464,10 @@ def eval_cmd(
                                              "eval.blender_executable": str(blender_executable) if blender_executable else None}).eval
     check_protocol_hdri(get_protocol(cfg.protocol), cfg.hdri)  # refuse in a second, before torch or Blender load
     if reference is not None:  # FID/KID are computed only against a reference: their packages, before any render
-        from .eval import require_eval_packages
+        from .eval import require_eval_packages  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
         require_eval_packages(cfg.feature_extractor)
-    from .eval.library import evaluate_runs
+    from .eval.library import evaluate_runs  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     out = out or Path("castex-eval")
     doc = evaluate_runs(runs, reference=reference, out=out, cfg=cfg, inception_weights=inception_weights,
@@ -486,7 +485,7 @@ def eval_prepare_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="folder for the prepared meshes and the new manifest.csv"),
 ) -> None:
     """Method inputs like Text2Tex's (the public code's preprocessing): OBJ, no materials, xatlas UVs."""
-    from .eval.prepare import prepare_manifest
+    from .eval.prepare import prepare_manifest  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     summary = prepare_manifest(manifest, out)
     typer.secho(f"prepared {len(summary['assets'])} meshes; texture them with: castex batch {out / 'manifest.csv'} -o LIB",
@@ -505,8 +504,8 @@ def doctor(
                                   help="material slots per asset (`castex inspect` lists them): one texture set each"),
 ) -> None:
     """Check this machine for a run of PRESET: versions, CUDA, rasterizer, weights, disk. Exit 1 if a check fails."""
-    from . import doctor as doc
-    from .api import overrides_from_strings, resolve_config
+    from . import doctor as doc  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+    from .api import overrides_from_strings, resolve_config  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     cfg = resolve_config(preset, **overrides_from_strings(overrides))
     lines = doc.run_checks(cfg, out, evaluation=evaluation, materials=materials)
@@ -526,7 +525,7 @@ def config_show(
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. stage_1.steps=7"),
 ) -> None:
     """Print the resolved configuration as YAML: exactly what a run's config.yaml would hold."""
-    from .api import overrides_from_strings, resolve_config
+    from .api import overrides_from_strings, resolve_config  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     typer.echo(resolve_config(preset, **overrides_from_strings(overrides)).to_yaml(), nl=False)
 
@@ -535,7 +534,7 @@ def config_show(
 @friendly_errors
 def config_presets() -> None:
     """List the built-in presets, one name a line (what --preset accepts besides a YAML file)."""
-    from .config import available_presets
+    from .config import available_presets  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
 
     typer.echo("\n".join(available_presets()))
 

@@ -38,6 +38,7 @@ from typing import Iterator
 import numpy as np
 
 from .errors import InputError
+from .io import atomic_path, check_regular
 
 DEFAULT_MAX_IMAGE_PIXELS = 16384 * 16384
 
@@ -80,8 +81,6 @@ _MAGIC = ((b"\x89PNG", ".png"), (b"\xff\xd8\xff", ".jpg"), (b"\x76\x2f\x31\x01",
 def _as_file(source: Path | bytes, name: Path | str) -> Iterator[Path]:
     """A path OpenImageIO can open: the file itself, or the bytes in a private temporary folder."""
     if not _is_bytes(source):
-        from .io import check_regular
-
         source = Path(source)
         if not source.exists():
             raise InputError("image not found", path=name, hint="check the path")
@@ -254,8 +253,6 @@ def write_image(path: str | Path, pixels: np.ndarray, *, color: bool = False) ->
     maps get no colour tag (OpenImageIO's "data" colour space writes no PNG chunk).
     """
     import OpenImageIO as oiio
-
-    from .io import atomic_path
 
     path = Path(path)
     if pixels.ndim == 2:

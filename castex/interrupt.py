@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Callable, Iterator, TypeVar
 
 from .errors import Interrupted
+from .lock import RunLock
+from .export.manifest import mark_status
 
 T = TypeVar("T")
 
@@ -85,8 +87,6 @@ def guarded_run(out: str | Path, job: Callable[[], T]) -> T:
     An interrupted run's ``manifest.json`` says ``"status": "interrupted"`` and
     :class:`Interrupted` (or KeyboardInterrupt) propagates (the CLI exits 130).
     """
-    from .lock import RunLock
-
     with RunLock(out), handling_signals():
         try:
             result = job()
@@ -101,6 +101,4 @@ def guarded_run(out: str | Path, job: Callable[[], T]) -> T:
 
 def mark_interrupted(out: str | Path, exc: BaseException) -> None:
     """Set ``"status": "interrupted"`` in ``out/manifest.json`` (written if the run had none yet)."""
-    from .export.manifest import mark_status
-
     mark_status(Path(out), "interrupted", interrupted=str(exc) or type(exc).__name__)

@@ -19,7 +19,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, DiskFull
 
 
 @contextlib.contextmanager
@@ -57,8 +57,6 @@ DISK_FULL_ERRNOS = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
 
 def _disk_error(exc: OSError, path: Path) -> Exception:
     """A full disk or quota → :class:`~castex.errors.DiskFull` (one line, exit 1, never retried); others unchanged."""
-    from .errors import DiskFull
-
     if exc.errno not in DISK_FULL_ERRNOS:
         return exc
     what = "no space left on the device" if exc.errno == errno.ENOSPC else "the disk quota is exceeded"
@@ -147,8 +145,6 @@ def open_regular(path: str | Path, *, what: str = "file", referrer: str | Path |
     :class:`~castex.errors.InputError` naming ``referrer`` (the file that named
     ``path``) or ``path``.
     """
-    from .errors import InputError
-
     path = Path(path)
     subject = referrer if referrer is not None else path
     label = f"{what} {str(path)!r}: " if referrer is not None else ""
@@ -195,8 +191,6 @@ def check_regular_if_present(path: str | Path, *, what: str = "file", referrer: 
 def read_regular(path: str | Path, *, what: str = "file", max_bytes: int | None = None,
                  referrer: str | Path | None = None) -> bytes:
     """The bytes of a regular file (:func:`open_regular`), refused above ``max_bytes``."""
-    from .errors import InputError
-
     fd = open_regular(path, what=what, referrer=referrer)
     with os.fdopen(fd, "rb") as f:
         size = os.fstat(f.fileno()).st_size
@@ -212,8 +206,6 @@ def loads_json(text: str | bytes, path: str | Path | None = None, *, max_depth: 
     The depth is counted with a C-speed scan (brackets outside strings) before parsing,
     so a 100 000-deep document is refused in milliseconds rather than as a RecursionError.
     """
-    from .errors import InputError
-
     raw = text.encode("utf-8") if isinstance(text, str) else bytes(text)
     if _json_depth(raw) > max_depth:
         raise InputError(f"JSON nested deeper than {max_depth} levels", path=path,
@@ -304,8 +296,6 @@ def resolve_inside(root: str | Path, name: str | Path, *, referrer: str | Path, 
     paths and symlinks pointing out of ``root`` raise :class:`~castex.errors.InputError`
     naming ``referrer`` (the file that named the path).
     """
-    from .errors import InputError
-
     root = Path(root).resolve()
     text = str(name)
     if "\x00" in text:

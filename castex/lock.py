@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .errors import RunLocked
+from .errors import RunLocked, InputError
 
 LOCK_NAME = ".castex.lock"
 
@@ -88,8 +88,6 @@ class RunLock:
         before ``ftruncate`` could empty someone else's file.
         """
         import stat
-
-        from .errors import InputError
 
         flags = os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
         try:

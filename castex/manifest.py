@@ -31,7 +31,9 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError
+from .errors import InputError, ConfigError
+from .config import CastexConfig, load_yaml, parse_override
+from .io import loads_json, read_regular, resolve_inside
 
 ALLOWED_PROMPT_CONTROL = "\t\n\r"
 # the T5 (DeepFloyd IF, castex.guidance.prompts.IF_MAX_LENGTH) and CLIP (Stable Diffusion) encoders read 77 tokens
@@ -123,8 +125,6 @@ def cli_only_settings() -> frozenset[str]:
     """Dotted names of config fields marked ``json_schema_extra={"cli_only": True}``."""
     from pydantic import BaseModel
 
-    from .config import CastexConfig
-
     found: set[str] = set()
 
     def walk(model: type[BaseModel], prefix: str) -> None:
@@ -148,9 +148,6 @@ def _leaf_keys(keys: list[str], value: Any) -> list[str]:
 
 def parse_overrides(value: Any, where: str, manifest: Path) -> list[str]:
     """A row's overrides → ``"key=value"`` strings; refuses ``cli_only`` settings."""
-    from .config import parse_override
-    from .errors import ConfigError
-
     if value in (None, ""):
         items: list[str] = []
     elif isinstance(value, dict):
@@ -180,8 +177,6 @@ MAX_MANIFEST_BYTES = 64 << 20  # 64 MiB: ~500 000 rows of a typical CSV
 
 
 def _decode(path: Path) -> str:
-    from .io import read_regular
-
     data = read_regular(path, what="manifest", max_bytes=MAX_MANIFEST_BYTES)  # a FIFO is refused, not read for ever
     try:
         return data.decode("utf-8-sig")
@@ -227,9 +222,6 @@ def read_manifest(path: str | Path, *, allow_outside: bool = False) -> list[dict
     Raises :class:`InputError` naming the manifest and the row.
     """
     import yaml
-
-    from .config import load_yaml
-    from .io import loads_json, resolve_inside
 
     path = Path(path)
     if path.is_dir():

@@ -196,7 +196,7 @@ def source_asset_id(mesh_path) -> str | None:
     """
     from pathlib import Path
 
-    from .mesh.load import _gltf_json
+    from .mesh.load import _gltf_json  # lazy: keeps numpy/trimesh off castex.config's import, every command's first step
 
     path = Path(mesh_path)
     if path.suffix.lower() not in (".glb", ".gltf") or not path.is_file():

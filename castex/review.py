@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import InputError
+from .io import write_json_atomic
 
 DECISIONS = ("approved", "rejected", "pending")
 MAX_TEXT = 2000
@@ -52,8 +53,6 @@ def read_decisions(manifest: str | Path) -> dict[str, dict[str, Any]]:
 
 
 def write_decisions(manifest: str | Path, decisions: dict[str, dict[str, Any]]) -> Path:
-    from .io import write_json_atomic
-
     return write_json_atomic(decisions_path(manifest), {"manifest": Path(manifest).name, "decisions": decisions})
 
 

@@ -15,9 +15,14 @@ import os
 from pathlib import Path
 from typing import Any, Iterable
 
-from .errors import ConfigError, InputError
+from .errors import ConfigError, InputError, CastexError
 from .io import check_regular
 from .manifest import read_manifest, validate_prompt
+from .mesh.load import check_mesh_file, load_mesh, referenced_files
+from .images import check_image, read_image
+from .names import AssetNames
+from . import plugins
+from .config import MAX_EXPORT_SIZE, load_config
 
 
 # --------------------------------------------------------------------------- single values
@@ -94,8 +99,6 @@ def _refuse_symlinks_below(out: Path) -> None:
 
 def _mesh_inputs(mesh: str | Path) -> list[Path]:
     """The mesh and the files it names (MTL, maps, glTF buffers/images): -o must hold none of them."""
-    from .mesh.load import referenced_files
-
     path = Path(mesh)
     if not path.is_file():
         return [path]
@@ -129,8 +132,6 @@ def check_envmap(path: Path, setting: str) -> None:
     """An HDR/EXR light file is an image within the pixel budget, 2:1 lat-long, and (up to 8192×4096)
     at most 1 % non-finite pixels — checked here without torch, before any stage (the stage would
     otherwise zero the NaNs and the optimization would fail far from the cause)."""
-    from .images import check_image, read_image
-
     st = path.stat()
     key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
     if key in _ENVMAPS_CHECKED:  # a batch validates the same light once per row
@@ -166,8 +167,6 @@ def check_mesh_settings(data, mesh: str | Path, cfg) -> None:
     if faces > limit and (cfg.mesh.decimate_to is None or cfg.mesh.decimate_to > limit):
         raise InputError(f"has {faces} faces, more than mesh.max_faces={limit}", path=mesh,
                          hint=f"decimate it: --set mesh.decimate_to={limit} (or raise --set mesh.max_faces=N)")
-    from .names import AssetNames
-
     # the export's names (templates × this id × these slots), which the export stage would refuse after the run
     slots = list(data.meta.get("material_names") or []) if data.num_materials > 1 and not cfg.unwrap.merge_materials \
         else [None]
@@ -189,8 +188,6 @@ def validate_config(cfg) -> None:
     if cfg.eval.enabled:
         _existing_file(cfg.eval.blender_python, "eval.blender_python")
         _existing_file(cfg.eval.hdri, "eval.hdri")
-    from . import plugins
-
     if cfg.export.profile not in plugins.names("export_profile"):  # before any stage runs, not at the export
         raise ConfigError(f"unknown export profile {cfg.export.profile!r}", setting="export.profile",
                           hint=f"installed profiles: {', '.join(plugins.names('export_profile'))} (docs/export.md)")
@@ -203,8 +200,6 @@ def validate_config(cfg) -> None:
 
 def validate_mesh(mesh: str | Path, setting: str = "mesh"):
     """Load the mesh (structure, containment, image budgets, NaN/degenerate checks) → :class:`MeshData`."""
-    from .mesh.load import load_mesh
-
     return load_mesh(Path(mesh))
 
 
@@ -222,8 +217,6 @@ def validate_texture_job(mesh: str | Path, prompt: str, out: str | Path, cfg) ->
 def validate_refine_job(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str | Path, cfg) -> str:
     """``castex refine``: the texture checks, plus the mesh's UVs and either the diffuse map (header, pixel
     budget) or, without one, the asset's own textures (one material, at least one map)."""
-    from .images import check_image
-
     prompt = validate_prompt(prompt)
     validate_config(cfg)
     diffuse_path = _existing_file(diffuse, "--diffuse") if diffuse is not None else None
@@ -232,7 +225,7 @@ def validate_refine_job(mesh: str | Path, prompt: str, diffuse: str | Path | Non
         check_image(diffuse_path)
     data = validate_mesh(mesh)
     if diffuse_path is None:
-        from .stages.import_asset import check_asset
+        from .stages.import_asset import check_asset  # lazy: imports torch; every other check of the job runs before this one
 
         check_asset(data, mesh, cfg.unwrap.merge_materials)
     elif data.uvs is None:
@@ -253,8 +246,6 @@ def validate_batch_job(manifest: str | Path, out: str | Path, preset: str, overr
     Mesh *contents* are not loaded here: a broken mesh fails its own asset at
     run time and the library goes on (the manifest itself must be sound).
     """
-    from .config import load_config
-    from .errors import CastexError
     if concurrency < 1:
         raise ConfigError(f"must be at least 1, not {concurrency}", setting="--concurrency",
                           hint="the number of assets processed at once, e.g. --concurrency 2")
@@ -276,8 +267,6 @@ def validate_batch_job(manifest: str | Path, out: str | Path, preset: str, overr
 def validate_render_job(mesh: str | Path, out: str | Path, textures: str | Path | None,
                         envmap: str | Path | None) -> None:
     """``castex render``: the files exist, ``-o`` can be created (the mesh is loaded by the command itself)."""
-    from .mesh.load import check_mesh_file
-
     if textures is not None and not Path(textures).exists():
         raise InputError("--textures not found", path=textures, hint="pass a folder of maps or a maps.pt")
     textures_path = Path(textures) if textures is not None else None
@@ -294,8 +283,6 @@ def validate_export_job(source: str | Path, out: str | Path, size: str | int | N
     """``castex export``: ``--size`` within bounds, ``-o`` can be created and is neither the run being
     exported nor holds it (the source itself is checked by :func:`castex.export.reexport.reexport`)."""
     if size is not None:
-        from .config import MAX_EXPORT_SIZE
-
         text = str(size).strip().lower()
         if text not in ("1k", "2k", "4k") and not (text.isdigit() and 16 <= int(text) <= MAX_EXPORT_SIZE):
             raise ConfigError(f"{size!r} is not 1k, 2k, 4k or a number of texels from 16 to {MAX_EXPORT_SIZE}",

@@ -23,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from castex.io import cache_root
+from castex_flows.server import start_embedded_server
+from castex.log import configure_logging
 
 CLOUD_HOST = "api.prefect.cloud"
 HOME_ENV = "CASTEX_PREFECT_HOME"
@@ -97,8 +99,6 @@ def start_embedded(home: Path) -> str:
     a parent-death signal, so it outlives a Ctrl-C long enough for castex to
     write its checkpoint and manifest, and never outlives castex.
     """
-    from castex_flows.server import start_embedded_server
-
     return start_embedded_server(home)
 
 
@@ -126,8 +126,6 @@ def configure(root: str | Path | None = None, *, verbose: bool = False) -> dict[
         os.environ["PREFECT_API_URL"] = url  # for this process's children (workers) as well
         _reload_prefect_settings()
         mode["api_url"] = url
-    from castex.log import configure_logging
-
     configure_logging(verbose=verbose)
     return mode
 

@@ -14,13 +14,12 @@ from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact
 
 from castex.config import EvalConfig
+from castex.eval.library import evaluate_runs
 
 
 @task(name="evaluate_runs", retries=1, retry_delay_seconds=30)
 def evaluate_runs_task(runs: list[str], reference: str | None, out: str, eval_config: dict,
                        inception_weights: str | None) -> dict:
-    from castex.eval.library import evaluate_runs
-
     logger = get_run_logger()
     return evaluate_runs([Path(r) for r in runs], reference=Path(reference) if reference else None, out=Path(out),
                          cfg=EvalConfig.model_validate(eval_config),

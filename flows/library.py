@@ -33,13 +33,15 @@ from prefect.states import Failed
 
 from castex import manifest as castex_manifest
 from castex.config import load_config
-from castex import interrupt
+from castex import interrupt, review
 from castex.errors import CastexError, Interrupted
 from castex.export.manifest import mark_status
 from castex.io import write_json_atomic
-from castex.qa import FLAGS as QA_FLAGS
+from castex.qa import FLAGS as QA_FLAGS, read_flags
 
 from castex_flows import runs
+from castex_flows import texture_asset as texture_asset_flows
+from castex.export.report import write_library_index
 
 # pymeshlab on the main thread before any worker thread exists: see castex_flows.tasks.
 
@@ -83,14 +85,12 @@ def texture_one_asset(asset: dict, preset: str, overrides: list[str], library_di
     """One asset's whole pipeline (a ``texture_asset`` subflow) → its status row; raises :class:`AssetFailed`
     (carrying the row) when the subflow did not complete, so the task's state is the subflow's. The subflow
     publishes the asset's one summary artifact, failed or not."""
-    from castex_flows.texture_asset import texture_asset
-
     runs.ensure_castex_logs()
     out = Path(library_dir) / asset["id"]
     started = time.perf_counter()
     if interrupt.requested():  # Ctrl-C came before this asset started: leave it for the rerun
         return _interrupted_row(asset, out, "not started: stopped by a signal")
-    state = texture_asset(asset["mesh"], asset["prompt"], str(out), preset, list(overrides) + asset["overrides"],
+    state = texture_asset_flows.texture_asset(asset["mesh"], asset["prompt"], str(out), preset, list(overrides) + asset["overrides"],
                           resume=resume, asset_id=asset["id"], return_state=True)
     status, error = "ok", ""
     if not state.is_completed():
@@ -105,8 +105,6 @@ def texture_one_asset(asset: dict, preset: str, overrides: list[str], library_di
         if status == "interrupted":
             mark_status(out, "interrupted", interrupted=error or "stopped by a signal")
     report = out / "report.html"
-    from castex.qa import read_flags
-
     row = {"id": asset["id"], "mesh": asset["mesh"], "prompt": asset["prompt"], "status": status,
            "qa": read_flags(out) if status == "ok" else None,
            "seconds": round(time.perf_counter() - started, 2), "output": str(out), "error": error or "",
@@ -244,10 +242,6 @@ def _previous_rows(library_dir: Path) -> dict[str, dict]:
 
 def _library_flow(manifest: str, out: str, preset: str = "paper", overrides: list[str] | None = None,
                   resume: bool = True, allow_outside: bool = False, rerun: str | None = None):
-    from castex.export.report import write_library_index
-
-    from castex import review
-
     runs.ensure_castex_logs()
     assets = read_manifest(manifest, allow_outside)
     library_dir = Path(out).resolve()

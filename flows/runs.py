@@ -17,6 +17,8 @@ import socket
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
+from castex.log import configure_logging
+from castex.qa import flags_markdown, read_flags
 
 PROMPT_CHARS = 60
 
@@ -98,8 +100,6 @@ def asset_summary_markdown(asset_id: str, out_dir: Path, stages: dict[str, dict]
         lines += [f"report `{report.resolve()}` · run folder `{Path(out_dir).resolve()}`", ""]
     if error:
         lines += ["```", error.strip()[:2000], "```", ""]
-    from castex.qa import flags_markdown, read_flags
-
     lines += flags_markdown(read_flags(out_dir))
     lines += ["| stage | status | seconds | worker |", "|---|---|---|---|"]
     for name, s in stages.items():
@@ -131,8 +131,6 @@ def ensure_castex_logs() -> None:
     deployment run, a user's own flow calling castex's, or a Dask worker (started without
     ``PREFECT_LOGGING_EXTRA_LOGGERS=castex``) logs as the CLI does."""
     from prefect.logging.handlers import APILogHandler
-
-    from castex.log import configure_logging
 
     logger = logging.getLogger("castex")
     if not any(isinstance(h, APILogHandler) for h in logger.handlers):

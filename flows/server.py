@@ -29,6 +29,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
+from castex.errors import CastexError
 
 STARTUP_TIMEOUT_S = float(os.environ.get("CASTEX_PREFECT_STARTUP_TIMEOUT_S", "90"))
 PR_SET_PDEATHSIG = 1
@@ -90,8 +91,6 @@ def start_embedded_server(home: Path) -> str:
             break
     _terminate(process)
     log.close()
-    from castex.errors import CastexError
-
     raise CastexError(f"the embedded Prefect server did not start within {STARTUP_TIMEOUT_S:.0f} s", path=home / "server.log",
                       hint="see that log; or point PREFECT_API_URL at a running Prefect server")
 

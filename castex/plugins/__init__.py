@@ -77,7 +77,7 @@ def _load_builtins() -> None:
     global _builtins_loaded
     if not _builtins_loaded:
         _builtins_loaded = True
-        importlib.import_module("castex.plugins.builtin")
+        importlib.import_module("castex.plugins.builtin")  # lazy: the built-in list is read on the first lookup
 
 
 def load_entry_points(force: bool = False) -> None:
