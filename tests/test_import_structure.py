@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # Function-level imports of own modules, counted as below (one per target module of a statement:
 # ``from .a import b, c`` is a, plus a.b / a.c where those are modules or resolve to a again).
 # Measured at the commit that added this test; lower it when you remove some, never raise it.
-MAX_FUNCTION_LEVEL = 150
+MAX_FUNCTION_LEVEL = 148
 
 # Layer of each package / module (the longest matching prefix wins). An import from a lower layer
 # into a higher one fails. data/io/config → mesh/render/guidance/textures → stages → flows → api/cli.

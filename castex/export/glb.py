@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
+from ..images import write_image
 from ..io import _json_default, write_bytes_atomic
 from ..mesh import MeshData
 from ..mesh.process import vertex_normals
@@ -441,8 +442,6 @@ def glb_materials(ctx) -> tuple[list[dict[str, bytes]], list[dict[str, Any] | No
 def png_bytes(pixels: np.ndarray, *, color: bool = False) -> bytes:
     """Encode ``[H, W, C]`` uint8/uint16 as PNG bytes (same writer as the map files)."""
     import tempfile
-
-    from .maps import write_image  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
 
     with tempfile.TemporaryDirectory() as tmp:
         path = write_image(Path(tmp) / "t.png", pixels, color=color)
