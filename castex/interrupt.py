@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Callable, Iterator, TypeVar
 
 from .errors import Interrupted, StageTimeout
+from .lock import RunLock
+from .export.manifest import mark_status
 
 T = TypeVar("T")
 
@@ -119,8 +121,6 @@ def guarded_run(out: str | Path, job: Callable[[], T]) -> T:
     An interrupted run's ``manifest.json`` says ``"status": "interrupted"`` and
     :class:`Interrupted` (or KeyboardInterrupt) propagates (the CLI exits 130).
     """
-    from .lock import RunLock
-
     with RunLock(out), handling_signals():
         try:
             result = job()
@@ -135,6 +135,4 @@ def guarded_run(out: str | Path, job: Callable[[], T]) -> T:
 
 def mark_interrupted(out: str | Path, exc: BaseException) -> None:
     """Set ``"status": "interrupted"`` in ``out/manifest.json`` (written if the run had none yet)."""
-    from .export.manifest import mark_status
-
     mark_status(Path(out), "interrupted", interrupted=str(exc) or type(exc).__name__)

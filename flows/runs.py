@@ -17,6 +17,8 @@ import socket
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
+from castex.log import configure_logging
+from castex.qa import flags_markdown, read_flags
 
 from castex.io import read_json
 
@@ -99,8 +101,6 @@ def asset_summary_markdown(asset_id: str, out_dir: Path, stages: dict[str, dict]
         lines += [f"report `{report.resolve()}` · run folder `{Path(out_dir).resolve()}`", ""]
     if error:
         lines += ["```", error.strip()[:2000], "```", ""]
-    from castex.qa import flags_markdown, read_flags
-
     lines += flags_markdown(read_flags(out_dir))
     lines += ["| stage | status | seconds (this run) | seconds (cost of the result) | worker |", "|---|---|---|---|---|"]
     for name, s in stages.items():
@@ -134,8 +134,6 @@ def ensure_castex_logs() -> None:
     deployment run, a user's own flow calling castex's, or a Dask worker (started without
     ``PREFECT_LOGGING_EXTRA_LOGGERS=castex``) logs as the CLI does."""
     from prefect.logging.handlers import APILogHandler
-
-    from castex.log import configure_logging
 
     logger = logging.getLogger("castex")
     if not any(isinstance(h, APILogHandler) for h in logger.handlers):

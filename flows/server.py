@@ -29,6 +29,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
+from castex.errors import CastexError
 
 # A cold start takes seconds on an idle machine but was measured over 90 s on the shared 2-core test box at
 # load ~20 (the old default): 300 s, and the error names the variable and the server's log.
@@ -92,8 +93,6 @@ def start_embedded_server(home: Path) -> str:
             break
     _terminate(process)
     log.close()
-    from castex.errors import CastexError
-
     raise CastexError(f"the embedded Prefect server did not start within {STARTUP_TIMEOUT_S:.0f} s", path=home / "server.log",
                       hint="see that log; on a busy machine raise CASTEX_PREFECT_STARTUP_TIMEOUT_S; "
                            "or point PREFECT_API_URL at a running Prefect server")

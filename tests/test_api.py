@@ -17,6 +17,7 @@ import pytest
 import torch
 import yaml
 
+import castex.config
 from castex import api
 from castex.config import load_config
 from castex.errors import ConfigError
@@ -60,7 +61,7 @@ def test_cli_set_strings_keep_their_order():
     ("smoke", {"device": "cuda"}, True), ("paper", {"stage_1.enabled": False, "stage_2.enabled": False}, False),
 ])
 def test_device_rule_without_cuda(monkeypatch, preset, overrides, refused):
-    monkeypatch.setattr(api, "cuda_available", lambda: False)
+    monkeypatch.setattr(castex.config, "cuda_available", lambda: False)  # check_device asks castex.device
     cfg = api.resolve_config(preset, **overrides)
     if refused:
         with pytest.raises(ConfigError, match="--device cpu"):
@@ -70,7 +71,7 @@ def test_device_rule_without_cuda(monkeypatch, preset, overrides, refused):
 
 
 def test_device_rule_with_cuda_lets_paper_run(monkeypatch):
-    monkeypatch.setattr(api, "cuda_available", lambda: True)
+    monkeypatch.setattr(castex.config, "cuda_available", lambda: True)
     api.check_device(api.resolve_config("paper"))
 
 

@@ -34,9 +34,9 @@ from typing import Any
 
 import torch
 
+from ..cache import code_version
 from ..data import TINY_SD_MODEL_IDS
-from .base import cache_root
-from .tiny import SEED, _round_to_fp16, build_once, tiny_corpus
+from .base import SEED, _round_to_fp16, build_once, cache_root, tiny_corpus
 
 TINY_SD_VERSION = 1  # bump when the architecture or corpus changes: a new folder is built
 CLIP_DIM = 32
@@ -45,7 +45,7 @@ MAX_NOISE_LEVEL = 350  # StableDiffusionUpscalePipeline / x4-upscaling.yaml low_
 
 
 def tiny_bpe() -> tuple[dict[str, int], list[tuple[str, str]]]:
-    """(vocab, merges) of a byte-level BPE like CLIP's, over :func:`castex.guidance.tiny.tiny_corpus`.
+    """(vocab, merges) of a byte-level BPE like CLIP's, over :func:`castex.guidance.base.tiny_corpus`.
 
     Vocabulary: the 256 byte symbols, the same with the end-of-word marker
     ``</w>``, then one merge chain per corpus word (left to right, most frequent
@@ -201,8 +201,6 @@ def save_components(components: dict[str, Any], folder: str | Path, stage: int) 
 
 def tiny_sd_model_dir(model_id: str, root: Path | None = None) -> Path:
     """The model's folder, named with this module's code version (:mod:`castex.cache`), like the IF ones."""
-    from ..cache import code_version
-
     return (root or cache_root() / "models") / f"{model_id.replace('/', '--')}-v{TINY_SD_VERSION}-{code_version((__name__,))[:12]}"
 
 
