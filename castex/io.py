@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import stat
+import struct
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -116,6 +117,24 @@ def read_json(path: str | Path) -> Any:
         return loads_json(raw.decode("utf-8"), path)
     except InputError as exc:  # the depth limit
         raise NotRegularJSON(exc.what, path=path, hint=exc.hint) from None
+
+
+def gltf_json(path: str | Path) -> dict[str, Any]:
+    """The JSON document of a .gltf / .glb file ({} when it cannot be read): the loader's and the asset-id reader's
+    one way in (stdlib only, so castex.names can ask it on the fast path)."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+        if path.suffix.lower() == ".glb":
+            length, kind = struct.unpack_from("<II", raw, 12)
+            if kind != 0x4E4F534A:  # "JSON"
+                return {}
+            doc = loads_json(raw[20:20 + length], path)
+        else:
+            doc = loads_json(raw, path)
+    except (OSError, ValueError, struct.error):
+        return {}
+    return doc if isinstance(doc, dict) else {}
 
 
 class NotRegularJSON(InputError, ValueError):

@@ -35,6 +35,7 @@ import unicodedata
 from dataclasses import dataclass
 
 from .errors import ConfigError
+from .io import gltf_json
 
 BLENDER_NAME_BYTES = 63  # Blender's MAX_ID_NAME - 2: longer datablock names are cut
 ID_MAX = 32
@@ -196,12 +197,10 @@ def source_asset_id(mesh_path) -> str | None:
     """
     from pathlib import Path
 
-    from .mesh.load import _gltf_json  # lazy: keeps numpy/trimesh off castex.config's import, every command's first step
-
     path = Path(mesh_path)
     if path.suffix.lower() not in (".glb", ".gltf") or not path.is_file():
         return None
-    extras = (_gltf_json(path).get("asset") or {}).get("extras")
+    extras = (gltf_json(path).get("asset") or {}).get("extras")
     value = extras.get("asset_id") if isinstance(extras, dict) else None
     return value if isinstance(value, str) and value.strip() else None
 

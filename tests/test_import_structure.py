@@ -43,7 +43,6 @@ LAYERS = {
 }
 # Known upward imports still to be moved down (each named; the list may only shrink).
 KNOWN_UPWARD = {
-    ("castex.names", "castex.mesh"),  # source_asset_id reads a glTF's JSON with castex.mesh.load
     ("castex.interrupt", "castex.export.manifest"),  # mark_interrupted writes the run manifest's status
 }
 

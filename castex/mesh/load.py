@@ -29,6 +29,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io import check_regular, check_regular_if_present, loads_json, resolve_inside
+from ..io import gltf_json as _gltf_json
 from . import nodes as nodes_mod
 from .attributes import PrimitiveMatcher, train_uv_set
 from .data import MeshData
@@ -745,24 +746,6 @@ def _merge_parts(parts: list[dict[str, Any]], path: Path, warn_list: list[str]) 
     mesh.meta["material_ranges"] = ranges
     mesh.meta["uv_faces"] = int(uv_faces)
     return mesh
-
-
-def _gltf_json(path: Path) -> dict[str, Any]:
-    """The JSON document of a .gltf / .glb ({} when it cannot be read)."""
-    import json
-
-    try:
-        raw = path.read_bytes()
-        if path.suffix.lower() == ".glb":
-            length, kind = struct.unpack_from("<II", raw, 12)
-            if kind != 0x4E4F534A:  # "JSON"
-                return {}
-            doc = loads_json(raw[20:20 + length], path)
-        else:
-            doc = loads_json(raw, path)
-    except (OSError, ValueError, struct.error):
-        return {}
-    return doc if isinstance(doc, dict) else {}
 
 
 def referenced_files(path: str | Path) -> list[Path]:
