@@ -164,7 +164,7 @@ def texture(mesh: str | Path, prompt: str, out: str | Path, preset: str | Path =
     """
     cfg = resolve_config(preset, **overrides)
     prompt = validate_texture_job(mesh, prompt, out, cfg)  # before torch and Prefect load; writes nothing on failure
-    check_device(cfg)  # the one check that needs torch, last
+    check_device(cfg)  # last: asks torch where a GPU device node exists (castex.device)
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.texture_asset(
         _abs(mesh), prompt, _abs(out), preset_parameter(preset), override_strings(overrides), resume=resume,
         asset_id=asset_id or source_asset_id(mesh)))
@@ -240,7 +240,7 @@ def batch(manifest: str | Path, out: str | Path, preset: str | Path = "paper", *
     validate_batch_job(manifest, out, str(preset), override_strings(overrides), concurrency, runner, allow_outside)
     if rerun is not None:
         apply_decisions([], read_decisions(manifest), rerun, lambda a: 0)  # refuses a bad choice or file now
-    check_device(cfg)  # needs torch: after every check that does not
+    check_device(cfg)  # last: asks torch where a GPU device node exists (castex.device)
     summary = guarded_run(out, lambda: _flows(out, verbose).library.texture_library(
         str(manifest), str(out), preset=str(preset), overrides=override_strings(overrides), concurrency=concurrency,
         runner=runner, address=address, resume=resume, allow_outside=allow_outside, rerun=rerun))
