@@ -139,7 +139,7 @@ def test_panel_lists_castex_presets_and_profiles(session):
 
     first = session["actions"][0]
     assert first["preset_items"] == available_presets()  # from `castex config presets`, not a list in the add-on
-    assert {"gltf", "blender", "unreal"} <= set(first["profile_items"])
+    assert set(first["profile_items"]) == {"gltf", "blender"}  # the profiles whose maps go back into a material
 
 
 def _unchanged(action: dict) -> None:

@@ -221,7 +221,14 @@ def test_preprocess_never_merges_two_materials(tmp_path):
 
 
 def test_decimation_keeps_each_faces_material(spot3_glb, capsys):
+    import dataclasses
+
+    from castex.mesh.process import vertex_normals
+
+    # spot3.glb has no NORMAL: glTF says flat, so every edge is hard and decimation (which never collapses across
+    # a hard edge) could remove nothing; the smooth surface this test is about gets spot's welded smooth normals
     loaded = load_mesh(spot3_glb["path"])
+    loaded = dataclasses.replace(loaded, normals=vertex_normals(loaded.positions, loaded.faces, weld=True))
     t0 = time.perf_counter()
     norm, rep = preprocess_mesh(loaded, MeshConfig(decimate_to=3000))
     seconds = time.perf_counter() - t0
@@ -231,7 +238,7 @@ def test_decimation_keeps_each_faces_material(spot3_glb, capsys):
     # each face lies on its own material's part of the input surface: its centroid's nearest input face
     groups, dist = _groups_of(norm, spot3_glb)
     agree = float((_slot_to_group(norm, spot3_glb)[norm.face_materials] == groups).mean())
-    assert agree > 0.99, agree  # measured 99.8 %
+    assert agree > 0.97, agree  # measured 97.9 % (99.8 % before seams and hard edges were kept fixed)
     # the material borders were kept fixed: no crack (spot is closed: no boundary edge after welding)
     assert topology_stats(loaded.positions, loaded.faces)["boundary_edges"] == 0
     assert topology_stats(norm.positions, norm.faces)["boundary_edges"] == 0

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..errors import ConfigError
+
 DATA_DIR = Path(__file__).resolve().parent
 ENVMAP_DIR = DATA_DIR / "envmaps"
 
@@ -33,3 +35,20 @@ TINY_SD_MODEL_IDS = {"castex/tiny-sd": 1, "castex/tiny-sd-x4": 2}
 def is_tiny_model_id(model_id: str) -> bool:
     """Whether ``model_id`` names a built-in tiny model (IF-shaped or SD-shaped)."""
     return model_id in TINY_MODEL_IDS or model_id in TINY_SD_MODEL_IDS
+
+
+def resolve_envmap(value: str | Path | None) -> Path | None:
+    """The HDR/EXR file a ``RenderConfig.envmap`` value names; None for the procedural studio.
+
+    ``builtin:<name>`` names a light shipped with castex (:data:`BUILTIN_ENVMAPS`);
+    anything else is a path.
+    """
+    if value is None:
+        return None
+    text = str(value)
+    if text.startswith("builtin:"):
+        if text not in BUILTIN_ENVMAPS:
+            raise ConfigError(f"render.envmap: unknown built-in light {text!r}",
+                              hint=f"use one of {', '.join(BUILTIN_ENVMAPS)} or a path to an .hdr/.exr file")
+        return BUILTIN_ENVMAPS[text]
+    return Path(text)

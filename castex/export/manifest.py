@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import __version__
+from ..data import resolve_envmap
 from ..io import read_json, sha256_file, write_json_atomic
 
 MANIFEST_NAME = "manifest.json"
@@ -87,8 +88,6 @@ def file_record(path: str | Path, run_dir: Path) -> dict[str, Any]:
 
 def light_record(envmap: str | None, scale: float, run_dir: Path) -> dict[str, Any]:
     """The training light as a manifest input: the config's value, its name, scale and file record."""
-    from ..render.light import resolve_envmap  # lazy: imports torch; the API reads run manifests before any refusal
-
     path = resolve_envmap(envmap)
     if path is None:  # the procedural studio (or None, which means it): code, no file
         return {"envmap": envmap or "builtin:studio", "name": "studio", "scale": float(scale),

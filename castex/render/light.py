@@ -190,27 +190,10 @@ class EnvLight:
         return sample_padded(self._pad("spec0", self.specular[0]), d) * self.scale
 
 
-from ..data import BUILTIN_ENVMAPS, ENVMAP_DIR  # noqa: E402,F401  (named training lights: castex.data)
+from ..data import BUILTIN_ENVMAPS, ENVMAP_DIR, resolve_envmap  # noqa: E402,F401  (named training lights: castex.data)
 from ..images import read_image, rgb, to_unit
 
 PAPER_ENVMAP = "kloofendal_28d_misty_puresky_2k.hdr"  # the paper's training light (CC0, Poly Haven; not shipped)
-
-
-def resolve_envmap(value: str | Path | None) -> Path | None:
-    """The HDR/EXR file a ``RenderConfig.envmap`` value names; None for the procedural studio.
-
-    ``builtin:<name>`` names a light shipped with castex (:data:`BUILTIN_ENVMAPS`);
-    anything else is a path.
-    """
-    if value is None:
-        return None
-    text = str(value)
-    if text.startswith("builtin:"):
-        if text not in BUILTIN_ENVMAPS:
-            raise ConfigError(f"render.envmap: unknown built-in light {text!r}",
-                              hint=f"use one of {', '.join(BUILTIN_ENVMAPS)} or a path to an .hdr/.exr file")
-        return BUILTIN_ENVMAPS[text]
-    return Path(text)
 
 
 def read_envmap(path: str | Path) -> np.ndarray:
