@@ -140,7 +140,7 @@ MUTANTS = [
     Mutant("latlong_u_mirrored", "castex/render/splitsum.py",
            "u = torch.atan2(x, -z) * (0.5 / math.pi)", "u = torch.atan2(-x, -z) * (0.5 / math.pi)",
            "lat-long longitude runs the wrong way", (f"{T_LIGHT}::test_latlong_convention_round_trip",)),
-    Mutant("srgb_gamma_2_2", "castex/render/encoding.py",
+    Mutant("srgb_gamma_2_2", "castex/textures.py",
            "1.055 * x.clamp_min(0.0031308) ** (1.0 / 2.4) - 0.055", "1.055 * x.clamp_min(0.0031308) ** (1.0 / 2.2) - 0.055",
            "sRGB encode with exponent 1/2.2", (f"{T_SHADE}::test_encoding",)),
     # --- camera sampler and views ---
