@@ -379,15 +379,8 @@ def _obj_smooth_groups(path: Path) -> dict[frozenset, int] | None:
                 arg = line[1:].strip().lower()
                 group = 0 if arg in (b"", b"off", b"0") else (int(arg) if arg.isdigit() else 1)
             elif line.startswith(b"f "):
-                idx = []
-                for corner in line.split()[1:]:
-                    i = int(corner.split(b"/")[0])
-                    idx.append(i - 1 if i > 0 else len(verts) + i)
-                for k in range(1, len(idx) - 1):
-                    try:
-                        out[frozenset((verts[idx[0]], verts[idx[k]], verts[idx[k + 1]]))] = group
-                    except IndexError:
-                        continue
+                for key in nodes_mod.obj_face_triangles(line, verts):
+                    out[key] = group
     return out if seen else None
 
 

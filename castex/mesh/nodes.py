@@ -168,15 +168,7 @@ def obj_objects(path: Path) -> tuple[dict[frozenset, str | None], list[str | Non
                 else:
                     grp, seen_g = name, True
             elif line.startswith(b"f "):
-                idx = []
-                for corner in line.split()[1:]:
-                    i = int(corner.split(b"/")[0])
-                    idx.append(i - 1 if i > 0 else len(verts) + i)
-                for k in range(1, len(idx) - 1):
-                    try:
-                        key = frozenset((verts[idx[0]], verts[idx[k]], verts[idx[k + 1]]))
-                    except IndexError:
-                        continue
+                for key in obj_face_triangles(line, verts):
                     by_o[key], by_g[key] = obj, grp
                     for order, name in ((order_o, obj), (order_g, grp)):
                         if name not in order:
@@ -187,6 +179,22 @@ def obj_objects(path: Path) -> tuple[dict[frozenset, str | None], list[str | Non
     # a lone `g` (Maya's `g default` + one mesh group, as Spot has) names no objects: Blender's importer makes
     # one object of it too; only two or more groups with faces are objects of their own
     return (by_g, order_g) if seen_g and len(used) > 1 else None
+
+
+def obj_face_triangles(line: bytes, verts: list[tuple[float, float, float]]):
+    """The triangles of an OBJ ``f`` line, fan-triangulated as trimesh does, each as the frozenset of its 3 corner
+    positions (parsed with the same ``float``), so they match trimesh's faces whatever order it puts them in.
+    ``verts``: the ``v`` positions read so far (negative indices count back from the last one); corners that name
+    no vertex yet are skipped."""
+    idx = []
+    for corner in line.split()[1:]:
+        i = int(corner.split(b"/")[0])
+        idx.append(i - 1 if i > 0 else len(verts) + i)
+    for k in range(1, len(idx) - 1):
+        try:
+            yield frozenset((verts[idx[0]], verts[idx[k]], verts[idx[k + 1]]))
+        except IndexError:
+            continue
 
 
 def obj_scene_tree(path: Path, parts: list[dict[str, Any]]) -> tuple[dict[str, Any] | None, list[np.ndarray] | None]:
