@@ -379,8 +379,9 @@ class QAConfig(_Section):
 class OrchestrationConfig(_Section):
     """How the Prefect flows (castex_flows) run the stages; read by no stage, so it changes no cache key."""
     stage_timeout_s: dict[str, float] = Field(
-        default_factory=dict, description="Prefect task timeout per stage name, seconds (e.g. {stage_1: 7200}); "
-                                          "a stage not named has none")
+        default_factory=dict, description="timeout per stage name, seconds (e.g. {stage_1: 7200}): the "
+                                          "stage stops at the first optimization step past it, with a checkpoint; "
+                                          "Prefect's task timeout (limit + 60 s) is the backstop; a stage not named has none")
     gpu_tag: str = Field("castex-gpu", description="Prefect tag on the stages that hold GPU models (encode_prompt, "
                                                   "stage_1, stage_2): `prefect concurrency-limit create castex-gpu 1`")
 

@@ -41,6 +41,9 @@ from castex.errors import CastexError
 from castex.stages import dag
 
 log = logging.getLogger("castex.flows")
+# Seconds Prefect's own task timeout waits past orchestration.stage_timeout_s: castex's step-boundary stop
+# (castex.interrupt.stage_deadline, with a checkpoint) must come first; a step takes seconds, not a minute.
+PREFECT_TIMEOUT_GRACE_S = 60.0
 # pymeshlab must first be imported on the main thread: imported first from a worker thread (stages
 # run in the flow's thread pool), it corrupts the heap at interpreter exit ("malloc_consolidate():
 # unaligned fastbin chunk detected", exit 134). Importing it here, before any worker exists, avoids that.
@@ -147,10 +150,14 @@ def stage_task(stage: str, asset_id: str, cfg: CastexConfig):
     """The task of one stage: its own name and task key (one row, one colour per stage in the UI),
     run name ``<stage> · <asset id>``, tags (asset, and ``orchestration.gpu_tag`` on the stages that
     load model weights, i.e. hold the GPU: a Prefect tag concurrency limit on it is "one GPU slot"),
-    and the stage's timeout from ``orchestration.stage_timeout_s``."""
+    and the stage's timeout from ``orchestration.stage_timeout_s``: castex stops the stage at the first
+    step boundary past the limit (with a checkpoint); Prefect's ``timeout_seconds`` is the limit plus
+    :data:`PREFECT_TIMEOUT_GRACE_S`, the backstop for a stage without step boundaries or one stuck mid-step
+    (Prefect can stop a worker thread only by an exception injected mid-step, which leaves no checkpoint)."""
     decl = dag.STAGES[stage]
+    limit = cfg.orchestration.stage_timeout_s.get(stage)
     tags = [f"stage:{stage}", *([cfg.orchestration.gpu_tag] if decl.weights is not None else [])]
     task_ = run_stage.with_options(name=stage, task_run_name=f"{stage} · {asset_id}", tags=tags,
-                                   timeout_seconds=cfg.orchestration.stage_timeout_s.get(stage))
+                                   timeout_seconds=None if limit is None else limit + PREFECT_TIMEOUT_GRACE_S)
     task_.task_key = f"castex-{stage}-{run_stage.task_key.rsplit('-', 1)[-1]}"  # with_options keeps the fn's key
     return task_

@@ -30,9 +30,11 @@ def texture(server, spot_obj: Path, out: Path, tiny_cache: Path, sets: list[str]
 def test_a_stage_past_its_timeout_is_timed_out_and_a_bigger_timeout_resumes(prefect_server, spot_obj, tiny_cache,
                                                                              tmp_path):
     out = tmp_path / "slow"
-    # 150 steps: ~0.2 s each on a fast machine (30 s > the 20 s limit), ~1.5 s on the loaded 2-core box
-    steps = MINI + ["stage_1.steps=150", "stage_1.checkpoint_every=1"]
-    first = texture(prefect_server, spot_obj, out, tiny_cache, steps + ["orchestration.stage_timeout_s.stage_1=20"])
+    # the limit must fall after the first step and before the last on any machine: 300 steps take 24 s where
+    # CI measured 0.08 s a step (150 steps in 12 s; a 20 s limit let them all finish) and the setup before
+    # step 1 takes ~1 s there, ~3 s on the loaded 2-core box (~1.5 s a step)
+    steps = MINI + ["stage_1.steps=300", "stage_1.checkpoint_every=1"]
+    first = texture(prefect_server, spot_obj, out, tiny_cache, steps + ["orchestration.stage_timeout_s.stage_1=6"])
     assert first.returncode == 1, first.stdout[-2000:] + first.stderr[-3000:]
     run = next(r for r in prefect_server.flow_runs() if (r.get("parameters") or {}).get("out") == str(out))
     assert run["state_type"] == "FAILED", run["state"]
@@ -43,14 +45,14 @@ def test_a_stage_past_its_timeout_is_timed_out_and_a_bigger_timeout_resumes(pref
     record = manifest["stages"]["stage_1"]
     assert record["status"] == "failed" and record["state"] == "TimedOut", record
     reason = record["error"]
-    assert "\n" not in reason and "orchestration.stage_timeout_s.stage_1" in reason and "20 s" in reason, reason
+    assert "\n" not in reason and "orchestration.stage_timeout_s.stage_1" in reason and "6 s" in reason and " at step " in reason, reason
     assert "stage_1" in first.stderr and "orchestration.stage_timeout_s.stage_1" in first.stderr, first.stderr[-2000:]
     # nothing of the stopped stage looks finished: no report, no maps, no stage record; nothing after it ran
     assert not (out / "stage_1" / "stage_1.json").exists() and not (out / "stage_1" / "maps.pt").exists()
     assert not (out / ".castex" / "stages" / "stage_1.json").exists()
     assert not any(n in manifest["stages"] for n in ("stage_2", "export")), list(manifest["stages"])
     ckpts = sorted(int(p.stem.split("_")[1]) for p in (out / "stage_1" / "checkpoints").glob("step_*.json"))
-    assert ckpts and 1 <= ckpts[-1] < 150, ckpts
+    assert ckpts and 1 <= ckpts[-1] < 300, ckpts
 
     again = texture(prefect_server, spot_obj, out, tiny_cache, steps + ["orchestration.stage_timeout_s.stage_1=3000"])
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
