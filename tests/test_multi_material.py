@@ -238,7 +238,8 @@ def test_decimation_keeps_each_faces_material(spot3_glb, capsys):
     # each face lies on its own material's part of the input surface: its centroid's nearest input face
     groups, dist = _groups_of(norm, spot3_glb)
     agree = float((_slot_to_group(norm, spot3_glb)[norm.face_materials] == groups).mean())
-    assert agree > 0.97, agree  # measured 97.9 % (99.8 % before seams and hard edges were kept fixed)
+    # measured 100 % (97.9 % while the seam-keeping collapse used optimal placement; 99.8 % before it)
+    assert agree > 0.995, agree
     # the material borders were kept fixed: no crack (spot is closed: no boundary edge after welding)
     assert topology_stats(loaded.positions, loaded.faces)["boundary_edges"] == 0
     assert topology_stats(norm.positions, norm.faces)["boundary_edges"] == 0

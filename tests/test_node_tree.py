@@ -147,9 +147,41 @@ def test_an_obj_without_objects_stays_one_node_named_by_the_template(tmp_path):
     assert [ln for ln in out["obj"].read_text().splitlines() if ln.startswith("o ")] == ["o plain"]
 
 
-@pytest.mark.xfail(strict=True, reason="merge of the node tree with the seam-preserving decimation (#21): a few "
-                   "decimated corners of node A come out at z = -0.861, the sheet's normalized frame, not the input's; "
-                   "each branch alone passes")
+def _sheet_z(x: np.ndarray) -> np.ndarray:
+    """The height of :func:`gltf_corpus.grid`'s sheet over ``x``."""
+    return 0.1 * np.sin(np.pi * (x + 0.5))
+
+
+@pytest.mark.parametrize("order", ["file", "shuffled"])
+def test_decimating_a_two_node_surface_keeps_every_vertex_on_its_nodes_sheet(order):
+    """Known answer: two copies of the curved 8×8 sheet (node 0 at z = 0.1 sin(π(x + ½)), node 1 the same + 2),
+    with UVs and the file's normals, decimated 256 → 64 faces (the split, seam-keeping path): every vertex is on
+    the sheet in the input's frame (measured 1.5e-16) and every face's node source holds the faces of its own
+    sheet. MeshLab's optimal placement put the last interior vertex of each sheet 0.96 below it (z = -0.861, and
+    node 1's at 1.139: the regression of the merged #21 branches), for the file's vertex order."""
+    from castex.config import MeshConfig
+    from castex.mesh import MeshData
+    from castex.mesh.process import preprocess_mesh
+
+    g = gltf_corpus.grid(8)
+    n = len(g["positions"])
+    pos = np.concatenate([g["positions"], g["positions"] + [0.0, 0.0, 2.0]])
+    faces = np.concatenate([g["faces"], g["faces"] + n])
+    uvs, normals = np.concatenate([g["uvs"]] * 2), np.concatenate([g["normals"]] * 2)
+    sources = np.repeat([0, 1], len(g["faces"]))
+    if order == "shuffled":  # the collapse order (and so the old code's failure) depends on the input's order
+        rng = np.random.default_rng(7)
+        vp, fp = rng.permutation(len(pos)), rng.permutation(len(faces))
+        pos, uvs, normals, faces, sources = pos[vp], uvs[vp], normals[vp], np.argsort(vp)[faces[fp]], sources[fp]
+    mesh = MeshData(positions=pos, faces=faces, uvs=uvs, normals=normals, face_sources=sources)
+    out, rep = preprocess_mesh(mesh, MeshConfig(decimate_to=64, merge_close_vertices=False))
+    assert out.num_faces == rep["steps"]["decimate"]["faces_after"] and 48 <= out.num_faces <= 64
+    world = out.original_positions()
+    for s in (0, 1):
+        corner = world[out.faces[out.face_sources == s]].reshape(-1, 3)
+        assert len(corner) and np.abs(corner[:, 2] - 2.0 * s - _sheet_z(corner[:, 0])).max() < 1e-9, s
+
+
 def test_decimated_instances_keep_their_nodes_and_come_apart_with_the_warning(tmp_path):
     """Decimation keeps no face map: each new face takes the node of the nearest old face, so both nodes keep
     their part of the surface (sheet A at z ∈ [0, 0.1], B moved +2 in z), no longer one shared mesh (warned)."""
@@ -179,8 +211,9 @@ def test_decimated_instances_keep_their_nodes_and_come_apart_with_the_warning(tm
     corners = _world_corners(written["glb"])
     assert sum(len(c) for c in corners.values()) // 3 <= 64 + 8  # decimated (256 faces in)
     for name, z0 in (("A", 0.0), ("B", 2.0)):
-        z = corners[name][:, 2]
-        # quadric collapse places vertices up to ~4e-4 off the curved sheet (measured); the sheets are 2 apart
-        assert len(z) and z.min() > z0 - 0.01 and z.max() < z0 + 0.11, (name, z.min(), z.max())
+        # every corner on its own node's sheet z = z0 + 0.1 sin(π(x + ½)): the decimation keeps input vertices
+        # (measured 1.5e-16 before the GLB's float32; was 0.96 off with MeshLab's optimal placement)
+        c = corners[name]
+        assert len(c) and np.abs(c[:, 2] - z0 - _sheet_z(c[:, 0])).max() < 1e-6, name
     notes = [w for w in json.loads((run / "out" / "export.json").read_text())["warnings"] if w.startswith("node")]
     assert len(notes) == 1 and "no longer shared by node(s) 'B'" in notes[0]

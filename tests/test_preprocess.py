@@ -105,11 +105,13 @@ def test_decimation_to_a_face_budget(spot_obj):
     spot, rep_s = preprocess_mesh(load_mesh(spot_obj), MeshConfig(decimate_to=2000))
     assert spot.num_faces <= 2000 and spot.uvs is not None and rep_s["steps"]["decimate"]["uvs_kept"]
     assert np.isfinite(spot.uvs).all() and not rep_s["vertex_order_kept"]
-    # texture-aware collapse keeps the layout: no overlap, nearly the same coverage, same topology
+    # texture-aware collapse keeps the layout: (nearly) no overlap, nearly the same coverage, same topology.
+    # Measured overlap 2.3e-5 of the covered texels (a few texels; MeshLab's collapse does not test UV folds).
+    # The earlier optimal placement happened to give 0 here but 1.1 % at 800 faces, where this one gives 0.14 %.
     from castex.mesh.unwrap import uv_stats
 
     before, after = uv_stats(load_mesh(spot_obj).uvs, load_mesh(spot_obj).faces), uv_stats(spot.uvs, spot.faces)
-    assert after["overlap"] == 0.0 and abs(after["coverage"] - before["coverage"]) < 0.03
+    assert after["overlap"] < 1e-4 and abs(after["coverage"] - before["coverage"]) < 0.03
     assert topology_stats(spot.positions, spot.faces)["genus"] == 0
 
 

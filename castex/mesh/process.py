@@ -487,12 +487,13 @@ def _decimate_split(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray, normals: 
 
     The mesh is decimated *split*: vertices are one per distinct (position, UV, normal), so every UV
     seam and every hard edge is a mesh boundary, and MeshLab's ``preserveboundary`` never moves or
-    collapses a boundary vertex (the with-texture variant's boundary handling; ``boundaryweight``
-    high keeps the boundary's neighbours from sliding along it). Both sides of a seam or hard edge
-    therefore keep bit-identical positions and the surface does not crack. Each vertex carries its
-    input index through MeshLab (vertex quality), so boundary vertices keep the file's normal exactly;
-    interior vertices (moved by the collapse) get the angle-weighted normal of their own patch's faces,
-    which on a flat-shaded face is the face normal. → (positions, faces, uvs, normals).
+    collapses a boundary vertex (the with-texture variant's boundary handling). Both sides of a seam or
+    hard edge therefore keep bit-identical positions and the surface does not crack. A collapse keeps
+    one of its two vertices where it was (no optimal placement), so every output vertex is an input
+    vertex and lies on the input surface. Each vertex carries its input index through MeshLab (vertex
+    quality), so a vertex still where its index was keeps the file's normal exactly; any other gets
+    the angle-weighted normal of its own patch's faces, which on a flat-shaded face is the face
+    normal. → (positions, faces, uvs, normals).
     """
     import pymeshlab
 
@@ -504,8 +505,16 @@ def _decimate_split(pos: np.ndarray, fac: np.ndarray, uvs: np.ndarray, normals: 
                                v_tex_coords_matrix=uvs[first],
                                v_scalar_array=np.arange(len(first), dtype=np.float64)))
     ms.compute_texcoord_transfer_vertex_to_wedge()  # sets the wedge texture index the collapse needs
+    # optimalplacement off: each collapse keeps one of its edge's two vertices, so every vertex stays an input
+    # vertex, on the input surface. With it on, the 5-D (position + UV) quadric of a patch whose boundary is all
+    # pinned can be near-singular and its minimum far off the surface: an 8×8 curved sheet decimated to a single
+    # interior vertex put it 0.96 off (a third of the bbox diagonal; which vertex depends on the input order).
+    # The default boundaryweight (1) with it: preserveboundary already pins the seams and hard edges; measured
+    # on the sheets, the box and Bob, the input-to-output Hausdorff distance is as low as or lower than
+    # with optimal placement and weight 1000 (NOTE-nodes3 lists the numbers).
     ms.meshing_decimation_quadric_edge_collapse_with_texture(targetfacenum=int(target), preservenormal=True,
-                                                             preserveboundary=True, boundaryweight=1000.0)
+                                                             preserveboundary=True, boundaryweight=1.0,
+                                                             optimalplacement=False)
     ms.meshing_remove_unreferenced_vertices()
     m = ms.current_mesh()
     p = m.vertex_matrix().astype(np.float64)
