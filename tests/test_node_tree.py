@@ -99,6 +99,10 @@ def test_node_names_are_verbatim_unless_blender_would_refuse_them(tmp_path):
     assert cut != long and len(cut.encode()) <= 63 and cut.startswith("Ä" * 28)
     (note,) = [w for w in out["report"]["warnings"] if w.startswith("node tree")]
     assert "mesh name 'bad\\tmesh' exported as 'bad_mesh'" in note and f"node name {long!r}" in note
+    # export.json names what was written: the GLB's nodes and meshes, the OBJ's `o` lines (not castex's templates)
+    assert out["report"]["names"] == {"nodes": ["Wheel.001 ü", cut], "meshes": ["bad_mesh", "ok"],
+                                      "objects": ["Wheel.001 ü", long]}
+    assert [ln[2:] for ln in out["obj"].read_text().splitlines() if ln.startswith("o ")] == ["Wheel.001 ü", long]
 
 
 @pytest.mark.parametrize("det_sign", [1.0, -1.0])
@@ -145,6 +149,7 @@ def test_an_obj_without_objects_stays_one_node_named_by_the_template(tmp_path):
     doc = pygltflib.GLTF2().load(str(out["glb"]))
     assert [n.name for n in doc.nodes] == ["plain"] and [m.name for m in doc.meshes] == ["SM_plain"]
     assert [ln for ln in out["obj"].read_text().splitlines() if ln.startswith("o ")] == ["o plain"]
+    assert out["report"]["names"] == {"nodes": ["plain"], "meshes": ["SM_plain"], "objects": ["plain"]}
 
 
 def _sheet_z(x: np.ndarray) -> np.ndarray:

@@ -44,6 +44,9 @@ class ExportContext:
     profile: Any  # castex.export.profiles.ExportProfile
     metadata: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)  # what an exporter could not keep (export.json, the log)
+    # the node / mesh / OBJ object names each exporter actually wrote (export.json ``names``): the input's tree's
+    # where it has one, else the ``export.names`` templates
+    written_names: dict[str, list[str | None]] = field(default_factory=dict)
     _geometry: dict[str, "np.ndarray"] | None = field(default=None, repr=False)
     _files: dict[str, Path] | None = field(default=None, repr=False)
 

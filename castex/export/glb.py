@@ -557,4 +557,9 @@ def export_glb(ctx) -> dict[str, Path]:
         ctx.warnings.append(warning)
     data = build_glb(ctx.geometry, textures, ctx.names,
                      face_materials=ctx.mesh.face_materials, metadata=ctx.metadata, params=params, layout=layout)
+    if layout is None:
+        ctx.written_names.update(nodes=[ctx.names.node], meshes=[ctx.names.mesh])
+    else:  # a nameless input node or mesh stays nameless (None)
+        ctx.written_names.update(nodes=[n.get("name") for n in layout["nodes"]],
+                                 meshes=[m.get("name") for m in layout["meshes"]])
     return {"glb": write_bytes_atomic(path, data)}

@@ -144,6 +144,7 @@ def export_obj(ctx) -> dict[str, Path]:
             path = files[ctx.names.key(file_key, slot) + ("_exr" if exr else "")]
             keys[key] = path.relative_to(ctx.out_dir).as_posix()
         materials.append((ctx.names.material(slot), keys, constants))
+    objects = obj_objects(ctx.mesh, len(ctx.geometry["faces"]))  # the input's o/g objects
+    ctx.written_names["objects"] = [ctx.names.node] if objects is None else [name for name, _ in objects]
     return write_obj(Path(ctx.out_dir) / "asset.obj", ctx.geometry, materials, object_name=ctx.names.node,
-                     face_materials=ctx.mesh.face_materials,
-                     objects=obj_objects(ctx.mesh, len(ctx.geometry["faces"])))  # the input's o/g objects
+                     face_materials=ctx.mesh.face_materials, objects=objects)

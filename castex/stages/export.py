@@ -203,7 +203,7 @@ def run(uv_mesh: Path, maps: Path, cfg: ExportConfig, out_dir: Path, *, metadata
     finish_stage(report_path, "export", {"uv_mesh": uv_mesh, "maps": maps}, outputs, started,
                  {"metadata": extras, **info, "vertices": mesh.num_vertices, "faces": mesh.num_faces,
                   "asset_id": names.asset_id, "profile": profile.name, "normal_convention": profile.normal_convention,
-                  "names": {"node": names.node, "mesh": names.mesh}, "materials": materials,
+                  "names": dict(ctx.written_names), "materials": materials,
                   "warnings": [*names.warnings, *ctx.warnings], "timings_s": timings}, config=cfg)
     return {**outputs, "report": report_path}
 
