@@ -203,6 +203,21 @@ def second_uv_set(folder: Path) -> Path:
     return d.save(folder / "second_uv.glb")
 
 
+def transform_texcoord(folder: Path) -> Path:
+    """A base-colour texture whose textureInfo names TEXCOORD_0 (no texCoord) but whose KHR_texture_transform names
+    TEXCOORD_1 (``texCoord: 1``, which overrides it, per the extension's spec): it is sampled with set 1."""
+    d = _Doc()
+    t = d.texture(_image(16, 16, 3, 6), "decal")
+    geo = grid()
+    uv1 = geo["uvs"][:, ::-1] * 0.5 + 0.25  # glTF convention as stored; a different layout than TEXCOORD_0
+    tt = {"KHR_texture_transform": {"offset": [0.1, 0.2], "rotation": 0.25, "scale": [1.5, 0.75], "texCoord": 1}}
+    m = d.material(name="Decal", pbrMetallicRoughness=_pbr(baseColorTexture=_tex(t, extensions=tt),
+                                                          metallicFactor=0.0))
+    d.doc.extensionsUsed = ["KHR_texture_transform"]
+    d.node("Sheet", d.mesh(geo, m, "SheetMesh", extra={"TEXCOORD_1": (uv1, "VEC2")}))
+    return d.save(folder / "transform_texcoord.glb")
+
+
 def vertex_colours(folder: Path) -> Path:
     d = _Doc()
     geo = cube()
@@ -353,5 +368,5 @@ CASES = {
     "texture_transform": texture_transform, "second_uv": second_uv_set, "vertex_colours": vertex_colours,
     "instancing": instancing, "parent_child": parent_child, "alpha_mask": alpha_mask, "emissive": emissive,
     "double_sided_open": double_sided_open, "obj_smoothing_kd": obj_smoothing_kd, "obj_textured": obj_textured,
-    "matrix_mirror": matrix_mirror, "obj_groups": obj_groups,
+    "matrix_mirror": matrix_mirror, "obj_groups": obj_groups, "transform_texcoord": transform_texcoord,
 }

@@ -126,10 +126,11 @@ def _gltf_attributes(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-@pytest.mark.parametrize("case", ["second_uv", "vertex_colours"])
+@pytest.mark.parametrize("case", ["second_uv", "vertex_colours", "transform_texcoord"])
 def test_identity_keeps_every_uv_set_colour_and_texcoord(corpus, case):
     """TEXCOORD_0, TEXCOORD_1 and COLOR_0 come back as the input stored them (float32 exact, as vertex rows), and
-    each textureInfo names the set it named (texCoord 1 for the second-UV case)."""
+    each textureInfo names the set it named (texCoord 1 for the second-UV case; for transform_texcoord the
+    textureInfo names none and its KHR_texture_transform names 1, in both)."""
     import pygltflib
 
     a, b = (_gltf_attributes(p) for p in (corpus[case]["input"], corpus[case]["glb"]))
@@ -142,6 +143,9 @@ def test_identity_keeps_every_uv_set_colour_and_texcoord(corpus, case):
     tex = [(d.materials[0].pbrMetallicRoughness.baseColorTexture or pygltflib.TextureInfo()).texCoord or 0
            for d in docs]
     assert tex[1] == tex[0] == (1 if case == "second_uv" else 0)
+    if case == "transform_texcoord":
+        ext = [d.materials[0].pbrMetallicRoughness.baseColorTexture.extensions["KHR_texture_transform"] for d in docs]
+        assert ext[1] == ext[0] and ext[0]["texCoord"] == 1
     if case == "vertex_colours":  # the material has no base-colour texture and stays so (factor only)
         assert docs[1].materials[0].pbrMetallicRoughness.baseColorTexture is None
 

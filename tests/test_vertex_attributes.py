@@ -175,3 +175,40 @@ def test_refine_training_albedo_on_a_second_uv_set_or_vertex_colours(tmp_path, c
     else:
         assert (b["COLOR_0"][:, :3] == 1.0).all()
         np.testing.assert_allclose(b["COLOR_0"][ob, 3], a["COLOR_0"][oa, 3], rtol=0, atol=1e-7)
+
+
+def test_khr_texture_transform_texcoord_selects_the_uv_set_and_comes_back(tmp_path):
+    """KHR_texture_transform's own ``texCoord`` overrides the textureInfo's (the extension's spec): a base colour
+    whose textureInfo names set 0 but whose transform names set 1 is trained on TEXCOORD_1 through the transform
+    (the loader's UVs are the transform of set 1, not of set 0), nothing is warned, and the identity export writes
+    the textureInfo and the extension as they came (the textureInfo without texCoord, the extension with 1)."""
+    import pygltflib
+
+    from castex.mesh.load import load_mesh
+    from castex.mesh.material_params import apply_uv_transform
+    from castex.stages import export
+    from test_roundtrip_corpus import _gltf_attributes
+
+    src = gltf_corpus.transform_texcoord(tmp_path)
+    loaded = load_mesh(src)
+    assert loaded.meta["warnings"] == [] and loaded.meta["material_params"][0]["uv_set"] == 1
+    attrs = _gltf_attributes(src)
+    t = {"offset": [0.1, 0.2], "rotation": 0.25, "scale": [1.5, 0.75]}
+    on = {k: apply_uv_transform(np.stack([attrs[k][:, 0], 1.0 - attrs[k][:, 1]], 1).astype(np.float64), t)
+          for k in ("TEXCOORD_0", "TEXCOORD_1")}  # OBJ convention, as castex holds UVs
+    order = [np.lexsort(x.T[::-1]) for x in (loaded.positions, attrs["POSITION"].astype(np.float64))]
+    np.testing.assert_allclose(loaded.uvs[order[0]], on["TEXCOORD_1"][order[1]], rtol=0, atol=1e-6)
+    assert np.abs(loaded.uvs[order[0]] - on["TEXCOORD_0"][order[1]]).max() > 0.1  # the sets differ: a real choice
+
+    cfg, mesh_path, mesh, imported = _pipeline(src, tmp_path / "run")
+    ecfg = cfg.export.model_copy(update={"contact_sheet": False, "turntable": False})
+    out = export.run(mesh_path, imported["maps"], ecfg, tmp_path / "out", metadata={})
+    refs = [pygltflib.GLTF2().load(str(p)).materials[0].pbrMetallicRoughness.baseColorTexture for p in (src, out["glb"])]
+    assert [(r.texCoord or 0, r.extensions["KHR_texture_transform"]) for r in refs] == [
+        (0, {"offset": [0.1, 0.2], "rotation": 0.25, "scale": [1.5, 0.75], "texCoord": 1})] * 2
+    b = _gltf_attributes(out["glb"])
+    ob = np.lexsort(b["POSITION"].T[::-1])
+    for key in ("TEXCOORD_0", "TEXCOORD_1"):
+        np.testing.assert_allclose(b[key][ob], attrs[key][order[1]], rtol=0, atol=1e-6, err_msg=key)
+    np.testing.assert_allclose(load_mesh(out["glb"]).uvs[np.lexsort(load_mesh(out["glb"]).positions.T[::-1])],
+                               loaded.uvs[order[0]], rtol=0, atol=1e-6)  # and it trains on the same UVs again

@@ -381,12 +381,20 @@ def _kept_material(p: dict[str, Any], textures: dict[str, bytes], first: int, na
                                                          ("rotation", transform["rotation"]),
                                                          ("scale", transform["scale"]))}} if transform else None)
 
+    overridden = p.get("transform_tex_coords") or {}  # slots whose file transform had its own texCoord
+
     def ref(slot: str, **extra) -> dict[str, Any]:
         r: dict[str, Any] = {"index": index[slot], **extra}
-        if tex_coord := int((p.get("_written_tex_coords") or {}).get(slot, 0)):  # the UV set it lives on
-            r["texCoord"] = tex_coord
+        tex_coord = int((p.get("_written_tex_coords") or {}).get(slot, 0))  # the UV set it lives on
+        # where the file named the set in KHR_texture_transform's texCoord (it overrides the textureInfo's), it
+        # is named there again and the textureInfo's stays the file's (what a viewer without the extension reads)
+        info = int((p.get("info_tex_coords") or {}).get(slot, tex_coord)) if ext and slot in overridden else tex_coord
+        if info:
+            r["texCoord"] = info
         if ext:
             r["extensions"] = json.loads(json.dumps(ext))
+            if slot in overridden:
+                r["extensions"]["KHR_texture_transform"]["texCoord"] = tex_coord
         return r
 
     pbr: dict[str, Any] = {"baseColorFactor": [float(x) for x in p["base_color_factor"]],

@@ -586,22 +586,28 @@ def _gltf_material_params(path: Path, names: list[str]) -> tuple[list[dict[str, 
             p["normal_scale"] = _number(refs["normal"].get("scale"), 1.0)
         if "occlusion" in refs:
             p["occlusion_strength"] = _number(refs["occlusion"].get("strength"), 1.0)
+        transforms = {k: (r.get("extensions") or {}).get("KHR_texture_transform") for k, r in refs.items()}
+        transforms = {k: t for k, t in transforms.items() if isinstance(t, dict)}
         sets = {k: int(_number(r.get("texCoord"), 0)) for k, r in refs.items()}
+        # the extension's own texCoord overrides the textureInfo's (KHR_texture_transform spec): it names the set
+        # the texture is sampled with. Both are written back as they came (castex.export.glb._kept_material).
+        overrides = {k: int(_number(t["texCoord"], 0)) for k, t in transforms.items() if "texCoord" in t}
+        if overrides:
+            p["info_tex_coords"], p["transform_tex_coords"] = dict(sets), overrides
+            sets.update(overrides)
         p["tex_coords"], p["uv_set"] = sets, train_uv_set({"tex_coords": sets})
         if len(set(sets.values())) > 1:  # castex trains one UV set per material
             ignored.append(f"material {name!r}: its textures use UV sets {sorted(set(sets.values()))}; castex trains "
                            f"on TEXCOORD_{p['uv_set']} (a trained map is written on it, untrained ones keep theirs)")
-        transforms = {k: (r.get("extensions") or {}).get("KHR_texture_transform") for k, r in refs.items()}
-        transforms = {k: t for k, t in transforms.items() if isinstance(t, dict)}
         if transforms:
             first = transforms.get("base_color", next(iter(transforms.values())))
             t = {"offset": _numbers(first.get("offset"), [0.0, 0.0]), "rotation": _number(first.get("rotation"), 0.0),
                  "scale": _numbers(first.get("scale"), [1.0, 1.0])}
-            if len(transforms) < len(refs) or any(x != first for x in transforms.values()):
+            shape = ("offset", "rotation", "scale")  # a differing texCoord is the UV-set warning's above
+            if len(transforms) < len(refs) or any({k: x.get(k) for k in shape} != {k: first.get(k) for k in shape}
+                                                  for x in transforms.values()):
                 ignored.append(f"material {name!r}: KHR_texture_transform differs between its textures (the "
                                f"{next(k for k, x in transforms.items() if x is first)} texture's is used for all)")
-            if "texCoord" in first:
-                ignored.append(f"material {name!r}: KHR_texture_transform texCoord override")
             p["texture_transform"] = t
         for ext_name in sorted((mat.get("extensions") or {})):
             ignored.append(f"material {name!r}: {ext_name} ignored")
