@@ -247,6 +247,18 @@ def parent_child(folder: Path) -> Path:
     return d.save(folder / "parent_child.glb")
 
 
+def world_node(folder: Path) -> Path:
+    """A node literally named ``world`` (trimesh's base frame: trimesh renames it ``world_2`` here) sharing its mesh
+    with a sibling, both under a scaled parent, as some exporters write a scene's top node."""
+    d = _Doc()
+    m = d.material(name="Box", pbrMetallicRoughness=_pbr(baseColorFactor=[0.7, 0.3, 0.2, 1.0], metallicFactor=0.0))
+    mesh = d.mesh(cube(), m, "BoxMesh")
+    a = d.node("world", mesh, root=False, translation=[1.0, 0.0, 0.0])
+    b = d.node("Other", mesh, root=False, translation=[-1.0, 0.0, 0.0], rotation=[0.0, 0.7071068, 0.0, 0.7071068])
+    d.node("Root", None, children=[a, b], scale=[2.0, 2.0, 2.0])
+    return d.save(folder / "world_node.glb")
+
+
 def matrix_mirror(folder: Path) -> Path:
     """A mesh of two primitives (two materials) used by a node given as a ``matrix`` (rotation, non-uniform scale,
     translation) and by a mirrored node (negative scale: its winding flips), under an empty parent."""
@@ -369,4 +381,5 @@ CASES = {
     "instancing": instancing, "parent_child": parent_child, "alpha_mask": alpha_mask, "emissive": emissive,
     "double_sided_open": double_sided_open, "obj_smoothing_kd": obj_smoothing_kd, "obj_textured": obj_textured,
     "matrix_mirror": matrix_mirror, "obj_groups": obj_groups, "transform_texcoord": transform_texcoord,
+    "world_node": world_node,
 }

@@ -50,10 +50,12 @@ def gltf_scene_tree(doc: dict[str, Any], parts: list[dict[str, Any]], parents: d
 
     ``parts``: the loader's parts, in concatenation order, each with trimesh's node name (``name``), geometry name
     (``geometry``), world ``transform`` and ``positions``; ``parents``: trimesh's graph child → parent (a mesh of
-    several primitives is one child frame per primitive under the node's frame). trimesh names frames and
-    geometries with :func:`trimesh.util.unique_name` in file order; the same calls here map its names back to glTF
-    indices, and every match is checked (node has that mesh, vertex count, world matrix), so a mismatch drops the
-    tree with a warning instead of writing a wrong one. → (tree, source per part, warnings); (None, None, [why])
+    several primitives is one child frame per primitive under the node's frame). trimesh names geometries with
+    :func:`trimesh.util.unique_name` in file order; the same calls here map its names back to glTF primitives
+    (checked: vertex count, mode). The node is found in the file's JSON: a scene node using that mesh whose world
+    matrix is trimesh's placement of the part (trimesh's frame names, which it changes for a node called
+    ``world``, only break ties). A part no node matches drops the tree with a warning instead of writing a wrong
+    one. → (tree, source per part, warnings); (None, None, [why])
     when the tree cannot be kept.
     """
     from trimesh.util import unique_name
@@ -97,25 +99,26 @@ def gltf_scene_tree(doc: dict[str, Any], parts: list[dict[str, Any]], parents: d
         mesh_prim = geometry_index.get(p["geometry"])
         if mesh_prim is None:
             return fail(f"geometry {p['geometry']!r} matches no glTF primitive")
-        # the node's own frame, or (a mesh of several primitives) the primitive's frame under it
-        candidates = [name_index.get(frame), name_index.get(parents.get(frame, ""))]
-        node = next((c for c in candidates if c is not None and nodes[c].get("mesh") == mesh_prim[0]), None)
-        if node is None or node not in world:
-            return fail(f"trimesh frame {frame!r} matches no node of the scene using mesh {mesh_prim[0]}")
         prim = (meshes[mesh_prim[0]].get("primitives") or [])[mesh_prim[1]]
         acc = (prim.get("attributes") or {}).get("POSITION")
         count = accessors[acc].get("count") if isinstance(acc, int) and acc < len(accessors) else None
         if count != len(p["positions"]) or prim.get("mode", 4) not in _TRIANGLE_MODES:
             return fail(f"mesh {mesh_prim[0]} primitive {mesh_prim[1]} does not match what was read")
-        # trimesh's matrix is what the surface was placed by (it normalizes a quaternion the file stored in
-        # float32): the export maps back by the same one; the file's own TRS must agree with it
+        # the node: one of the scene's nodes using this mesh whose world matrix (from the file's JSON) is the one
+        # trimesh placed the part by, not yet taken. trimesh's matrix is what the surface was placed by (it
+        # normalizes a quaternion the file stored in float32): the export maps back by the same one. Frame names
+        # only break a tie: trimesh renames some nodes (one called `world`, its base frame), so a name can miss.
         transform = np.asarray(p["transform"], dtype=np.float64)
-        if not np.allclose(world[node], transform, rtol=1e-6, atol=1e-6 * max(1.0, float(np.abs(transform).max()))):
-            return fail(f"node {node}'s world matrix differs from trimesh's")
-        key = (node, *mesh_prim)
-        found = [k for k, s in enumerate(sources) if (s["node"], s["mesh"], s["primitive"]) == key]
-        if found:  # trimesh gives one part per (node, primitive): two would be a mapping error
-            return fail(f"node {node} primitive {mesh_prim[1]} read twice")
+        tol = 1e-6 * max(1.0, float(np.abs(transform).max()))
+        taken = {(s["node"], s["mesh"], s["primitive"]) for s in sources}
+        matches = [i for i in sorted(world) if nodes[i].get("mesh") == mesh_prim[0] and (i, *mesh_prim) not in taken
+                   and np.allclose(world[i], transform, rtol=1e-6, atol=tol)]
+        # the node's own frame, or (a mesh of several primitives) the primitive's frame under it
+        named = [name_index.get(frame), name_index.get(parents.get(frame, ""))]
+        node = next((c for c in named if c in matches), matches[0] if matches else None)
+        if node is None:
+            return fail(f"trimesh frame {frame!r} matches no node of the scene using mesh {mesh_prim[0]} "
+                        "placed where trimesh placed it")
         sources.append({"node": node, "mesh": mesh_prim[0], "primitive": mesh_prim[1],
                         "world": transform.tolist()})
         part_source.append(len(sources) - 1)
