@@ -303,8 +303,9 @@ def _hard_edge_length(pos: np.ndarray, faces: np.ndarray, limit_deg: float = 1.0
 @pytest.mark.parametrize("with_normals", [True, False])
 def test_textured_decimation_never_merges_across_hard_edges(with_normals):
     """Known answer: the 768-face flat box with UVs continuous across its edges, decimated to 200 faces, is still
-    the box: every corner normal within 1° of its face's (measured 3e-4°; before, MeshLab's welded texture-aware
-    collapse gave 7.7°), every vertex on the surface, the hard edges exactly the box's 12 edges (total length 12),
+    the box: every corner normal within 1° of its face's (measured 0°, every vertex being an input vertex; 3e-4°
+    with MeshLab's optimal placement; before, MeshLab's welded texture-aware collapse gave 7.7°), every vertex on
+    the surface, the hard edges exactly the box's 12 edges (total length 12),
     and the UVs still the linear function of position. Without normals in the file the 30° angle finds the same
     hard edges before decimating."""
     mesh = _tessellated_box_with_continuous_uvs(with_normals)
@@ -317,7 +318,7 @@ def test_textured_decimation_never_merges_across_hard_edges(with_normals):
     assert np.abs(np.abs(world).max(axis=1) - 0.5).max() < 1e-6
     length, off_edge = _hard_edge_length(world, out.faces)
     assert length == pytest.approx(12.0, abs=1e-6) and off_edge < 1e-6
-    assert np.abs(out.uvs - _box_uv(world)).max() < 2e-3  # measured 3.8e-4
+    assert np.abs(out.uvs - _box_uv(world)).max() < 1e-6  # measured 2.4e-8 (3.8e-4 with optimal placement)
 
 
 def test_refine_of_a_castex_asset_keeps_its_id(tmp_path):
