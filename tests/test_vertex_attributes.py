@@ -200,7 +200,7 @@ def test_khr_texture_transform_texcoord_selects_the_uv_set_and_comes_back(tmp_pa
     np.testing.assert_allclose(loaded.uvs[order[0]], on["TEXCOORD_1"][order[1]], rtol=0, atol=1e-6)
     assert np.abs(loaded.uvs[order[0]] - on["TEXCOORD_0"][order[1]]).max() > 0.1  # the sets differ: a real choice
 
-    cfg, mesh_path, mesh, imported = _pipeline(src, tmp_path / "run")
+    cfg, mesh_path, _, imported = _pipeline(src, tmp_path / "run")
     ecfg = cfg.export.model_copy(update={"contact_sheet": False, "turntable": False})
     out = export.run(mesh_path, imported["maps"], ecfg, tmp_path / "out", metadata={})
     refs = [pygltflib.GLTF2().load(str(p)).materials[0].pbrMetallicRoughness.baseColorTexture for p in (src, out["glb"])]
