@@ -203,6 +203,21 @@ def second_uv_set(folder: Path) -> Path:
     return d.save(folder / "second_uv.glb")
 
 
+def transform_texcoord(folder: Path) -> Path:
+    """A base-colour texture whose textureInfo names TEXCOORD_0 (no texCoord) but whose KHR_texture_transform names
+    TEXCOORD_1 (``texCoord: 1``, which overrides it, per the extension's spec): it is sampled with set 1."""
+    d = _Doc()
+    t = d.texture(_image(16, 16, 3, 6), "decal")
+    geo = grid()
+    uv1 = geo["uvs"][:, ::-1] * 0.5 + 0.25  # glTF convention as stored; a different layout than TEXCOORD_0
+    tt = {"KHR_texture_transform": {"offset": [0.1, 0.2], "rotation": 0.25, "scale": [1.5, 0.75], "texCoord": 1}}
+    m = d.material(name="Decal", pbrMetallicRoughness=_pbr(baseColorTexture=_tex(t, extensions=tt),
+                                                          metallicFactor=0.0))
+    d.doc.extensionsUsed = ["KHR_texture_transform"]
+    d.node("Sheet", d.mesh(geo, m, "SheetMesh", extra={"TEXCOORD_1": (uv1, "VEC2")}))
+    return d.save(folder / "transform_texcoord.glb")
+
+
 def vertex_colours(folder: Path) -> Path:
     d = _Doc()
     geo = cube()
@@ -230,6 +245,18 @@ def parent_child(folder: Path) -> Path:
                    rotation=[0.0, 0.0, 0.3826834, 0.9238795])
     d.node("Car", children=[child], translation=[2.0, 0.0, 0.0])
     return d.save(folder / "parent_child.glb")
+
+
+def world_node(folder: Path) -> Path:
+    """A node literally named ``world`` (trimesh's base frame: trimesh renames it ``world_2`` here) sharing its mesh
+    with a sibling, both under a scaled parent, as some exporters write a scene's top node."""
+    d = _Doc()
+    m = d.material(name="Box", pbrMetallicRoughness=_pbr(baseColorFactor=[0.7, 0.3, 0.2, 1.0], metallicFactor=0.0))
+    mesh = d.mesh(cube(), m, "BoxMesh")
+    a = d.node("world", mesh, root=False, translation=[1.0, 0.0, 0.0])
+    b = d.node("Other", mesh, root=False, translation=[-1.0, 0.0, 0.0], rotation=[0.0, 0.7071068, 0.0, 0.7071068])
+    d.node("Root", None, children=[a, b], scale=[2.0, 2.0, 2.0])
+    return d.save(folder / "world_node.glb")
 
 
 def matrix_mirror(folder: Path) -> Path:
@@ -353,5 +380,6 @@ CASES = {
     "texture_transform": texture_transform, "second_uv": second_uv_set, "vertex_colours": vertex_colours,
     "instancing": instancing, "parent_child": parent_child, "alpha_mask": alpha_mask, "emissive": emissive,
     "double_sided_open": double_sided_open, "obj_smoothing_kd": obj_smoothing_kd, "obj_textured": obj_textured,
-    "matrix_mirror": matrix_mirror, "obj_groups": obj_groups,
+    "matrix_mirror": matrix_mirror, "obj_groups": obj_groups, "transform_texcoord": transform_texcoord,
+    "world_node": world_node,
 }
