@@ -26,4 +26,5 @@ deployments:
       resume: true
     work_pool:
       name: castex-pool
-      job_variables: {}
+      job_variables:
+        command: python -m castex_flows.guard  # needs castex installed on the worker (docs/prefect.md)

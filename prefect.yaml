@@ -13,6 +13,9 @@
 # evaluate-library's ground truth is a run-time parameter, not deploy-time:
 #   prefect deployment run evaluate_library/evaluate-library -p reference=/path/to/gt_glbs
 # Code from git instead of a checkout on the worker: prefect.git.yaml (a git_clone pull step).
+# Every deployment's flow run starts as `python -m castex_flows.guard` (job_variables.command), which runs
+# Prefect's engine (`python -m prefect.engine`) as its own child: a SIGTERM to the worker then still ends
+# the run at a step boundary with a checkpoint, a manifest and a final state (docs/prefect.md).
 name: castex
 prefect-version: 3.9.4
 
@@ -41,7 +44,8 @@ deployments:
         active: true
     work_pool:
       name: castex-pool
-      job_variables: {}
+      job_variables:
+        command: python -m castex_flows.guard  # keeps the run's work when the worker gets SIGTERM (docs/prefect.md)
     concurrency_limit: 1
 
   - name: texture-asset
@@ -55,7 +59,8 @@ deployments:
       resume: true
     work_pool:
       name: castex-pool
-      job_variables: {}
+      job_variables:
+        command: python -m castex_flows.guard  # keeps the run's work when the worker gets SIGTERM (docs/prefect.md)
 
   - name: evaluate-library
     description: Blender Cycles protocol renders + FID/KID over finished runs (after the nightly library; -p reference=DIR for FID/KID).
@@ -69,4 +74,5 @@ deployments:
       out: "{{ $CASTEX_LIBRARY_OUT }}/eval"
     work_pool:
       name: castex-pool
-      job_variables: {}
+      job_variables:
+        command: python -m castex_flows.guard  # keeps the run's work when the worker gets SIGTERM (docs/prefect.md)

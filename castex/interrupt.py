@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Callable, Iterator, TypeVar
 
-from .errors import Interrupted, StageTimeout
+from .errors import Interrupted, StageTimeout, one_line
 from .lock import RunLock
 from .export.manifest import mark_status
 
@@ -135,4 +135,5 @@ def guarded_run(out: str | Path, job: Callable[[], T]) -> T:
 
 def mark_interrupted(out: str | Path, exc: BaseException) -> None:
     """Set ``"status": "interrupted"`` in ``out/manifest.json`` (written if the run had none yet)."""
-    mark_status(Path(out), "interrupted", interrupted=str(exc) or type(exc).__name__)
+    mark_status(Path(out), "interrupted", interrupted=one_line(exc).removeprefix("error: ") if str(exc)
+                else type(exc).__name__)  # the one line the CLI prints, without "error: "

@@ -37,7 +37,7 @@ from prefect.futures import as_completed
 from prefect.states import Cancelled, Failed
 
 from castex.config import CastexConfig, load_config
-from castex.errors import CastexError, Interrupted, StageError, StageTimeout
+from castex.errors import CastexError, Interrupted, StageError, StageTimeout, one_line
 from castex.io import write_text_atomic
 from castex.stages import dag
 
@@ -182,7 +182,9 @@ def _write_failed_run(out_dir: Path, rec: StageRecorder, cfg: CastexConfig, inpu
                    config=cfg.model_dump(mode="json"), stages=rec.stages, outputs={}, metrics=None, prompt=prompt)
     stopped = isinstance(exc, (Interrupted, KeyboardInterrupt))
     if stopped:
-        mark_status(out_dir, "cancelled", interrupted=str(exc) or type(exc).__name__)
+        # the one line (what stopped where, checkpoint; what to do), as the CLI prints it, without "error: "
+        mark_status(out_dir, "cancelled", interrupted=one_line(exc).removeprefix("error: ") if str(exc)
+                    else type(exc).__name__)
     try:
         if not stopped:
             write_report(out_dir)

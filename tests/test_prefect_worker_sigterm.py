@@ -1,16 +1,19 @@
 """SIGTERM to the Prefect worker itself (issue #24), not a Prefect cancel: a preempted or stopped machine.
 
-A real `prefect worker start --type process` runs the texture-asset deployment; during stage I the test
-sends SIGTERM to the worker's PID only. Prefect's worker turns it into its own shutdown and terminates the
-flow-run process (SIGTERM), whose stage stops at the next step boundary with a checkpoint. Known answers:
-the checkpoint steps on disk (one not on the checkpoint_every grid: written at the stop), the manifest's
-`cancelled`, the server's final state, and the `resumed_from_step` the rerun reports.
+A real `prefect worker start --type process` runs the texture-asset deployment (prefect.yaml's flow-run
+command `python -m castex_flows.guard`); during stage I the test sends SIGTERM to the worker's PID only.
+Prefect 3.9.8's worker then SIGKILLs the process it started (anyio's Process.aclose under cancellation),
+which is the guard; Prefect's engine, the guard's child in its own session, survives, sends itself SIGTERM,
+stops at the next step boundary with a checkpoint and reports its state. Known answers: the checkpoint on
+disk is off the checkpoint_every grid (written at the stop), the manifest says `cancelled` with the one
+line naming that step, the server's final state is Cancelled, and the rerun's `resumed_from_step` is it.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -23,17 +26,15 @@ from test_prefect_server import _deploy_all, _deploy_env, _sets
 
 pytestmark = pytest.mark.slow
 
-# Measured (prefect 3.9.8, this box): the worker turns SIGTERM into its own SIGINT and cancels its flow-run
-# task; Prefect's process cleanup terminates the child (SIGTERM) and then awaits it under that cancellation,
-# where anyio's Process.aclose closes the asyncio transport, i.e. SIGKILLs the child at once. castex's stage
-# had just checkpointed (step 16 of 150) but the process died before the manifest and the Cancelled state:
-# no manifest.json, the flow run stays RUNNING on the server. Documented in docs/prefect.md; a Prefect cancel
-# (tests/test_prefect_server.py) is the way that keeps everything.
-KNOWN_GAP = ("SIGTERM to a Prefect process worker SIGKILLs its flow-run process right after SIGTERM "
-             "(anyio Process.aclose under cancellation): no manifest, run left RUNNING")
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
-@pytest.mark.xfail(strict=True, reason=KNOWN_GAP, raises=(FileNotFoundError, AssertionError))
 def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resumes(prefect_server, spot_obj,
                                                                                    tiny_cache, tmp_path):
     server = prefect_server
@@ -45,6 +46,7 @@ def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resume
     params = {"mesh": str(spot_obj), "prompt": "a cow", "out": str(out), "preset": "smoke", "overrides": steps}
     worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
                    env, tmp_path / "worker.log")
+    engine = None  # the flow-run engine's PID, from the guard's first line in the worker's log
     try:
         dep = server.get("/deployments/name/texture_asset/texture-asset")
         run = server.post(f"/deployments/{dep['id']}/create_flow_run", {"parameters": params})
@@ -54,18 +56,27 @@ def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resume
             time.sleep(0.5)
         os.kill(worker.pid, signal.SIGTERM)  # the worker process only, not its group
         worker.wait(300)
+        log = (tmp_path / "worker.log").read_text(errors="replace")
+        found = re.search(r"castex guard: flow run \S+: engine PID (\d+)", log)
+        assert found, log[-3000:]
+        engine = int(found.group(1))
+        deadline = time.time() + 300  # the engine outlives the worker: it stops at a step boundary, then exits
+        while _alive(engine) and time.time() < deadline:
+            time.sleep(0.5)
+        assert not _alive(engine), f"engine {engine} still running 300 s after the worker's SIGTERM"
     finally:
         stop(worker)
+        if engine is not None and _alive(engine):
+            os.kill(engine, signal.SIGKILL)
     log = (tmp_path / "worker.log").read_text(errors="replace")
-    manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["status"] == "cancelled", (manifest.get("status"), log[-3000:])
     ckpts = sorted(int(p.stem.split("_")[1]) for p in (out / "stage_1" / "checkpoints").glob("step_*.json"))
     assert ckpts and ckpts[-1] % 50 != 0 and 1 <= ckpts[-1] < 150, ckpts  # kept where it stopped
-    deadline = time.time() + 120
-    while (final := server.get(f"/flow_runs/{run['id']}"))["state_type"] in ("RUNNING", "PENDING") and \
-            time.time() < deadline:
-        time.sleep(1)
-    assert final["state_type"] in ("CANCELLED", "CRASHED"), (final["state"], log[-3000:])
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "cancelled", (manifest.get("status"), log[-3000:])
+    reason = manifest["interrupted"]
+    assert "\n" not in reason and f"stopped by SIGTERM after step {ckpts[-1]} of 150" in reason, reason
+    final = server.get(f"/flow_runs/{run['id']}")  # the engine reported it before it exited
+    assert final["state_type"] == "CANCELLED", (final["state"], log[-3000:])
 
     user = tmp_path / "user-prefect"
     user.mkdir()
@@ -77,4 +88,5 @@ def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resume
     assert again.returncode == 0, again.stdout + again.stderr
     report = json.loads((out / "stage_1" / "stage_1.json").read_text())
     assert report.get("resumed_from_step") == ckpts[-1], report.get("resumed_from_step")
-    print(f"API evidence (worker SIGTERM): {final['state_type']}, checkpoint at step {ckpts[-1]}, resumed from it")
+    print(f"API evidence (worker SIGTERM): {final['state_type']} ({final['state']['message']}), checkpoint at step "
+          f"{ckpts[-1]}, resumed from it; manifest: {reason}")
