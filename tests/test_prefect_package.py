@@ -64,7 +64,9 @@ def test_the_wheel_claims_castex_and_castex_flows_only(wheel):
     tops = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist() if not n.split("/")[0].endswith(".dist-info")}
     assert tops == {"castex", "castex_flows"}, tops
     names = set(zipfile.ZipFile(wheel).namelist())
-    assert {"castex_flows/texture_asset.py", "castex_flows/tasks.py", "castex_flows/library.py"} <= names
+    # guard.py: prefect.yaml's flow-run command (`python -m castex_flows.guard`) runs from the installed castex
+    assert {"castex_flows/texture_asset.py", "castex_flows/tasks.py", "castex_flows/library.py",
+            "castex_flows/guard.py"} <= names
 
 
 def test_a_user_project_with_its_own_flows_composes_castex_from_the_wheel(wheel, prefect_server, spot_obj,
