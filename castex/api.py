@@ -31,7 +31,7 @@ from typing import Any, Iterable, Mapping
 from .config import CPU_GUIDANCE, CastexConfig, check_device, heavy_guidance, load_config, _deep_update, _nest, parse_override
 from .errors import ConfigError, quiet_prefect_user_errors
 from .names import source_asset_id
-from .export.manifest import MANIFEST_NAME
+from .export.manifest import MANIFEST_NAME, mark_interrupted
 from .io import read_json
 from .interrupt import guarded_run
 from .validate import validate_batch_job, validate_refine_job, validate_texture_job
@@ -167,7 +167,7 @@ def texture(mesh: str | Path, prompt: str, out: str | Path, preset: str | Path =
     check_device(cfg)  # last: asks torch where a GPU device node exists (castex.device)
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.texture_asset(
         _abs(mesh), prompt, _abs(out), preset_parameter(preset), override_strings(overrides), resume=resume,
-        asset_id=asset_id or source_asset_id(mesh)))
+        asset_id=asset_id or source_asset_id(mesh)), mark_interrupted)
     return RunResult.from_run(result["out"])
 
 
@@ -222,7 +222,7 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
     check_device(cfg)
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.refine_texture(
         _abs(mesh), prompt, None if diffuse is None else _abs(diffuse), _abs(out), preset_parameter(preset),
-        override_strings({**overrides, **fixed}), resume=resume, asset_id=asset_id or source_asset_id(mesh)))
+        override_strings({**overrides, **fixed}), resume=resume, asset_id=asset_id or source_asset_id(mesh)), mark_interrupted)
     return RunResult.from_run(result["out"])
 
 
@@ -243,7 +243,7 @@ def batch(manifest: str | Path, out: str | Path, preset: str | Path = "paper", *
     check_device(cfg)  # last: asks torch where a GPU device node exists (castex.device)
     summary = guarded_run(out, lambda: _flows(out, verbose).library.texture_library(
         str(manifest), str(out), preset=str(preset), overrides=override_strings(overrides), concurrency=concurrency,
-        runner=runner, address=address, resume=resume, allow_outside=allow_outside, rerun=rerun))
+        runner=runner, address=address, resume=resume, allow_outside=allow_outside, rerun=rerun), mark_interrupted)
     library = Path(summary["out"])
     return BatchResult(out=library, index=library / "index.html", assets=list(summary["assets"]),
                        ok=int(summary["ok"]), failed=int(summary["failed"]))

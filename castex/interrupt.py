@@ -16,11 +16,10 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Iterator, TypeVar
+from typing import Any, Callable, Iterator, TypeVar
 
 from .errors import Interrupted, StageTimeout
 from .lock import RunLock
-from .export.manifest import mark_status
 
 T = TypeVar("T")
 
@@ -115,24 +114,21 @@ def handling_signals(grace_s: float = 2.0) -> Iterator[None]:
         _signal_name.clear()
 
 
-def guarded_run(out: str | Path, job: Callable[[], T]) -> T:
+def guarded_run(out: str | Path, job: Callable[[], T], on_interrupt: Callable[[Path, BaseException], Any]) -> T:
     """Run ``job`` holding ``out``'s lock (:mod:`castex.lock`), with SIGINT/SIGTERM stopping it at a safe point.
 
-    An interrupted run's ``manifest.json`` says ``"status": "interrupted"`` and
+    A stopped run calls ``on_interrupt(out, exc)`` (the API passes
+    :func:`castex.export.manifest.mark_interrupted`: the run's ``manifest.json`` then says
+    ``"status": "interrupted"``; this module stays below the manifest writer) and
     :class:`Interrupted` (or KeyboardInterrupt) propagates (the CLI exits 130).
     """
     with RunLock(out), handling_signals():
         try:
             result = job()
         except (Interrupted, KeyboardInterrupt) as exc:
-            mark_interrupted(out, exc)
+            on_interrupt(Path(out), exc)
             raise
         if requested():  # a library finishes its table even when its assets were stopped
-            mark_interrupted(out, KeyboardInterrupt())
+            on_interrupt(Path(out), KeyboardInterrupt())
             raise Interrupted("stopped by a signal", path=out, hint="run the same command again to resume")
         return result
-
-
-def mark_interrupted(out: str | Path, exc: BaseException) -> None:
-    """Set ``"status": "interrupted"`` in ``out/manifest.json`` (written if the run had none yet)."""
-    mark_status(Path(out), "interrupted", interrupted=str(exc) or type(exc).__name__)

@@ -130,7 +130,7 @@ def test_manifest_records_the_procedural_studio_and_failed_runs(tmp_path):
                                       "sha256": None, "bytes": None}
     check_manifest_typed(doc)
     # a signal marks the same manifest (one writer: castex.export.manifest)
-    from castex.interrupt import mark_interrupted
+    from castex.export.manifest import mark_interrupted
 
     mark_interrupted(tmp_path, KeyboardInterrupt())
     again = read_json(tmp_path / "manifest.json")

@@ -41,10 +41,9 @@ LAYERS = {
     "castex.api": 4, "castex.cli": 4, "castex.doctor": 4,
     "castex": 4,  # the package itself: `castex.texture(...)` is castex.api, loaded on first use
 }
-# Known upward imports still to be moved down (each named; the list may only shrink).
-KNOWN_UPWARD = {
-    ("castex.interrupt", "castex.export.manifest"),  # mark_interrupted writes the run manifest's status
-}
+# Known upward imports still to be moved down (each named; the list may only shrink). None are left: the last
+# one, interrupt → export.manifest, went when the API started passing the manifest writer in (guarded_run).
+KNOWN_UPWARD: set[tuple[str, str]] = set()
 
 
 def modules() -> dict[str, Path]:
@@ -175,7 +174,9 @@ def test_lower_layers_never_import_higher_ones():
              if (a == ka or a.startswith(ka + ".")) and (b == kb or b.startswith(kb + "."))}
     assert upward - known == set(), "\n".join(f"{a} (layer {layer(a)}) imports {b} (layer {layer(b)})"
                                                for a, b in sorted(upward - known))
-    assert known, "KNOWN_UPWARD lists an import that is gone: remove it from the list"
+    gone = {(ka, kb) for ka, kb in KNOWN_UPWARD if not any((a == ka or a.startswith(ka + ".")) and
+                                                           (b == kb or b.startswith(kb + ".")) for a, b in upward)}
+    assert not gone, f"KNOWN_UPWARD lists imports that are gone: remove {sorted(gone)} from the list"
 
 
 def test_builtin_stage_plugins_name_every_dag_node():

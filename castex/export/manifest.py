@@ -186,6 +186,11 @@ def mark_status(run_dir: Path, status: str, **fields: Any) -> Path:
     return write_json_atomic(path, doc)
 
 
+def mark_interrupted(out: str | Path, exc: BaseException) -> None:
+    """Set ``"status": "interrupted"`` in ``out/manifest.json`` (written if the run had none yet)."""
+    mark_status(Path(out), "interrupted", interrupted=str(exc) or type(exc).__name__)
+
+
 def read_manifest(run_dir: Path) -> dict[str, Any] | None:
     """The manifest of ``run_dir``, or None when it has none."""
     path = Path(run_dir) / MANIFEST_NAME
