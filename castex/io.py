@@ -137,6 +137,17 @@ def gltf_json(path: str | Path) -> dict[str, Any]:
     return doc if isinstance(doc, dict) else {}
 
 
+def read_glb_json(path: str | Path) -> dict[str, Any]:
+    """The JSON chunk of a GLB file, strictly (for tests, the report and ``castex export``; not a GLB → ValueError).
+    Here, not in :mod:`castex.export.glb`, so reading a GLB's extras needs neither the writer nor torch."""
+    raw = Path(path).read_bytes()
+    magic, _, _ = struct.unpack_from("<III", raw, 0)
+    if magic != 0x46546C67:  # "glTF"
+        raise ValueError(f"{path} is not a GLB file")
+    length, kind = struct.unpack_from("<II", raw, 12)
+    return loads_json(raw[20:20 + length].decode("utf-8"), path)
+
+
 class NotRegularJSON(InputError, ValueError):
     """A JSON file castex reads back is not a regular file or is nested too deep."""
 

@@ -38,12 +38,14 @@ import numpy as np
 
 from .. import __version__
 from ..images import write_image
-from ..io import _json_default, loads_json, write_bytes_atomic
+from ..io import _json_default, read_glb_json, write_bytes_atomic  # noqa: F401  (read_glb_json: tests read it from here)
 from ..mesh import MeshData
 from ..mesh.process import vertex_normals, vertex_slots
 from ..mesh.unwrap import compute_tangents
 from ..mesh.material_params import apply_uv_transform
 from .nodes import node_layout, node_warning
+from ..materials import export_sources, vertex_materials
+from .profiles import channel_sources, file_pixels, gltf_profile
 
 # glTF enums
 _FLOAT, _UINT = 5126, 5125
@@ -171,7 +173,6 @@ def build_glb(
     ``layout`` (:func:`castex.export.nodes.node_layout`): the input's nodes and meshes, each primitive with its
     own mesh-local vertex accessors; None: one node ``names.node`` and one mesh ``names.mesh``.
     """
-    from .profiles import gltf_profile  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
 
     params = list(params or [None] * len(materials))
     for m, textures in enumerate(materials):
@@ -191,7 +192,6 @@ def build_glb(
     if len(slot_of) != len(faces) or (len(slot_of) and int(slot_of.max()) >= len(materials)):
         raise ValueError(f"face_materials must be [F={len(faces)}] slots < {len(materials)}")
     if any(p and p.get("texture_transform") for p in params):  # the file's UVs: the inverse of the transform
-        from ..materials import vertex_materials  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
         file_uv = geometry["uvs"].astype(np.float64).copy()
         owner = vertex_materials(faces, slot_of, len(file_uv))
         for m, p in enumerate(params):
@@ -428,22 +428,11 @@ def pack_glb(doc: dict[str, Any], binary: bytes) -> bytes:
     ])
 
 
-def read_glb_json(path: str | Path) -> dict[str, Any]:
-    """The JSON chunk of a GLB file (for tests, the report and ``castex export``)."""
-    raw = Path(path).read_bytes()
-    magic, _, _ = struct.unpack_from("<III", raw, 0)
-    if magic != _GLB_MAGIC:
-        raise ValueError(f"{path} is not a GLB file")
-    length, kind = struct.unpack_from("<II", raw, 12)
-    return loads_json(raw[20:20 + length].decode("utf-8"), path)
-
-
 def glb_textures(ctx) -> list[dict[str, bytes]]:
     """8-bit PNG bytes of the GLB slots, per material; normals in glTF's OpenGL convention whatever the map files use.
 
     With the ``gltf`` profile at 8 bits the map files (when written) hold exactly these bytes: they are embedded.
     """
-    from .profiles import channel_sources, file_pixels, gltf_profile  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
 
     cfg = ctx.cfg
     if ctx.profile.name == "gltf" and cfg.bit_depth == 8 and ctx.files_written:  # maps/obj ran first
@@ -485,8 +474,6 @@ def glb_materials(ctx) -> tuple[list[dict[str, bytes]], list[dict[str, Any] | No
     factor, or its factor alone; a trained one as castex's texture with factor 1 (it absorbed the factor); the
     base colour keeps the input image's alpha channel; emissive and occlusion images are the input's.
     """
-    from ..materials import export_sources  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
-    from .profiles import channel_sources, file_pixels, gltf_profile  # lazy: imports torch; glb is loaded on the `castex export` refusal path (reexport)
 
     base = glb_textures(ctx)
     gltf = {f.key: f for f in gltf_profile().files}

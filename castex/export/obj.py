@@ -34,6 +34,7 @@ import numpy as np
 from .. import __version__
 from ..io import write_text_atomic
 from .glb import input_material
+from ..materials import export_sources
 from .nodes import obj_objects
 
 
@@ -118,7 +119,6 @@ def write_obj(obj_path: str | Path, geometry: dict[str, np.ndarray], materials: 
 
 def export_obj(ctx) -> dict[str, Path]:
     """Exporter ``obj``: ``asset.obj`` + ``asset.mtl`` referencing the profile's files in ``textures/`` (written if missing)."""
-    from ..materials import export_sources  # lazy: imports torch; obj is loaded on the `castex export` refusal path (reexport)
     files = ctx.map_files()
     materials = []
     # an untrained map the input gave as a constant (Kd, Pr, Pm or a glTF factor) stays a constant; the

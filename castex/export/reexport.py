@@ -24,7 +24,7 @@ from typing import Any
 from ..config import ExportConfig, config_from_yaml
 from ..errors import ConfigError, InputError
 from ..io import read_json
-from .glb import read_glb_json
+from ..io import read_glb_json
 from .manifest import read_manifest, write_manifest
 from .. import plugins
 

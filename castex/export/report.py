@@ -31,7 +31,7 @@ from ..io import read_json, write_bytes_atomic, write_text_atomic
 from .manifest import MANIFEST_NAME, stage_cost, timing
 from ..stages.dag import STAGES
 from .loss_plot import plot_loss_curve
-from .glb import read_glb_json
+from ..io import read_glb_json
 from ..camera import eval_cameras
 from ..qa import FLAGS, LEVELS, QA_REPORT, read_flags
 

@@ -22,6 +22,12 @@ from ..images import resize, rgb, write_image
 from ..mesh.load import load_mesh
 from ..mesh.process import normalize_mesh
 from ..io import read_json, write_json_atomic
+from ..camera import sample_training_cameras
+from ..render import Renderer, prepare_mesh_attributes
+from ..render.shading import perturb_normal
+from ..textures import _unit, maps_from_images
+from . import metrics as M
+from .metrics import sampling_weight
 
 LEVELS = ("ok", "warn", "fail")
 FLAGS = ("unseen_texels", "seams", "baked_lighting", "albedo_range", "metal_reflectance", "metallic_binary",
@@ -60,8 +66,6 @@ def material_maps(mesh) -> list[dict[str, np.ndarray] | None]:
     """Per material: ``kd_linear [H, W, 3]``, ``metallic [H, W]``, ``normal_raw [H, W, 3]`` (decoded
     ``2c − 1``, not renormalized; absent without a normal map), ``normal_unit`` (for shading),
     ``has_metallic``; None for a material without images."""
-    from ..textures import maps_from_images  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
-
     out = []
     for images in mesh.texture_sets():
         if not images:
@@ -74,8 +78,6 @@ def material_maps(mesh) -> list[dict[str, np.ndarray] | None]:
                  "normal_unit": maps.normal.numpy().astype(np.float64), "has_metallic": "metallic" not in missing,
                  "has_kd": "kd" not in missing}
         if images.get("normal") is not None:
-            from ..textures import _unit  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
-
             raw = _unit(rgb(images["normal"])).astype(np.float64) * 2 - 1
             entry["normal_raw"] = raw if raw.shape[:2] == maps.size else resize(raw, maps.size)
         out.append(entry)
@@ -84,8 +86,6 @@ def material_maps(mesh) -> list[dict[str, np.ndarray] | None]:
 
 def load_asset(path: str | Path, target_extent: float = 2.0):
     """A GLB/glTF/OBJ as the normalized, attribute-complete mesh the checks read (refuses one without UVs)."""
-    from ..render import prepare_mesh_attributes  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
-
     mesh = load_mesh(path)
     if mesh.uvs is None:
         raise InputError("has no UVs, so it has no textures to check", path=path,
@@ -133,10 +133,6 @@ def check_maps(mesh, mats: list[dict | None], light, cfg: QAConfig, render: Rend
 def _coverage(mesh, mats, light, cfg: QAConfig, render: RenderConfig, seconds: dict) -> list[np.ndarray | None]:
     import torch
 
-    from ..camera import sample_training_cameras  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
-    from ..render import Renderer  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
-    from .metrics import sampling_weight  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
-
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(int(cfg.seed))
     cams = sample_training_cameras(cfg.views, render, gen)
@@ -153,8 +149,6 @@ def _faces_of(mesh, m: int) -> np.ndarray:
 
 def _check_material(mesh, m: int, name: str, maps: dict, weight: np.ndarray, light, cfg: QAConfig,
                     render: RenderConfig, out_dir: Path, seconds: dict) -> dict[str, Any]:
-    from . import metrics as M  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
-
     kd = maps["kd_linear"]
     h, w = kd.shape[:2]
     srgb = M.srgb_encode(kd)
@@ -244,8 +238,6 @@ def _perturb(n: np.ndarray, t4: np.ndarray, n_ts: np.ndarray) -> np.ndarray:
     (:func:`castex.render.shading.perturb_normal`, the renderer's own)."""
     import torch
 
-    from ..render.shading import perturb_normal  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
-
     t = t4[:, :3] - n * (t4[:, :3] * n).sum(-1, keepdims=True)
     t /= np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)
     sign = np.where(t4[:, 3] < 0, -1.0, 1.0)
@@ -256,8 +248,6 @@ def _perturb(n: np.ndarray, t4: np.ndarray, n_ts: np.ndarray) -> np.ndarray:
 
 def _seams(mesh, m: int, maps: dict, srgb: np.ndarray, cfg: QAConfig, out_dir: Path, tag: str) -> dict[str, Any]:
     from PIL import Image, ImageDraw
-
-    from . import metrics as M  # lazy: imports torch (the renderer); `castex qa` refuses bad input first
 
     h, w = srgb.shape[:2]
     edges = M.uv_cut_edges(mesh)
