@@ -11,7 +11,6 @@ and calls a library function or a flow. Every failure is one line on stderr,
 from __future__ import annotations
 
 import functools
-import json
 import os
 import sys
 import traceback
@@ -21,8 +20,8 @@ from typing import Callable, List, Optional
 import typer
 
 from . import __version__
-from .data import VIEW_LIGHT_SCALE
-from .errors import CastexError, ConfigError, one_line, InputError
+from .data import VIEW_LIGHT_SCALE, envmap_flag as _envmap_flag
+from .errors import DISK_FULL_ERRNOS, CastexError, _disk_error, one_line
 
 app = typer.Typer(
     name="castex",
@@ -51,8 +50,6 @@ def friendly_errors(fn: Callable) -> Callable:
         except KeyboardInterrupt:
             code, line = 130, "error: interrupted; run the same command again to resume from the last checkpoint"
         except Exception as exc:  # a bug or an environment failure: still one line (the traceback with --debug)
-            from .io import DISK_FULL_ERRNOS, _disk_error  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
             if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:  # a write outside castex.io
                 exc = _disk_error(exc, Path(exc.filename or "-o"))
             code, line = getattr(exc, "exit_code", 1), one_line(exc)
@@ -64,12 +61,11 @@ def friendly_errors(fn: Callable) -> Callable:
     return wrapper
 
 
-def _build_config(preset: str, overrides: List[str], flags: Optional[dict] = None):
-    """Preset, then --set overrides, then the dedicated flags (``{"texture.size": 2048}``; None = not given) win."""
-    from .config import load_config  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
+def _commands():
+    """:mod:`castex.commands`, what the commands do: imported when one runs, so ``--help`` loads typer alone."""
+    from . import commands  # lazy: keeps `castex --help` free of pydantic/numpy (and every refusal free of torch)
 
-    extra = list(overrides) + [f"{key}={json.dumps(value)}" for key, value in (flags or {}).items() if value is not None]
-    return load_config(preset, extra)
+    return commands
 
 
 _VERBOSE = [False]  # set by the global --verbose flag
@@ -82,17 +78,6 @@ TEXTURE_SIZE_HELP = "texture map size in texels, 16–8192 (any size; powers of 
 
 ENVMAP_HELP = ("training light, HDR/EXR (default: the preset's, builtin:mud_road_puresky for paper; "
                "kloofendal_28d_misty_puresky_2k.hdr reproduces the paper exactly)")
-
-
-def _envmap_flag(envmap: Optional[Path]) -> Optional[str]:
-    """``--envmap``: a file (must exist; made absolute) or a ``builtin:<name>`` light."""
-    if envmap is None:
-        return None
-    if str(envmap).startswith("builtin:"):
-        return str(envmap)
-    if not envmap.is_file():
-        raise ConfigError("--envmap: environment map not found", path=envmap, hint="pass an existing .hdr/.exr file")
-    return str(envmap.resolve())
 
 
 def _api_overrides(overrides: List[str], flags: dict) -> dict:
@@ -134,10 +119,7 @@ def inspect(
     as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
 ) -> None:
     """Report what a mesh file holds: counts, bounds, UVs, materials, textures, topology."""
-    from .mesh.inspect import format_report, inspect_mesh  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    report = inspect_mesh(mesh)
-    typer.echo(json.dumps(report, indent=2) if as_json else format_report(report))
+    _commands().inspect(mesh, as_json)
 
 
 @app.command("qa")
@@ -153,25 +135,7 @@ def qa_cmd(
 ) -> None:
     """Reference-free quality flags of a textured asset (unseen texels, seams, baked lighting, PBR ranges,
     effective resolution); prints qa.json (docs/qa.md)."""
-    from .mesh.load import check_mesh_file  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    if not asset.is_file():
-        raise InputError("asset not found (or not a regular file)", path=asset, hint="pass a .glb/.gltf/.obj/.ply file")
-    check_mesh_file(asset)  # refuses a malformed file before any heavy import
-    cfg = _build_config(preset, overrides, {"render.envmap": _envmap_flag(envmap)})
-    out = out if out is not None else Path.cwd() / f"{asset.stem}-qa"
-    if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise InputError("output is not a folder", path=out, hint="pass -o with a new or existing folder")
-    from .qa import check_asset  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .render.light import EnvLight, resolve_envmap  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    source = resolve_envmap(cfg.render.envmap)
-    light = (EnvLight.from_file(source, scale=cfg.render.envmap_scale) if source is not None
-             else EnvLight.default(scale=cfg.render.envmap_scale))
-    report = check_asset(asset, light, cfg.qa, cfg.render, out, cfg.mesh.target_extent)
-    typer.echo(json.dumps(report, indent=2))
-    if strict and report["overall"] == "fail":
-        raise typer.Exit(code=1)
+    _commands().qa(asset, out, preset, envmap, overrides, strict)
 
 
 @app.command()
@@ -182,38 +146,14 @@ def review(
 ) -> None:
     """Serve the library's index.html on 127.0.0.1 so approve/reject decisions are saved next to the
     manifest (<manifest>.review.json); then `castex batch MANIFEST -o LIBRARY --rerun rejected`."""
-    from .review import decisions_path, library_manifest, make_server  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    manifest, _ = library_manifest(library)
-    server = make_server(library, port)
-    typer.echo(f"review {library} at http://127.0.0.1:{server.server_address[1]}/index.html "
-               f"(decisions: {decisions_path(manifest)}); Ctrl-C to stop", err=False)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
+    _commands().review(library, port)
 
 
 @app.command()
 @friendly_errors
 def plugins() -> None:
     """List installed plugins (built-in and from the `castex.plugins` entry-point group)."""
-    from . import plugins as registry  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    rows = registry.all_plugins()
-    width = max((len(r.name) for r in rows), default=4)
-    current = None
-    for info in rows:
-        if info.kind != current:
-            current = info.kind
-            typer.echo(f"{info.kind}:")
-        typer.echo(f"  {info.name:<{width}}  [{info.source}]  {info.description}")
-        if info.kind == "guidance":  # which licence the weights carry decides who may ship the results
-            typer.echo(f"  {'':<{width}}  weights licence: {info.license or 'not declared by the plugin'}")
-    for name, err in registry.load_errors():
-        typer.secho(f"failed to load entry point {name}: {err}", fg=typer.colors.YELLOW, err=True)
+    _commands().plugins()
 
 
 @app.command()
@@ -233,74 +173,8 @@ def render(
     rasterizer: str = typer.Option("auto", "--rasterizer", help="auto, embree, nvdiffrast, torch"),
 ) -> None:
     """Render a mesh with its textures to PNG images with castex's own renderer."""
-    from .validate import validate_render_job  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    if resolution < 8 or resolution > 4096:
-        raise ConfigError(f"{resolution} is out of range", setting="--resolution", hint="use 8 … 4096")
-    validate_render_job(mesh, out, textures, envmap)
-
-    import torch
-
-    from .camera import eval_cameras, sample_training_cameras  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .config import MeshConfig, RenderConfig, UnwrapConfig  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .io import write_json_atomic  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .mesh import MeshData  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .render import Renderer  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .render.light import EnvLight  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .render.preview import maps_from_material, maps_from_path, write_png  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .stages import load, prepare_light, preprocess, unwrap  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    try:
-        cfg = RenderConfig(device=device, rasterizer=rasterizer, supersample=supersample, envmap_scale=scale,
-                           envmap=str(envmap) if envmap else None)
-    except ValueError as exc:  # pydantic's ValidationError is a ValueError
-        raise ConfigError(f"invalid render option: {exc}") from None
-    # the pipeline's own stages (files in a hidden work folder): load → preprocess → unwrap, prepare_light
-    work = out / ".castex-render"
-    loaded = load.run(mesh, work)["mesh"]
-    has_uvs = MeshData.load(loaded).uvs is not None
-    if not has_uvs and textures is not None:
-        raise ConfigError("the mesh has no UVs, so --textures cannot be mapped onto it", path=mesh,
-                          hint="render the textured asset castex exported (asset.glb / asset.obj) instead")
-    normalized = preprocess.run(loaded, MeshConfig(), work)["mesh"]
-    uv_mesh = unwrap.run(normalized, UnwrapConfig(mode="keep" if has_uvs else "xatlas"), 1024, work)["mesh"]
-    mesh_data = MeshData.load(uv_mesh)
-    maps = maps_from_path(textures) if textures is not None else maps_from_material(mesh_data)
-    if views == "eval":
-        cams = eval_cameras(extent=2.0)
-    else:
-        try:
-            n = int(views)
-        except ValueError:
-            raise ConfigError(f"--views {views!r} is neither 'eval' nor a number") from None
-        if n < 1:
-            raise ConfigError("--views must be at least 1")
-        cams = sample_training_cameras(n, cfg, torch.Generator().manual_seed(seed))
-    from .device import resolve_device  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    dev = resolve_device(device)
-    light = EnvLight.load(prepare_light.run(None, cfg, work)["light"], device=dev)
-    from .materials import strip_mesh  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    renderer = Renderer(strip_mesh(mesh_data), light, cfg, dev)  # one texture set per material, side by side
-    maps = maps.to(dev)
-    bg = torch.tensor(background, dtype=torch.float32)
-    written = []
-    from .log import progress_bar  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    with torch.no_grad(), progress_bar(len(cams), "render", unit="view") as bar:
-        for i in range(len(cams)):
-            out_i = renderer.render(maps, cams[i], resolution, background=bg)
-            written.append(write_png(out / f"view_{i:03d}.png", out_i.rgb[0]))
-            bar.update(1)
-    write_json_atomic(out / "views.json", {
-        "mesh": str(mesh), "textures": str(textures) if textures else "mesh material",
-        "envmap": str(envmap) if envmap else "builtin:studio", "resolution": resolution,
-        "rasterizer": renderer.backend_name, "device": str(dev),
-        "views": [{"file": p.name, "azimuth_deg": float(cams.azimuth_deg[i]), "elevation_deg": float(cams.elevation_deg[i]),
-                   "eye": cams.eye[i].tolist(), "fov_deg": float(cams.fov_deg[i])} for i, p in enumerate(written)],
-    })
-    typer.echo(f"wrote {len(written)} renders to {out}")
+    _commands().render(mesh, out, textures, envmap, views, resolution, scale, background, supersample, seed,
+                         device, rasterizer)
 
 
 @app.command()
@@ -427,19 +301,8 @@ def export_cmd(
     report: bool = typer.Option(True, "--report/--no-report", help="also write report.html (manifest.json is always written)"),
 ) -> None:
     """Re-export an asset from saved maps (a run folder, its maps.pt or a checkpoint)."""
-    from .export.reexport import parse_formats, reexport  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .validate import validate_export_job  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    validate_export_job(source, out, size)
-    overrides = {"bit_depth": bit_depth, "profile": export_profile, "exr": exr, "size": size,
-                 "gutter_texels": gutter}
-    if previews is not None:
-        overrides.update(contact_sheet=previews, turntable=previews)
-    outputs = reexport(source, out, formats=parse_formats(formats), mesh=mesh, overrides=overrides, report=report,
-                       asset_id=asset_id)
-    for name, path in sorted(outputs.items()):
-        typer.echo(f"  {name:<14} {path}")
-    typer.secho(f"done: {out}", fg=typer.colors.GREEN)
+    _commands().export(source, out, formats, mesh, bit_depth, export_profile, asset_id, exr, size, gutter,
+                         previews, report)
 
 
 @app.command("eval")
@@ -458,26 +321,8 @@ def eval_cmd(
     overrides: List[str] = typer.Option([], "--set", help="eval config override KEY=VALUE, e.g. eval.device=cpu"),
 ) -> None:
     """Render with Blender Cycles (the paper's or castex's protocol) and compute FID/KID."""
-    from .eval.protocol import check_protocol_hdri, get_protocol  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    cfg = _build_config("paper", overrides, {"eval.feature_extractor": feature_extractor, "eval.samples": samples,
-                                             "eval.hdri": str(hdri.resolve()) if hdri is not None else None,
-                                             "eval.resolution": resolution, "eval.protocol": protocol,
-                                             "eval.blender_executable": str(blender_executable) if blender_executable else None}).eval
-    check_protocol_hdri(get_protocol(cfg.protocol), cfg.hdri)  # refuse in a second, before torch or Blender load
-    if reference is not None:  # FID/KID are computed only against a reference: their packages, before any render
-        from .eval import require_eval_packages  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-        require_eval_packages(cfg.feature_extractor)
-    from .eval.library import evaluate_runs  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    out = out or Path("castex-eval")
-    doc = evaluate_runs(runs, reference=reference, out=out, cfg=cfg, inception_weights=inception_weights,
-                        log=lambda m: typer.echo(m, err=True))
-    typer.echo(Path(doc["tables"]["markdown"]).read_text(encoding="utf-8"))
-    if reference is None:
-        typer.secho("no --reference given: FID/KID left empty (renders and runtimes only)", fg=typer.colors.YELLOW, err=True)
-    typer.secho(f"wrote {doc['tables']['markdown']}, {doc['tables']['csv']}", fg=typer.colors.GREEN)
+    _commands().evaluate(runs, reference, out, inception_weights, hdri, samples, resolution, feature_extractor,
+                           protocol, blender_executable, overrides)
 
 
 @app.command("eval-prepare")
@@ -487,11 +332,7 @@ def eval_prepare_cmd(
     out: Path = typer.Option(..., "-o", "--out", help="folder for the prepared meshes and the new manifest.csv"),
 ) -> None:
     """Method inputs like Text2Tex's (the public code's preprocessing): OBJ, no materials, xatlas UVs."""
-    from .eval.prepare import prepare_manifest  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    summary = prepare_manifest(manifest, out)
-    typer.secho(f"prepared {len(summary['assets'])} meshes; texture them with: castex batch {out / 'manifest.csv'} -o LIB",
-                fg=typer.colors.GREEN)
+    _commands().eval_prepare(manifest, out)
 
 
 @app.command()
@@ -506,14 +347,7 @@ def doctor(
                                   help="material slots per asset (`castex inspect` lists them): one texture set each"),
 ) -> None:
     """Check this machine for a run of PRESET: versions, CUDA, rasterizer, weights, disk. Exit 1 if a check fails."""
-    from . import doctor as doc  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-    from .api import overrides_from_strings, resolve_config  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    cfg = resolve_config(preset, **overrides_from_strings(overrides))
-    lines = doc.run_checks(cfg, out, evaluation=evaluation, materials=materials)
-    typer.echo(json.dumps(doc.as_json(lines, cfg, out), indent=2) if as_json else doc.format_table(lines))
-    if any(line.verdict == "fail" for line in lines):
-        raise typer.Exit(code=1)
+    _commands().doctor(preset, out, evaluation, as_json, overrides, materials)
 
 
 config_app = typer.Typer(help="Inspect the configuration a run would use.", no_args_is_help=True)
@@ -527,18 +361,14 @@ def config_show(
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. stage_1.steps=7"),
 ) -> None:
     """Print the resolved configuration as YAML: exactly what a run's config.yaml would hold."""
-    from .api import overrides_from_strings, resolve_config  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    typer.echo(resolve_config(preset, **overrides_from_strings(overrides)).to_yaml(), nl=False)
+    _commands().config_show(preset, overrides)
 
 
 @config_app.command("presets")
 @friendly_errors
 def config_presets() -> None:
     """List the built-in presets, one name a line (what --preset accepts besides a YAML file)."""
-    from .config import available_presets  # lazy: keeps `castex --help` and every refusal free of pydantic/numpy/torch
-
-    typer.echo("\n".join(available_presets()))
+    _commands().config_presets()
 
 
 def main() -> None:  # pragma: no cover - console entry (`castex` and `python -m castex.cli`)

@@ -11,6 +11,7 @@ and exits with the error's ``exit_code`` (2 bad input/config, 1 failed run,
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
 
 
@@ -149,3 +150,16 @@ def quiet_prefect_user_errors() -> None:
             if "api" not in type(handler).__name__.lower() and not any(
                     isinstance(f, UserErrorLogFilter) for f in handler.filters):
                 handler.addFilter(UserErrorLogFilter())
+
+
+# A full disk or quota (here, below castex.io, so the CLI's catch-all can name it without importing numpy).
+DISK_FULL_ERRNOS = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
+
+
+def _disk_error(exc: OSError, path: Path) -> Exception:
+    """A full disk or quota → :class:`~castex.errors.DiskFull` (one line, exit 1, never retried); others unchanged."""
+    if exc.errno not in DISK_FULL_ERRNOS:
+        return exc
+    what = "no space left on the device" if exc.errno == errno.ENOSPC else "the disk quota is exceeded"
+    return DiskFull(f"cannot be written: {what}", path=path,
+                    hint="free space (or raise the quota) and run the same command again to resume")

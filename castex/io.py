@@ -8,7 +8,6 @@ SIGKILL leaves either the old file, the new file, or nothing.
 from __future__ import annotations
 
 import contextlib
-import errno
 import hashlib
 import json
 import os
@@ -20,7 +19,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .errors import InputError, DiskFull
+from .errors import DISK_FULL_ERRNOS, InputError, _disk_error  # noqa: F401  (both read from here too)
 
 
 @contextlib.contextmanager
@@ -51,18 +50,6 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
             raise _disk_error(exc, path) from None
         raise
-
-
-DISK_FULL_ERRNOS = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
-
-
-def _disk_error(exc: OSError, path: Path) -> Exception:
-    """A full disk or quota → :class:`~castex.errors.DiskFull` (one line, exit 1, never retried); others unchanged."""
-    if exc.errno not in DISK_FULL_ERRNOS:
-        return exc
-    what = "no space left on the device" if exc.errno == errno.ENOSPC else "the disk quota is exceeded"
-    return DiskFull(f"cannot be written: {what}", path=path,
-                    hint="free space (or raise the quota) and run the same command again to resume")
 
 
 def _read_umask() -> int:

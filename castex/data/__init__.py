@@ -52,3 +52,15 @@ def resolve_envmap(value: str | Path | None) -> Path | None:
                               hint=f"use one of {', '.join(BUILTIN_ENVMAPS)} or a path to an .hdr/.exr file")
         return BUILTIN_ENVMAPS[text]
     return Path(text)
+
+
+def envmap_flag(envmap: Path | None) -> str | None:
+    """``--envmap``: a file (must exist; made absolute) or a ``builtin:<name>`` light (the CLI's flag, checked here
+    because the CLI's commands read it before anything heavy loads)."""
+    if envmap is None:
+        return None
+    if str(envmap).startswith("builtin:"):
+        return str(envmap)
+    if not envmap.is_file():
+        raise ConfigError("--envmap: environment map not found", path=envmap, hint="pass an existing .hdr/.exr file")
+    return str(envmap.resolve())
