@@ -15,8 +15,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Function-level imports of own modules, counted as below (one per target module of a statement:
 # ``from .a import b, c`` is a, plus a.b / a.c where those are modules or resolve to a again).
-# Measured at the commit that added this test; lower it when you remove some, never raise it.
-MAX_FUNCTION_LEVEL = 148
+# Measured when the CLI's command bodies moved into castex.commands: 43 here (148 before), where the issue's
+# ../shared/tools/import_graph.py says 39 — this count adds the API's five import_module("castex_flows…") calls,
+# which that tool cannot resolve, and counts `from . import x` once. Lower it when you remove some, never raise it.
+MAX_FUNCTION_LEVEL = 43
 
 # Layer of each package / module (the longest matching prefix wins). An import from a lower layer
 # into a higher one fails. data/io/config → mesh/render/guidance/textures → stages → flows → api/cli.
@@ -39,6 +41,7 @@ LAYERS = {
     "castex_flows": 3,
     # 4: the front ends
     "castex.api": 4, "castex.cli": 4, "castex.doctor": 4,
+    "castex.commands": 4, "castex.render_command": 4,  # what the CLI's commands do (render: through the stages)
     "castex": 4,  # the package itself: `castex.texture(...)` is castex.api, loaded on first use
 }
 # Known upward imports still to be moved down (each named; the list may only shrink). None are left: the last

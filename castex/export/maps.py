@@ -127,7 +127,7 @@ def write_texture_set(maps: PBRMaps, profile, folder: str | Path, file_name, *,
 
 # ----------------------------------------------------------------- exporter plugin
 def write_context_maps(ctx) -> dict[str, Path]:
-    """Every texture set of an :class:`~castex.export.ExportContext` under ``ctx.out_dir/textures``.
+    """Every texture set of an :class:`~castex.export.context.ExportContext` under ``ctx.out_dir/textures``.
 
     Keys: the profile's file keys (``albedo``, ``orm``, ``normal``, ...), with several
     material slots ``<key>_<slot index>`` (:meth:`castex.names.AssetNames.key`).

@@ -115,9 +115,6 @@ def reexport(source: Path, out: Path, *, formats: list[str] | None = None, mesh:
 
     ``asset_id`` names the files and datablocks; None keeps the run's (its last export's id).
     """
-    from ..stages import export as export_stage  # lazy: imports torch (the export stage); `castex export` validates the job first
-    from .report import write_report  # lazy: imports torch (the export stage); `castex export` validates the job first
-
     uv_mesh, maps, run_dir = resolve_source(Path(source), mesh)
     base = run_export_config(run_dir).model_dump()
     if formats is not None:
@@ -131,6 +128,9 @@ def reexport(source: Path, out: Path, *, formats: list[str] | None = None, mesh:
     metadata["reexported_from"] = str(Path(source).resolve())
     # the names stay the run's: the id its last export used (export.json), else the mesh file's stem (export.run)
     asset_id = asset_id or metadata.pop("asset_id", None)
+    from ..stages import export as export_stage  # lazy: imports torch (the export stage); the source and options are checked first
+    from .report import write_report  # lazy: imports torch (the export stage); the source and options are checked first
+
     out = Path(out)
     started = time.perf_counter()
     outputs = export_stage.run(uv_mesh, maps, cfg, out, metadata=metadata, asset_id=asset_id)

@@ -38,7 +38,7 @@ import torch
 from .. import __version__, plugins
 from ..config import ExportConfig
 from ..errors import InputError
-from ..export import ExportContext
+from ..export.context import ExportContext
 from ..export import gutter as gutter_mod
 from ..export import maps as maps_mod
 from ..export import previews
