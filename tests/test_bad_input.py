@@ -681,6 +681,13 @@ CLI_CASES = {  # the installed CLI in a fresh interpreter: exit code, and torch 
     "refine: 16384² PNG claim": lambda d: _refine(d, bomb_png(16384, 16384)),
     # the device refusal (castex.device: no GPU device node, so torch is not asked); a valid job otherwise
     "paper preset without CUDA": lambda d: texture(quad(d), d)[:-1] + ["paper"],
+    # the other commands (castex.commands is torch-free at import; each loads torch only past its refusals)
+    "render: missing mesh": lambda d: ["render", str(d / "missing.obj"), "-o", str(d / "out")],
+    "qa: missing asset": lambda d: ["qa", str(d / "missing.glb"), "-o", str(d / "out")],
+    "export: missing source": lambda d: ["export", str(d / "missing"), "-o", str(d / "out")],
+    "eval: paper protocol without its HDRI": lambda d: ["eval", str(d), "--protocol", "paper"],
+    "inspect: missing mesh": lambda d: ["inspect", str(d / "missing.obj")],
+    "doctor: unknown preset": lambda d: ["doctor", "--preset", "no-such-preset"],
 }
 # wall and CPU seconds from `import castex.cli` to the refusal: CPU seconds are what the ≤ 2 s bar checks, since
 # they equal the wall time on a quiet machine and do not grow when other work shares the cores
