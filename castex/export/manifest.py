@@ -52,6 +52,7 @@ from typing import Any
 
 from .. import __version__
 from ..data import resolve_envmap
+from ..errors import one_line
 from ..io import read_json, sha256_file, write_json_atomic
 
 MANIFEST_NAME = "manifest.json"
@@ -184,6 +185,12 @@ def mark_status(run_dir: Path, status: str, **fields: Any) -> Path:
         doc = {"schema": SCHEMA}
     doc.update(status=status, **fields)
     return write_json_atomic(path, doc)
+
+
+def mark_interrupted(out: str | Path, exc: BaseException) -> None:
+    """Set ``"status": "interrupted"`` in ``out/manifest.json`` (written if the run had none yet)."""
+    mark_status(Path(out), "interrupted", interrupted=one_line(exc).removeprefix("error: ") if str(exc)
+                else type(exc).__name__)  # the one line the CLI prints, without "error: "
 
 
 def read_manifest(run_dir: Path) -> dict[str, Any] | None:
