@@ -8,8 +8,8 @@ safetensors files; disk: a patched ``shutil.disk_usage``; CUDA: patched torch.cu
 from __future__ import annotations
 
 import json
+import resource
 import shutil
-import time
 from collections import namedtuple
 from pathlib import Path
 
@@ -172,17 +172,20 @@ def test_a_crashing_check_is_a_failed_line(monkeypatch, tmp_path):
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the no-CUDA verdict")
 def test_cli_doctor_json(tmp_path):
-    """Measured 5.9-8.3 s wall on the 2-core machine under load (import torch ~4.9 s of it), 1.9 s CPU."""
-    t0 = time.perf_counter()
+    """The bar is on the child's CPU seconds, not wall: wall is the neighbours' load (it was a 20 s wall bar
+    that failed under load). Measured 2.08-2.28 s user + 0.29-0.31 s sys (7.4-10.6 s wall) on the 2-core
+    machine at load 4-7 (`/usr/bin/time python -m castex.cli doctor --json`); import torch is most of it."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = castex_cli("doctor", "--json", "-o", str(tmp_path / "runs"))
-    seconds = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     assert proc.returncode == 1, proc.stdout + proc.stderr
     doc = json.loads(proc.stdout)
     cuda = [c for c in doc["checks"] if c["check"] == "cuda"]
     assert cuda == [{"check": "cuda", "verdict": "fail", "detail": "no CUDA device", "hint": cuda[0]["hint"]}]
     assert cuda[0]["hint"] and doc["ok"] is False
     assert {"python", "torch", "cuda", "rasterizer", "disk"} <= {c["check"] for c in doc["checks"]}
-    assert seconds < 20, f"doctor took {seconds:.1f} s"
+    assert cpu < 4.0, f"doctor used {cpu:.1f} s CPU (user+sys)"
 
 
 def test_missing_eval_packages_fail_doctor_and_eval_before_any_render(monkeypatch, tmp_path):
