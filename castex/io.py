@@ -32,6 +32,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     temporary is removed and ``path`` is untouched.
     """
     path = Path(path)
+    _refuse_symlinked_destination(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         # mkstemp: O_CREAT|O_EXCL, so a planted name is never opened; os.replace swaps a planted symlink itself
@@ -45,12 +46,37 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         yield tmp
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
+        _refuse_symlinked_destination(path)  # again: a symlink can be planted while the file was being written
         os.replace(tmp, path)
     except BaseException as exc:
         tmp.unlink(missing_ok=True)
         if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
             raise _disk_error(exc, path) from None
         raise
+
+
+RUN_LOCK_NAME = ".castex.lock"  # castex.lock.LOCK_NAME: marks a run folder (-o); lock imports this module's layer
+
+
+def _refuse_symlinked_destination(path: Path) -> None:
+    """Refuse to write ``path`` when it, or a folder between it and its run folder (the nearest ancestor
+    holding the run lock, -o), is a symlink: -o is checked for symlinks when a run starts
+    (castex.validate), this catches one planted while the run goes on. Outside a run folder only ``path``
+    itself is checked (symlinks above -o, like a symlinked home, are the user's own)."""
+    if os.path.islink(path):
+        raise InputError("is a symlink castex did not create; refusing to write through it", path=path,
+                         hint="remove the symlink and run the same command again")
+    chain = []
+    for folder in path.parents:
+        chain.append(folder)
+        if os.path.lexists(folder / RUN_LOCK_NAME):
+            break
+    else:
+        return  # not inside a run folder
+    for folder in chain:
+        if os.path.islink(folder):
+            raise InputError(f"lies under {folder}, a symlink castex did not create; refusing to write through it",
+                             path=path, hint="remove the symlink and run the same command again")
 
 
 DISK_FULL_ERRNOS = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))

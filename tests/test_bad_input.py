@@ -630,6 +630,51 @@ def test_planted_symlinks_change_no_byte_outside_o(link, kind, tmp_path):
     assert _hash_tree(sentinel) == before
 
 
+def test_a_symlink_planted_mid_run_is_refused_at_the_next_write(tmp_path):
+    """The start-of-run check (above) sees only the symlinks already there: each atomic write re-checks its
+    destination and the folders between it and the run folder (the one holding the run lock), so a symlink
+    planted between two writes, or while a file is being written, is refused and nothing lands outside -o."""
+    from castex.errors import InputError
+    from castex.io import RUN_LOCK_NAME, atomic_path, write_json_atomic
+    from castex.lock import LOCK_NAME, RunLock
+
+    assert RUN_LOCK_NAME == LOCK_NAME
+    sentinel = tmp_path / "sentinel"
+    w(sentinel / "keep.txt", "x" * 100)
+    run = tmp_path / "run"
+    with RunLock(run):
+        write_json_atomic(run / "stage_1" / "checkpoints" / "a.json", {"step": 4})  # first write: a real folder
+        before = _hash_tree(sentinel)
+        # a folder of the run swapped for a symlink out of -o between two writes
+        (run / "stage_1").rename(tmp_path / "moved")
+        (run / "stage_1").symlink_to(sentinel)
+        with pytest.raises(InputError, match=r"stage_1, a symlink castex did not create") as err:
+            write_json_atomic(run / "stage_1" / "checkpoints" / "b.json", {"step": 8})
+        assert err.value.path == run / "stage_1" / "checkpoints" / "b.json" and err.value.hint  # file, what, what to do
+        assert _hash_tree(sentinel) == before  # old code: mkdir + write through the link into sentinel/
+        (run / "stage_1").unlink()
+        (tmp_path / "moved").rename(run / "stage_1")
+        # the destination itself planted as a symlink: refused, not silently replaced
+        (run / "manifest.json").symlink_to(sentinel / "keep.txt")
+        with pytest.raises(InputError, match="is a symlink castex did not create"):
+            write_json_atomic(run / "manifest.json", {})
+        assert (run / "manifest.json").is_symlink()
+        (run / "manifest.json").unlink()
+        # planted while the file was being written: refused at the rename, the temporary removed
+        with pytest.raises(InputError, match="stage_1, a symlink"):
+            with atomic_path(run / "stage_1" / "checkpoints" / "c.json") as tmp:
+                tmp.write_text("{}")
+                (run / "stage_1").rename(tmp_path / "moved")
+                (run / "stage_1").symlink_to(tmp_path / "moved")
+        assert sorted(p.name for p in (tmp_path / "moved" / "checkpoints").iterdir()) == ["a.json"]
+        assert _hash_tree(sentinel) == before
+    # outside a run folder (no lock above) symlinked parents are the user's own: written through as before
+    (tmp_path / "home").symlink_to(tmp_path / "real_home", target_is_directory=True)
+    (tmp_path / "real_home").mkdir()
+    write_json_atomic(tmp_path / "home" / "x.json", {"ok": 1})
+    assert json.loads((tmp_path / "real_home" / "x.json").read_text()) == {"ok": 1}
+
+
 def test_lock_refuses_a_fifo_without_blocking(tmp_path):
     from castex.errors import InputError
     from castex.lock import RunLock
