@@ -38,6 +38,7 @@ from castex.errors import CastexError, Interrupted, ReportedElsewhere
 from castex.export.manifest import mark_status, timing
 from castex.export.manifest import read_manifest as read_run_manifest
 from castex.io import read_json, write_json_atomic
+from castex.log import progress_bar
 from castex.qa import FLAGS as QA_FLAGS, read_flags
 
 from castex_flows import runs
@@ -143,14 +144,20 @@ def _interrupted_row(asset: dict, out: Path, error: str) -> dict:
             "seconds": 0.0, "output": str(out), "error": error, "worker": runs.worker_identity(), "report": ""}
 
 
-def _collect(futures: list, assets: list[dict], library_dir: Path) -> tuple[list[dict], bool]:
+def _collect(futures: list, assets: list[dict], library_dir: Path, label: str = "batch"
+             ) -> tuple[list[dict], bool]:
     """Every asset's row → (rows, interrupted). On Ctrl-C (the second SIGINT, or the 2 s grace of the first,
     raises KeyboardInterrupt here) finished assets keep their rows and the rest are ``interrupted``, so
     ``library.json``/``index.html`` still list what finished."""
     rows: list[dict] = []
+    # the batch's own bar (castex.log's one style), over the per-stage bars: assets done / total, naming
+    # the asset waited on (issue #26 item 8; a batch takes minutes to hours per asset)
+    bar = progress_bar(len(futures), label, unit="asset")
     try:
         for f, asset in zip(futures, assets):
+            bar.set_postfix_str(str(asset["id"]), refresh=True)
             rows.append(asset_row(f, asset, library_dir))
+            bar.update(1)
         return rows, False
     except KeyboardInterrupt:
         for f, asset in list(zip(futures, assets))[len(rows):]:
@@ -166,6 +173,8 @@ def _collect(futures: list, assets: list[dict], library_dir: Path) -> tuple[list
                 mark_status(out, "interrupted", interrupted="stopped by a signal")
             rows.append(row)
         return rows, True
+    finally:
+        bar.close()
 
 
 # --- Dask: one worker per GPU --------------------------------------------------------------
@@ -266,7 +275,8 @@ def _library_flow(manifest: str, out: str, preset: str = "paper", overrides: lis
     futures = {a["id"]: texture_one_asset.submit(a, preset, list(overrides or []), str(library_dir), resume)
                for a in assets if a["id"] not in untouched or a["id"] not in previous}
     submitted = [a for a in assets if a["id"] in futures]
-    fresh, stopped = _collect([futures[a["id"]] for a in submitted], submitted, library_dir)
+    fresh, stopped = _collect([futures[a["id"]] for a in submitted], submitted, library_dir,
+                              f"batch {Path(manifest).name}")
     by_id = {a["id"]: row for a, row in zip(submitted, fresh)}
     rows = [by_id[a["id"]] if a["id"] in by_id else previous[a["id"]] for a in assets]
     if stopped:

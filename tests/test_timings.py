@@ -106,3 +106,29 @@ def test_batch_progress_bars_name_the_asset(cached_rerun):
     """Issue #26 item 8: a batch's optimization bars say whose stage they count (castex.log.progress_bar)."""
     *_, first_stderr = cached_rerun
     assert "cow · stage_1:" in first_stderr and "cow · stage_2:" in first_stderr, first_stderr[-2000:]
+    # the batch's own bar over the stage bars: its last line counts every asset and names the last one
+    bars = [seg for seg in re.split(r"[\r\n]", first_stderr) if "batch assets.csv:" in seg]
+    assert bars and "1/1" in bars[-1] and "cow" in bars[-1], bars[-3:] or first_stderr[-2000:]
+    assert "0/1" in bars[0] and "asset" in bars[0], bars[:3]
+
+
+def test_batch_bar_counts_assets_and_names_the_one_waited_on(capsys, tmp_path):
+    """castex_flows.library._collect's bar (castex.log.progress_bar's style) on three finished assets:
+    each asset is named while it is waited on and the bar ends at 3/3."""
+    from castex_flows import library
+
+    class Future:
+        def __init__(self, row):
+            self.row = row
+
+        def result(self, timeout=None):
+            return self.row
+
+    assets = [{"id": n, "mesh": "m.obj", "prompt": "p", "overrides": []} for n in ("cow", "chair", "lamp")]
+    rows, stopped = library._collect([Future({"id": a["id"], "status": "ok"}) for a in assets], assets,
+                                     tmp_path / "lib", "batch lib.csv")
+    assert not stopped and [r["id"] for r in rows] == ["cow", "chair", "lamp"]
+    bars = [seg for seg in re.split(r"[\r\n]", capsys.readouterr().err) if seg.startswith("batch lib.csv:")]
+    assert "3/3" in bars[-1] and "lamp" in bars[-1], bars
+    for i, name in enumerate(("cow", "chair", "lamp")):  # named while it was the one waited on (i done)
+        assert any(f"{i}/3" in b and name in b for b in bars), (name, bars)
