@@ -301,8 +301,12 @@ def optimize_textures(
                 log.warning("%s: checkpoint at step %d has incompatible optimizer state (%s); starting over",
                             stage_name, ckpt.step, exc)
                 ckpt = None
-                # load_state_dict may have replaced part of the state before refusing: start from fresh objects
-                optimizer = make_texture_optimizer([params[n] for n in trainable], cfg.lr)
+                # load_state_dict may have replaced part of the state before refusing: start from fresh objects,
+                # unhooking the refused one first (its hooks would take the maps' gradients) and with the
+                # configured optimizer (not the default one)
+                if isinstance(optimizer, TextureAdam):
+                    optimizer.remove_hooks()
+                optimizer = make_texture_optimizer([params[n] for n in trainable], cfg.lr, cfg.optimizer)
                 scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
         if ckpt is not None:
             with torch.no_grad():

@@ -67,6 +67,7 @@ class TextureAdam(torch.optim.Optimizer):
         self.fused = bool(fused)
         self.nonfinite: list[int] = []  # indices (in param order) of maps skipped since the last zero_grad
         self._hooks = []
+        self._sinks = []  # the grad sinks this optimizer set on its maps
         self._sunk: set[int] = set()  # id() of maps updated from a sampler's MapGradient in this backward
         if self.fused:
             for group in self.param_groups:
@@ -75,9 +76,22 @@ class TextureAdam(torch.optim.Optimizer):
                     # the renderer's sampler looks this up on the leaf (newest optimizer wins)
                     setattr(p, GRAD_SINK_ATTR, self._sink_for(p))
 
+    def remove_hooks(self) -> None:
+        """Unhook this optimizer from its maps (post-accumulate hooks and the sampler's grad sinks), for when
+        another optimizer takes the same maps over: a leftover hook would take their gradients first."""
+        for hook in self._hooks:
+            hook.remove()
+        self._hooks = []
+        for group in self.param_groups:
+            for p in group["params"]:
+                if any(getattr(p, GRAD_SINK_ATTR, None) is sink for sink in self._sinks):
+                    delattr(p, GRAD_SINK_ATTR)
+        self._sinks = []
+
     def _sink_for(self, p: torch.Tensor):
         def sink(grad: MapGradient) -> None:
             self._apply_lazy(p, grad)
+        self._sinks.append(sink)  # remove_hooks takes away only its own
         return sink
 
     def _apply_lazy(self, p: torch.Tensor, grad: MapGradient) -> None:

@@ -13,12 +13,15 @@ import math
 import pytest
 import torch
 
-from castex.config import GuidanceConfig, OptimConfig, RenderConfig
+import castex.optimize
+from castex.config import GuidanceConfig, OptimConfig, OptimizerConfig, RenderConfig
 from castex.errors import StageError
 from castex.guidance.reference import make_reference_guidance
-from castex.optimize import Checkpoint, optimize_textures
+from castex.optimize import Checkpoint, make_texture_optimizer, optimize_textures
 from castex.render import Renderer
 from castex.render.encoding import to_guidance
+from castex.render.texture_sampling import GRAD_SINK_ATTR
+from castex.texture_adam import TextureAdam
 from castex.render.light import EnvLight
 from castex.textures import PBRMaps
 
@@ -190,6 +193,38 @@ def test_checkpoint_with_wrong_shapes_is_ignored_and_the_stage_recomputes(setup,
     assert resumed.resumed_from is None
     assert any("ignoring checkpoint at step 4" in r.getMessage() and "map kd is (16, 16, 3)" in r.getMessage()
                for r in caplog.records), [r.getMessage() for r in caplog.records]
+    for name, t in straight.maps.tensors().items():
+        assert torch.equal(t, getattr(resumed.maps, name)), name
+
+
+def test_refused_optimizer_state_leaves_one_configured_optimizer_hooked(setup, tmp_path, caplog, monkeypatch):
+    """A checkpoint whose optimizer state does not fit (torch.optim.Adam's, as older castex wrote) is
+    refused and the stage starts over: with the *configured* optimizer (it was the default one), and with the
+    refused optimizer's hooks removed (they stayed on the maps, ahead of the new one's): the run equals a
+    straight block2 run bit for bit and each map carries exactly one post-accumulate hook."""
+    renderer, target_fn = setup
+    adam, block2 = (_cfg(steps=8, optimizer=OptimizerConfig(name="adam")),
+                    _cfg(steps=8, optimizer=OptimizerConfig(second_moment="block2")))
+    fresh = lambda: make_reference_guidance(adam.guidance, 1, "cpu", target_fn=target_fn, resolution=32)  # noqa: E731
+    with pytest.raises(Interrupt):  # a plain-Adam checkpoint at step 4 under the same run key
+        _run(setup, tmp_path / "b", adam, guidance=StopAt(fresh(), 6))
+    straight = _run(setup, tmp_path / "a", block2, guidance=fresh())
+    made = []
+
+    def recording(*args, **kw):
+        made.append(make_texture_optimizer(*args, **kw))
+        return made[-1]
+
+    monkeypatch.setattr(castex.optimize, "make_texture_optimizer", recording)
+    with caplog.at_level("WARNING", logger="castex"):
+        resumed = _run(setup, tmp_path / "b", block2, guidance=fresh())
+    assert resumed.resumed_from is None
+    assert any("incompatible optimizer state" in r.getMessage() for r in caplog.records)
+    assert len(made) == 2 and all(isinstance(o, TextureAdam) for o in made)
+    assert made[-1].param_groups[0]["block"] == 2  # the configured one (the first took the refused groups)
+    for p in made[-1].param_groups[0]["params"]:
+        assert len(p._post_accumulate_grad_hooks or {}) == 1  # torch keeps a leaf's hooks in this dict
+        assert any(getattr(p, GRAD_SINK_ATTR) is sink for sink in made[-1]._sinks)  # the new one's sink
     for name, t in straight.maps.tensors().items():
         assert torch.equal(t, getattr(resumed.maps, name)), name
 
