@@ -70,9 +70,9 @@ if [ "$(cat "$js_stamp" 2>/dev/null)" != "$js_lock_sha" ]; then
   if ! command -v npm >/dev/null 2>&1; then
     echo "setup.sh: skipping the npm tools (tests/js): npm is not installed (see the system packages above)" >&2
   elif ((dry_run)); then
-    echo "+ (cd tests/js && npm ci --no-audit --no-fund --loglevel=error)"
+    echo "+ (cd tests/js && npm ci --no-audit --no-fund --no-update-notifier --loglevel=error)"
   else
-    (cd tests/js && npm ci --no-audit --no-fund --loglevel=error)
+    (cd tests/js && npm ci --no-audit --no-fund --no-update-notifier --loglevel=error)
     echo "$js_lock_sha" > "$js_stamp"
   fi
 fi
