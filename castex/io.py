@@ -54,7 +54,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
-RUN_LOCK_NAME = ".castex.lock"  # castex.lock.LOCK_NAME: marks a run folder (-o); lock imports this module's layer
+RUN_LOCK_NAME = ".castex.lock"  # marks a run folder (-o); castex.lock.LOCK_NAME is this name
 
 
 def _refuse_symlinked_destination(path: Path) -> None:

@@ -13,8 +13,9 @@ import os
 from pathlib import Path
 
 from .errors import RunLocked, InputError
+from .io import RUN_LOCK_NAME
 
-LOCK_NAME = ".castex.lock"
+LOCK_NAME = RUN_LOCK_NAME  # one name: castex.io refuses symlinks up to the folder holding it
 
 try:
     import fcntl
