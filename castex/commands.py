@@ -23,6 +23,7 @@ from .data import envmap_flag as _envmap_flag, resolve_envmap
 from .errors import ConfigError, InputError
 from .eval import require_eval_packages
 from .eval.prepare import prepare_manifest
+from .eval.runs import find_run_assets
 from .eval.protocol import check_protocol_hdri, get_protocol
 from .export.reexport import parse_formats, reexport
 from .mesh.inspect import format_report, inspect_mesh
@@ -127,6 +128,11 @@ def evaluate(runs: List[Path], reference: Optional[Path], out: Optional[Path], i
     check_protocol_hdri(get_protocol(cfg.protocol), cfg.hdri)  # refuse in a second, before torch or Blender load
     if reference is not None:  # FID/KID are computed only against a reference: their packages, before any render
         require_eval_packages(cfg.feature_extractor)
+    for run in runs:  # a missing or empty run folder, before torch
+        find_run_assets(run)
+    if reference is not None and not reference.is_dir():  # the same refusal as eval.library's, before torch
+        raise InputError("reference folder not found", path=reference,
+                         hint="a folder of ground-truth .glb files, or of reference renders (PNG)")
     from .eval.library import evaluate_runs  # lazy: imports torch (the evaluate stage); `castex eval` checks its settings first
 
     out = out or Path("castex-eval")

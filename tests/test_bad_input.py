@@ -715,6 +715,12 @@ def test_full_disk_is_one_line_exit_1_and_leaves_no_temporary(tmp_path, monkeypa
     assert err.startswith(f"error: {tmp_path / 'x.db'}: cannot be written: the disk quota is exceeded; free space"), err
 
 
+def _write(path: Path, data: bytes) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    return path
+
+
 CLI_CASES = {  # the installed CLI in a fresh interpreter: exit code, and torch never imported before the refusal
     "empty prompt": lambda d: texture(quad(d), d, prompt=""),
     "zero-width prompt": lambda d: texture(quad(d), d, prompt="\u200b"),
@@ -731,6 +737,9 @@ CLI_CASES = {  # the installed CLI in a fresh interpreter: exit code, and torch 
     "qa: missing asset": lambda d: ["qa", str(d / "missing.glb"), "-o", str(d / "out")],
     "export: missing source": lambda d: ["export", str(d / "missing"), "-o", str(d / "out")],
     "eval: paper protocol without its HDRI": lambda d: ["eval", str(d), "--protocol", "paper"],
+    "eval: missing run folder": lambda d: ["eval", str(d / "missing"), "-o", str(d / "out")],
+    "eval: missing reference": lambda d: (_write(d / "run" / "asset.glb", b"glTF"),  # a run folder; no reference
+                                          ["eval", str(d / "run"), "--reference", str(d / "no-ref"), "-o", str(d / "out")])[1],
     "inspect: missing mesh": lambda d: ["inspect", str(d / "missing.obj")],
     "doctor: unknown preset": lambda d: ["doctor", "--preset", "no-such-preset"],
 }

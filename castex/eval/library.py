@@ -22,7 +22,6 @@ objects.
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -37,30 +36,10 @@ from ..stages import evaluate
 from .metrics import IMAGE_SUFFIXES, build_extractor, features_of_files, fid_kid_from_features
 from .prepare import method_inputs
 from .protocol import check_protocol_hdri, get_protocol
+from .runs import Asset, find_run_assets  # noqa: F401  (Asset: read from here too)
 from .table import Row, guidance_size, write_tables
 
 MESH_SUFFIXES = (".glb", ".gltf")
-
-
-@dataclass
-class Asset:
-    name: str
-    run_dir: Path
-    glb: Path
-
-
-def find_run_assets(path: Path) -> list[Asset]:
-    """The assets of one argument: a run folder (``asset.glb``) or a library of run folders."""
-    path = Path(path)
-    if not path.is_dir():
-        raise InputError("run folder not found", path=path, hint="pass a run folder (castex texture -o) or a library folder (castex batch -o)")
-    if (path / "asset.glb").is_file():
-        return [Asset(path.name, path, path / "asset.glb")]
-    found = sorted(p.parent for p in path.glob("*/asset.glb")) or sorted(p.parent for p in path.glob("*/*/asset.glb"))
-    if not found:
-        raise InputError("no asset.glb here nor in its sub-folders", path=path,
-                         hint="run the pipeline to the export stage first (it writes RUN/asset.glb)")
-    return [Asset(str(d.relative_to(path)), d, d / "asset.glb") for d in found]
 
 
 def runtime_seconds(run_dir: Path) -> float | None:
