@@ -141,6 +141,13 @@ def pytest_runtest_setup(item) -> None:
 
         if not torch.cuda.is_available():
             pytest.skip(NO_HARDWARE + "a CUDA device (torch.cuda.is_available() is False)")
+    # The shared CLI Prefect server (tests/cli_helpers.py) starts here, in set-up, before a module that runs
+    # `castex` asks for it: never inside a test's timed region (refusal timings), never as a fixture (the
+    # xdist grouping would put every CLI test on one worker). One per pytest process; stopped at exit.
+    if getattr(item.module, "cli_env", None) is not None or getattr(item.module, "castex_cli", None) is not None:
+        from prefect_helpers import cli_server
+
+        cli_server()
 
 
 # --- pytest-xdist: which tests must share a worker (`make test`: -n 2 --dist loadgroup) -------------

@@ -141,3 +141,69 @@ def overlaps(a: dict, b: dict) -> bool:
 
     (a0, a1), (b0, b1) = span(a), span(b)
     return a0 < b1 and b0 < a1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec: no orphan if pytest is killed
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+class CliServer:
+    """The Prefect API server that this pytest process's ``castex`` CLI runs report to (tests/cli_helpers.py).
+
+    Each ``castex`` process otherwise starts its own embedded server (≈ 10 CPU-s of its ≈ 29 CPU-s fixed
+    cost, measured); the suite starts ≈ 55. The same uvicorn app castex embeds (castex_flows.server), no UI,
+    with its own home: never the session's PREFECT_HOME, whose ``prefect.db`` the embedded-mode tests check.
+    Kept apart from the ``prefect_server`` fixture's server, whose tests list *all* its flow runs.
+    Started at most once per pytest process (xdist worker), stopped at exit.
+    """
+
+    def __init__(self) -> None:
+        import importlib.util
+        import tempfile
+
+        self.home = Path(tempfile.mkdtemp(prefix="castex-test-cli-server-"))
+        prefect_dir = Path(importlib.util.find_spec("prefect").origin).parent
+        # the flags castex's embedded server runs with (castex_flows.server): the same server, minus the process
+        env = base_env(PREFECT_HOME=str(self.home), PREFECT_UI_ENABLED="0", PREFECT__SERVER_EPHEMERAL="1",
+                       PREFECT__SERVER_FINAL="1", PREFECT_SERVER_LOGGING_LEVEL="WARNING")
+        self.log = self.home / "server.log"
+        for _ in range(3):  # the port can be taken between choosing and binding it (uvicorn exits 3)
+            self.port = free_port()
+            self.url = f"http://127.0.0.1:{self.port}/api"
+            with open(self.log, "ab") as handle:
+                self.proc = subprocess.Popen(
+                    [sys.executable, "-m", "uvicorn", "--app-dir", str(prefect_dir.parent), "--factory",
+                     "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port", str(self.port),
+                     "--log-level", "error", "--lifespan", "on"], env=env, cwd=self.home, stdin=subprocess.DEVNULL,
+                    stdout=handle, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
+            deadline = time.time() + 400
+            while time.time() < deadline and self.proc.poll() is None:
+                try:
+                    if httpx.get(f"{self.url}/health", timeout=2).status_code == 200:
+                        return
+                except httpx.HTTPError:
+                    pass
+                time.sleep(0.2)
+            if self.proc.poll() != 3:
+                break
+        stop(self.proc)
+        raise RuntimeError(f"the tests' CLI Prefect server did not start: {self.log.read_text(errors='replace')[-3000:]}")
+
+    def stop(self) -> None:
+        stop(self.proc, timeout=5)
+
+
+_cli_server: list[CliServer] = []
+
+
+def cli_server() -> CliServer:
+    """This process's :class:`CliServer`, started on first use (a dead one is replaced)."""
+    import atexit
+
+    if not _cli_server or _cli_server[0].proc.poll() is not None:
+        _cli_server[:] = [CliServer()]
+        atexit.register(_cli_server[0].stop)
+    return _cli_server[0]

@@ -174,7 +174,7 @@ def test_a_crashing_check_is_a_failed_line(monkeypatch, tmp_path):
 def test_cli_doctor_json(tmp_path):
     """Measured 5.9-8.3 s wall on the 2-core machine under load (import torch ~4.9 s of it), 1.9 s CPU."""
     t0 = time.perf_counter()
-    proc = castex_cli("doctor", "--json", "-o", str(tmp_path / "runs"))
+    proc = castex_cli("doctor", "--json", "-o", str(tmp_path / "runs"), embedded=True)
     seconds = time.perf_counter() - t0
     assert proc.returncode == 1, proc.stdout + proc.stderr
     doc = json.loads(proc.stdout)

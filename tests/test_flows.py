@@ -36,7 +36,8 @@ def smoke_run(spot_obj, tmp_path_factory):
     """One full smoke run of spot; returns (run folder, seconds)."""
     out = tmp_path_factory.mktemp("smoke") / "spot"
     t0 = time.perf_counter()
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE)
+    # embedded=True: a user's run as it comes (castex's own embedded Prefect server): issue #5's "< 3 min"
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True)
     seconds = time.perf_counter() - t0
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return out, seconds
@@ -65,7 +66,7 @@ def test_second_identical_run_is_all_cached_and_fast(smoke_run, spot_obj):
     before = (out / "stage_2" / "maps.pt").read_bytes()
     first_stages = stage_seconds(out)
     t0 = time.perf_counter()
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE)
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True)  # as the first
     second = time.perf_counter() - t0
     assert proc.returncode == 0, proc.stdout + proc.stderr
     statuses = stage_status(out)

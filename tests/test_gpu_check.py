@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from cli_helpers import cli_env
+
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "bench" / "gpu_check.sh"
 
@@ -30,7 +32,9 @@ def _run(*args: str, env: dict | None = None, timeout: float = 1500) -> subproce
 @pytest.mark.slow
 def test_cpu_dry_run_writes_every_section_in_the_results_format(tmp_path):
     out = tmp_path / "RESULTS-gpu.md"
-    proc = _run("--cpu-dry-run", "--out", str(out), env={"GPU_CHECK_BUDGET_S": "1400", "GPU_CHECK_TIMEOUT_S": "600"})
+    # its end-to-end section's `castex texture` reports to the tests' shared CLI Prefect server (cli_helpers)
+    proc = _run("--cpu-dry-run", "--out", str(out), env={"GPU_CHECK_BUDGET_S": "1400", "GPU_CHECK_TIMEOUT_S": "600",
+                                                          "PREFECT_API_URL": cli_env()["PREFECT_API_URL"]})
     text = out.read_text()
     assert proc.returncode == 0, text + proc.stderr[-3000:]
     assert not (REPO / "bench" / "RESULTS-gpu.md").exists() or "CPU dry run" not in (REPO / "bench" / "RESULTS-gpu.md").read_text()

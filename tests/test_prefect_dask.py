@@ -107,7 +107,7 @@ def test_dask_address_with_a_real_scheduler_and_two_workers(spot_obj, tiny_cache
     manifest = tmp_path / "four.csv"
     manifest.write_text("id,mesh,prompt,overrides\n" + "".join(
         f"a{i},{spot_obj},{p},seed={i}\n" for i, p in enumerate(["a cow", "a red cow", "a wooden cow", "a gold cow"])))
-    env = {**cli_env(), "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": os.environ.get("PYTHONPATH", "")}
+    env = {**cli_env(embedded=True), "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": os.environ.get("PYTHONPATH", "")}
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     procs = [start([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
