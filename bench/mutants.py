@@ -238,6 +238,36 @@ MUTANTS = [
            (f"{T_IMPORT}::test_import_maps_are_the_right_images_times_their_factors",)),
 ]
 
+# The test that killed each mutant in the last full run (bench/RESULTS.md; refresh it from a run's table).
+# run_mutant runs it alone first: most mutants then cost one short pytest instead of their whole selection.
+# Only an order, never the verdict: a killer that is stale, not in the mutant's selection, or that no longer
+# kills it sends the mutant to its whole selection, as before.
+KILLERS = {
+    "noise_coefficients_swapped": "tests/test_sds.py::test_x0_inverts_the_forward_process",
+    "add_noise_pure_noise": "tests/test_sds.py::test_x0_inverts_the_forward_process",
+    "alpha_bar_wrong_t": "tests/test_sds.py::test_guidance_gradient_wrt_images_equals_w_residual[castex]",
+    "x0_not_clamped": "tests/test_sds.py::test_x0_inverts_the_forward_process",
+    "cfg_sign_flipped": "tests/test_sds.py::test_cfg_combine_closed_form",
+    "stage2_condition_from_current_maps": "tests/test_sds_core.py::test_stage_2_condition_is_the_frozen_maps_render_with_the_same_views",
+    "stage2_condition_not_noised": "tests/test_guidance_deepfloyd.py::test_stage2_noise_level_and_condition_reach_the_unet",
+    "t_window_not_shrinking": "tests/test_sds.py::test_window_hits_its_endpoints",
+    "srgb_decode_lost": "tests/test_sds_core.py::test_reference_maps_decode_the_srgb_base_colour",
+    "uvs_flipped": "tests/test_render_sampling.py::test_bilinear_at_texel_centres_returns_texels",
+    "sds_weight_scaled": "tests/test_sds.py::test_weightings[castex-0.48]",
+    "paper_resize_bicubic": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
+    "paper_kid_degree_3_first": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
+    "kid_subset_off_by_one": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
+    "gamma_on_16bit_renders": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
+    "composite_as_premultiplied": "tests/test_eval_metrics.py::test_composite_on_white_known_values",
+    "gltf_texture_source_ignored": "tests/test_import_known_answers.py::test_load_maps_each_permuted_texture_to_its_own_image",
+    "base_color_factor_ignored": "tests/test_import_known_answers.py::test_load_reads_factors_cutoff_and_transform",
+    "alpha_cutoff_ignored": "tests/test_import_known_answers.py::test_load_reads_factors_cutoff_and_transform",
+    "mtl_tr_not_inverted": "tests/test_import_known_answers.py::test_obj_mtl_tr_is_one_minus_dissolve",
+    "texture_offset_sign": "tests/test_import_known_answers.py::test_texture_transform_offset_moves_the_uvs_as_the_spec_says",
+    "orm_roughness_metallic_swapped": "tests/test_import_known_answers.py::test_import_maps_are_the_right_images_times_their_factors",
+    "normal_map_not_unpacked": "tests/test_import_known_answers.py::test_import_maps_are_the_right_images_times_their_factors",
+}
+
 IGNORE = shutil.ignore_patterns(".git", "node_modules", "__pycache__", ".pytest_cache", "*.pyc", "castex-eval",
                                 ".mypy_cache", ".ruff_cache")
 
@@ -299,18 +329,65 @@ def run_subset(root: Path, subset: list[str], timeout: float, first: list[str] =
     return proc.returncode == 0, (failed[0] if failed else ""), seconds, out[-2000:]
 
 
+def in_selection(nodeid: str, selection: tuple[str, ...]) -> bool:
+    """Whether pytest collects ``nodeid`` from ``selection`` (file paths and node ids, as pytest takes them)."""
+    return any(nodeid == s or nodeid.startswith(s + ("::" if "::" not in s else "[")) for s in selection)
+
+
+def recorded_killer(m: Mutant) -> str:
+    """``m``'s recorded killer when it is one of ``m``'s own selection (else '': the whole selection runs)."""
+    killer = KILLERS.get(m.name, "")
+    return killer if killer and in_selection(killer, m.tests) else ""
+
+
+class Baselines:
+    """The unmutated copy's verdict on each test list, run once per list (a kill means something only where
+    the same test passes unmutated)."""
+
+    def __init__(self, base: Path, timeout: float):
+        self.base, self.timeout, self.lock, self.done = base, timeout, threading.Lock(), {}
+
+    def check(self, tests: tuple[str, ...]) -> tuple[bool, str, str]:
+        """(passed, first failing test, output tail) of ``tests`` on the unmutated copy."""
+        key = tuple(tests)
+        with self.lock:  # one baseline run at a time; a list asked for twice runs once
+            if key not in self.done:
+                passed, first, secs, tail = run_subset(self.base, list(key), self.timeout)
+                print(f"baseline of {len(key)} selection(s): {'pass' if passed else 'FAIL ' + first} ({secs:.0f} s)",
+                      flush=True)
+                self.done[key] = (passed, first, tail)
+            return self.done[key]
+
+
 def run_mutant(m: Mutant, base: Path, tmp: Path, timeout: float, killers: list[str], lock: threading.Lock,
-               plugin_dir: Path) -> tuple[Mutant, str, str, float]:
-    """One mutant in its own copy of ``base`` → (mutant, status, first failing test or error, seconds)."""
+               plugin_dir: Path, baselines: Baselines) -> tuple[Mutant, str, str, float]:
+    """One mutant in its own copy of ``base`` → (mutant, status, first failing test or error, seconds).
+
+    Its recorded killer (KILLERS) runs alone first; only if the mutant survives that does its whole selection
+    run (after that selection's unmutated baseline). The verdict is the one the whole selection gives: a failing
+    killer is a failure of the selection (``pytest -x`` would stop at some failure either way), and a mutant
+    that survives its killer is judged by the selection itself."""
     root = tmp / m.name
     shutil.copytree(base, root, symlinks=True)
     try:
         apply(m, root)
     except RuntimeError as exc:
         return m, "NOT APPLICABLE", str(exc), 0.0
+    killer = recorded_killer(m)
+    secs = 0.0
+    if killer:
+        passed, failing, secs, _ = run_subset(root, [killer], timeout)
+        if not passed and failing == killer:
+            shutil.rmtree(root, ignore_errors=True)
+            return m, "killed", failing, secs
+    ok, first_base, tail = baselines.check(m.tests)
+    if not ok:
+        shutil.rmtree(root, ignore_errors=True)
+        return m, "BASELINE FAILED", f"{first_base} fails on the unmutated copy\n{tail}", secs
     with lock:
         first = list(killers)
-    passed, failing, secs, _ = run_subset(root, list(m.tests), timeout, first, plugin_dir)
+    passed, failing, more, _ = run_subset(root, list(m.tests), timeout, first, plugin_dir)
+    secs += more
     if failing and failing != "(timeout)":
         with lock:
             if failing not in killers:
@@ -333,12 +410,16 @@ def main(argv: list[str] | None = None) -> int:
     rows, ok = [], True
     with tempfile.TemporaryDirectory(prefix="castex-mutants-") as tmp:
         base = copy_tree(Path(tmp) / "base")
-        union = list(dict.fromkeys(t for m in chosen for t in m.tests))  # every selection, each test once
-        passed, first, base_secs, tail = run_subset(base, union, args.timeout)
-        print(f"baseline: {'pass' if passed else 'FAIL ' + first} ({base_secs:.0f} s)", flush=True)
+        # the unmutated copy first: every recorded killer must pass there (else its kill means nothing); a
+        # mutant whose killer does not kill it gets its whole selection's baseline before its own run (Baselines)
+        union = list(dict.fromkeys(k for m in chosen if (k := recorded_killer(m))))
+        passed, first, base_secs, tail = run_subset(base, union, args.timeout) if union else (True, "", 0.0, "")
+        print(f"baseline of the {len(union)} recorded killers: {'pass' if passed else 'FAIL ' + first} "
+              f"({base_secs:.0f} s)", flush=True)
         if not passed:
             print(tail)
             return 2
+        baselines = Baselines(base, args.timeout)
         plugin_dir = Path(tmp) / "plugin"
         plugin_dir.mkdir()
         (plugin_dir / "castex_mutant_order.py").write_text(ORDER_PLUGIN)
@@ -347,11 +428,14 @@ def main(argv: list[str] | None = None) -> int:
         # the mutants are independent copies: run --jobs of them at once (their pytest runs wait on
         # imports and single-threaded Python much of the time, so 2 share 2 cores well)
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-            futures = [pool.submit(run_mutant, m, base, Path(tmp), args.timeout, killers, lock, plugin_dir)
-                       for m in chosen]
+            futures = [pool.submit(run_mutant, m, base, Path(tmp), args.timeout, killers, lock, plugin_dir,
+                                   baselines) for m in chosen]
             for future in as_completed(futures):
                 m, status, first, secs = future.result()
                 ok &= status == "killed"
+                if status == "BASELINE FAILED":
+                    print(f"{m.name}: {first}", flush=True)
+                    return 2
                 if status == "NOT APPLICABLE":
                     print(first, flush=True)
                 else:
@@ -365,7 +449,8 @@ def main(argv: list[str] | None = None) -> int:
              f"{' '.join(load_after)} (times are under that load)",
              f"- SDS-core mutants run the fast subset ({', '.join(f'`{s}`' for s in FAST_SUBSET)}), the others their own "
              "tests (column 'tests'), each with `pytest -x` against a mutated copy",
-             f"- the unmutated copy passed every selection first, in {base_secs:.0f} s", "",
+             f"- the unmutated copy passed the {len(union)} recorded killers first, in {base_secs:.0f} s, and each "
+             f"fallback selection before its mutant ran it ({len(baselines.done)} such)", "",
              "| mutant | bug | result | first failing test | run time (s) |", "|---|---|---|---|---|"]
     for m, status, first, secs in rows:
         lines.append(f"| `{m.name}` | {m.what} (`{m.path}`) | {status} | `{first}` | {secs:.1f} |")
