@@ -341,22 +341,24 @@ def recorded_killer(m: Mutant) -> str:
 
 
 class Baselines:
-    """The unmutated copy's verdict on each test list, run once per list (a kill means something only where
-    the same test passes unmutated)."""
+    """The unmutated copy's verdict on each selection entry (file or node id), each run once however many
+    selections share it (a kill means something only where the same test passes unmutated)."""
 
     def __init__(self, base: Path, timeout: float):
         self.base, self.timeout, self.lock, self.done = base, timeout, threading.Lock(), {}
 
     def check(self, tests: tuple[str, ...]) -> tuple[bool, str, str]:
         """(passed, first failing test, output tail) of ``tests`` on the unmutated copy."""
-        key = tuple(tests)
-        with self.lock:  # one baseline run at a time; a list asked for twice runs once
-            if key not in self.done:
-                passed, first, secs, tail = run_subset(self.base, list(key), self.timeout)
-                print(f"baseline of {len(key)} selection(s): {'pass' if passed else 'FAIL ' + first} ({secs:.0f} s)",
-                      flush=True)
-                self.done[key] = (passed, first, tail)
-            return self.done[key]
+        with self.lock:  # one baseline run at a time
+            missing = [t for t in dict.fromkeys(tests) if t not in self.done]
+            if missing:
+                passed, first, secs, tail = run_subset(self.base, missing, self.timeout)
+                print(f"baseline of {len(missing)} more selection entries: {'pass' if passed else 'FAIL ' + first} "
+                      f"({secs:.0f} s)", flush=True)
+                for t in missing:  # a failing run fails every entry it ran: the mutant then stops the script
+                    self.done[t] = (passed, first, tail)
+            bad = [self.done[t] for t in tests if not self.done[t][0]]
+            return bad[0] if bad else (True, "", "")
 
 
 def run_mutant(m: Mutant, base: Path, tmp: Path, timeout: float, killers: list[str], lock: threading.Lock,
