@@ -238,7 +238,8 @@ MUTANTS = [
            (f"{T_IMPORT}::test_import_maps_are_the_right_images_times_their_factors",)),
 ]
 
-# The test that killed each mutant in the last full run (bench/RESULTS.md; refresh it from a run's table).
+# The test that killed each mutant in the last full runs (bench/RESULTS.md's tables and the 2026-12-24 run of
+# this runner; refresh it from a run's output). The two mitsuba-selection mutants timed out there: none recorded.
 # run_mutant runs it alone first: most mutants then cost one short pytest instead of their whole selection.
 # Only an order, never the verdict: a killer that is stale, not in the mutant's selection, or that no longer
 # kills it sends the mutant to its whole selection, as before.
@@ -254,6 +255,27 @@ KILLERS = {
     "srgb_decode_lost": "tests/test_sds_core.py::test_reference_maps_decode_the_srgb_base_colour",
     "uvs_flipped": "tests/test_render_sampling.py::test_bilinear_at_texel_centres_returns_texels",
     "sds_weight_scaled": "tests/test_sds.py::test_weightings[castex-0.48]",
+    "fresnel_removed": "tests/test_render_shading.py::test_furnace_specular_is_f0_a_plus_b[coloured_metal]",
+    "dielectric_f0_zero": "tests/test_render_shading.py::test_furnace_specular_is_f0_a_plus_b[black_dielectric]",
+    "tangent_handedness_ignored": "tests/test_render_shading.py::test_mirrored_uvs_keep_the_bitangent_up",
+    "metal_keeps_diffuse": "tests/test_render_shading.py::test_white_furnace_rough_metal",
+    "dfg_fresnel_power_4": "tests/test_light.py::test_dfg_table_matches_independent_monte_carlo",
+    "prefilter_unweighted": "tests/test_light.py::test_uniform_sky_prefilters_to_itself",
+    "irradiance_solid_angle_dropped": "tests/test_light.py::test_irradiance_of_a_linear_sky_is_closed_form",
+    "latlong_u_mirrored": "tests/test_light.py::test_latlong_convention_round_trip",
+    "srgb_gamma_2_2": "tests/test_render_shading.py::test_encoding",
+    "sampler_elevation_sign": "tests/test_camera.py::test_training_sampler_known_answer_on_asymmetric_ranges",
+    "sampler_azimuth_from_elevation_rn": "tests/test_camera.py::test_training_sampler_known_answer_on_asymmetric_ranges",
+    "orbit_elevation_sign": "tests/test_camera.py::test_elevation_positive_is_above_and_straight_down_is_defined",
+    "blender_azimuth_offset_sign": "tests/test_camera.py::test_eval_cameras_match_blender_positions_after_axis_change",
+    "eval_fov_full_sensor": "tests/test_camera.py::test_eval_cameras_match_blender_positions_after_axis_change",
+    "tangent_sign_flipped": "tests/test_unwrap.py::test_tangents_on_a_plane_and_its_mirror",
+    "uv_raster_rows_not_flipped": "tests/test_unwrap.py::test_row_zero_is_top",
+    "normal_encoding_offset_lost": "tests/test_export_maps.py::test_normal_encoding_and_directx_flip",
+    "directx_flips_red": "tests/test_export_maps.py::test_normal_encoding_and_directx_flip",
+    "albedo_written_linear": "tests/test_export_maps.py::test_albedo_is_srgb_encoded",
+    "gutter_unbounded": "tests/test_export_gutter.py::test_dilate_against_brute_force_nearest_texel",
+    "composite_on_black": "tests/test_eval_metrics.py::test_composite_on_white_known_values",
     "paper_resize_bicubic": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
     "paper_kid_degree_3_first": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
     "kid_subset_off_by_one": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
