@@ -8,8 +8,11 @@ into a temporary folder, replace one exact snippet of one file (the snippet must
 exactly once, so a refactor that moves the code makes the mutant "not applicable" — reported
 as a failure of this script, never silently skipped), run the fast subset with ``pytest -x``
 against the copy and record whether it failed (killed), the first failing test and the time.
-The unmutated copy runs first and must pass, or no kill means anything. Mutants run two at a
-time (``--jobs``), each selection ordered with the tests that killed earlier mutants first.
+A kill means something only where the test passes unmutated: the recorded killers (KILLERS) run
+on the unmutated copy first and must pass. Each mutant runs its recorded killer alone first and falls
+back to its whole selection (after that selection's unmutated baseline) only if it survives, so the
+verdict is the selection's. Mutants run two at a time (``--jobs``), each fallback selection ordered
+with the tests that killed earlier mutants first.
 
     python bench/mutants.py                  # all mutants, appends the table to bench/RESULTS.md
     python bench/mutants.py --no-write --only cfg_sign_flipped,uvs_flipped
@@ -459,6 +462,7 @@ def main(argv: list[str] | None = None) -> int:
                 ok &= status == "killed"
                 if status == "BASELINE FAILED":
                     print(f"{m.name}: {first}", flush=True)
+                    pool.shutdown(wait=False, cancel_futures=True)
                     return 2
                 if status == "NOT APPLICABLE":
                     print(first, flush=True)
