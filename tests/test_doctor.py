@@ -176,7 +176,7 @@ def test_cli_doctor_json(tmp_path):
     that failed under load). Measured 2.08-2.28 s user + 0.29-0.31 s sys (7.4-10.6 s wall) on the 2-core
     machine at load 4-7 (`/usr/bin/time python -m castex.cli doctor --json`); import torch is most of it."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    proc = castex_cli("doctor", "--json", "-o", str(tmp_path / "runs"))
+    proc = castex_cli("doctor", "--json", "-o", str(tmp_path / "runs"), embedded=True)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     assert proc.returncode == 1, proc.stdout + proc.stderr
