@@ -97,6 +97,8 @@ def _print_stages(result) -> None:
 MERGE_HELP = ("one UV atlas and one texture set for all of the mesh's materials (default: one set per "
               "material, each keeping its own UVs when usable)")
 EXPORT_PROFILE_HELP = "map files for: gltf (default), unreal, unity-urp, unity-hdrp, blender or a plugin (docs/export.md)"
+# Path parameters say readable=False: click's default read check answers an unreadable file with a boxed usage
+# error; castex's own validation (castex.validate) refuses it in its one-line style, naming the file.
 DEVICE_HELP = "auto (CUDA if present; GPU-sized presets refuse without one), cpu (run there anyway), cuda, cuda:N"
 
 
@@ -115,7 +117,7 @@ def _main(version: bool = typer.Option(False, "--version", help="print the versi
 @app.command()
 @friendly_errors
 def inspect(
-    mesh: Path = typer.Argument(..., help="OBJ, GLB/glTF or PLY file"),
+    mesh: Path = typer.Argument(..., readable=False, help="OBJ, GLB/glTF or PLY file"),
     as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
 ) -> None:
     """Report what a mesh file holds: counts, bounds, UVs, materials, textures, topology."""
@@ -125,11 +127,11 @@ def inspect(
 @app.command("qa")
 @friendly_errors
 def qa_cmd(
-    asset: Path = typer.Argument(..., help="a textured GLB/glTF (castex's or another tool's), OBJ or PLY"),
-    out: Optional[Path] = typer.Option(None, "-o", "--out", help="folder for qa.json and the diagnostic images "
+    asset: Path = typer.Argument(..., readable=False, help="a textured GLB/glTF (castex's or another tool's), OBJ or PLY"),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", readable=False, help="folder for qa.json and the diagnostic images "
                                                                  "(default: ./<asset name>-qa)"),
     preset: str = typer.Option("paper", "--preset", help="preset whose camera distribution, light and qa thresholds apply"),
-    envmap: Optional[Path] = typer.Option(None, "--envmap", help="the light the asset was textured under (default: the preset's)"),
+    envmap: Optional[Path] = typer.Option(None, "--envmap", readable=False, help="the light the asset was textured under (default: the preset's)"),
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. qa.views=128"),
     strict: bool = typer.Option(False, "--strict", help="exit 1 when any flag is fail (default: exit 0, read the JSON)"),
 ) -> None:
@@ -141,7 +143,7 @@ def qa_cmd(
 @app.command()
 @friendly_errors
 def review(
-    library: Path = typer.Argument(..., help="a `castex batch` output folder (with library.json and index.html)"),
+    library: Path = typer.Argument(..., readable=False, help="a `castex batch` output folder (with library.json and index.html)"),
     port: int = typer.Option(8765, "--port", help="local port (0 = any free one)"),
 ) -> None:
     """Serve the library's index.html on 127.0.0.1 so approve/reject decisions are saved next to the
@@ -159,10 +161,10 @@ def plugins() -> None:
 @app.command()
 @friendly_errors
 def render(
-    mesh: Path = typer.Argument(..., help="mesh file (OBJ, GLB/glTF, PLY)"),
-    out: Path = typer.Option(..., "-o", "--out", help="output folder for PNG renders"),
-    textures: Optional[Path] = typer.Option(None, "--textures", help="folder of maps (albedo/roughness/metallic/normal PNG) or a maps.pt"),
-    envmap: Optional[Path] = typer.Option(None, "--envmap", help="HDR/EXR environment map (default: built-in studio light)"),
+    mesh: Path = typer.Argument(..., readable=False, help="mesh file (OBJ, GLB/glTF, PLY)"),
+    out: Path = typer.Option(..., "-o", "--out", readable=False, help="output folder for PNG renders"),
+    textures: Optional[Path] = typer.Option(None, "--textures", readable=False, help="folder of maps (albedo/roughness/metallic/normal PNG) or a maps.pt"),
+    envmap: Optional[Path] = typer.Option(None, "--envmap", readable=False, help="HDR/EXR environment map (default: built-in studio light)"),
     views: str = typer.Option("eval", "--views", help="'eval' for the 20 evaluation views, or a number of random views"),
     resolution: int = typer.Option(512, "--resolution", help="image size in pixels"),
     scale: float = typer.Option(VIEW_LIGHT_SCALE, "--scale", help="environment light intensity (the export previews' too)"),
@@ -180,15 +182,15 @@ def render(
 @app.command()
 @friendly_errors
 def texture(
-    mesh: Path = typer.Argument(..., help="mesh file (OBJ, GLB/glTF, PLY)"),
+    mesh: Path = typer.Argument(..., readable=False, help="mesh file (OBJ, GLB/glTF, PLY)"),
     prompt: str = typer.Argument(..., help="text prompt, e.g. 'a cow'"),
-    out: Path = typer.Option(..., "-o", "--out", help="run folder"),
+    out: Path = typer.Option(..., "-o", "--out", readable=False, help="run folder"),
     preset: str = typer.Option("paper", "--preset", help=PRESET_HELP),
     texture_size: Optional[int] = typer.Option(None, "--texture-size", help=TEXTURE_SIZE_HELP),
     seed: Optional[int] = typer.Option(None, "--seed"),
     uv: Optional[str] = typer.Option(None, "--uv", help="keep, auto or xatlas"),
     merge_materials: bool = typer.Option(False, "--merge-materials", help=MERGE_HELP),
-    envmap: Optional[Path] = typer.Option(None, "--envmap", help=ENVMAP_HELP),
+    envmap: Optional[Path] = typer.Option(None, "--envmap", readable=False, help=ENVMAP_HELP),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="reuse finished stages and checkpoints"),
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. stage_1.steps=100"),
     device: Optional[str] = typer.Option(None, "--device", help=DEVICE_HELP),
@@ -209,8 +211,8 @@ def texture(
 @app.command()
 @friendly_errors
 def batch(
-    manifest: Path = typer.Argument(..., help="CSV/JSON/YAML manifest: mesh, prompt, optional overrides"),
-    out: Path = typer.Option(..., "-o", "--out", help="library run folder"),
+    manifest: Path = typer.Argument(..., readable=False, help="CSV/JSON/YAML manifest: mesh, prompt, optional overrides"),
+    out: Path = typer.Option(..., "-o", "--out", readable=False, help="library run folder"),
     preset: str = typer.Option("paper", "--preset", help=PRESET_HELP),
     concurrency: int = typer.Option(1, "--concurrency", help="assets processed at once"),
     runner: str = typer.Option("threads", "--runner", help="threads or dask"),
@@ -249,11 +251,11 @@ def batch(
 @app.command()
 @friendly_errors
 def refine(
-    mesh: Path = typer.Argument(..., help="the asset: a textured GLB/glTF or OBJ+MTL, or the mesh --diffuse is laid out on"),
+    mesh: Path = typer.Argument(..., readable=False, help="the asset: a textured GLB/glTF or OBJ+MTL, or the mesh --diffuse is laid out on"),
     prompt: str = typer.Argument(...),
-    diffuse: Optional[Path] = typer.Option(None, "--diffuse", help="a bare diffuse/albedo map on the mesh's UVs "
+    diffuse: Optional[Path] = typer.Option(None, "--diffuse", readable=False, help="a bare diffuse/albedo map on the mesh's UVs "
                                            "(sRGB PNG/JPEG/TIFF, linear EXR) instead of the asset's own maps"),
-    out: Path = typer.Option(..., "-o", "--out"),
+    out: Path = typer.Option(..., "-o", "--out", readable=False),
     preset: str = typer.Option("paper", "--preset", help=PRESET_HELP),
     train: Optional[str] = typer.Option(None, "--train", help="maps to optimize, comma-separated: albedo, roughness, "
                                         "metallic, normal (the others stay exactly as imported); none: no training, the asset "
@@ -263,7 +265,7 @@ def refine(
     merge_materials: bool = typer.Option(False, "--merge-materials", help=MERGE_HELP),
     texture_size: Optional[int] = typer.Option(None, "--texture-size", help="resample the imported maps to this size "
                                                "(default: keep the input's own size)"),
-    envmap: Optional[Path] = typer.Option(None, "--envmap", help=ENVMAP_HELP),
+    envmap: Optional[Path] = typer.Option(None, "--envmap", readable=False, help=ENVMAP_HELP),
     resume: bool = typer.Option(True, "--resume/--no-resume"),
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE"),
     device: Optional[str] = typer.Option(None, "--device", help=DEVICE_HELP),
@@ -287,10 +289,10 @@ def refine(
 @app.command("export")
 @friendly_errors
 def export_cmd(
-    source: Path = typer.Argument(..., help="run folder, a maps.pt or a checkpoint (step_*.safetensors)"),
-    out: Path = typer.Option(..., "-o", "--out", help="output folder"),
+    source: Path = typer.Argument(..., readable=False, help="run folder, a maps.pt or a checkpoint (step_*.safetensors)"),
+    out: Path = typer.Option(..., "-o", "--out", readable=False, help="output folder"),
     formats: str = typer.Option("glb,obj,maps", "--format", help="comma-separated: glb, obj, maps"),
-    mesh: Optional[Path] = typer.Option(None, "--mesh", help="UV mesh (RUN/mesh/uv.npz) for a .pt outside its run folder"),
+    mesh: Optional[Path] = typer.Option(None, "--mesh", readable=False, help="UV mesh (RUN/mesh/uv.npz) for a .pt outside its run folder"),
     bit_depth: Optional[int] = typer.Option(None, "--bit-depth", help="8 or 16 for roughness/metallic/normal/ORM files"),
     export_profile: Optional[str] = typer.Option(None, "--export-profile", help=EXPORT_PROFILE_HELP),
     asset_id: Optional[str] = typer.Option(None, "--asset-id", help="name the files and datablocks after this id (default: the run's)"),
@@ -308,16 +310,16 @@ def export_cmd(
 @app.command("eval")
 @friendly_errors
 def eval_cmd(
-    runs: List[Path] = typer.Argument(..., help="run folder(s) or a library run folder; each argument is one table row"),
-    reference: Optional[Path] = typer.Option(None, "--reference", help="folder of ground-truth GLBs (or of reference renders)"),
-    out: Optional[Path] = typer.Option(None, "-o", "--out", help="where the table and reference renders go (default: castex-eval)"),
-    inception_weights: Optional[Path] = typer.Option(None, "--inception-weights", help="torch-fidelity InceptionV3 weights (weights-inception-2015-12-05-6726825d.pth)"),
-    hdri: Optional[Path] = typer.Option(None, "--hdri", help="studio HDRI (default: castex's built-in studio)"),
+    runs: List[Path] = typer.Argument(..., readable=False, help="run folder(s) or a library run folder; each argument is one table row"),
+    reference: Optional[Path] = typer.Option(None, "--reference", readable=False, help="folder of ground-truth GLBs (or of reference renders)"),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", readable=False, help="where the table and reference renders go (default: castex-eval)"),
+    inception_weights: Optional[Path] = typer.Option(None, "--inception-weights", readable=False, help="torch-fidelity InceptionV3 weights (weights-inception-2015-12-05-6726825d.pth)"),
+    hdri: Optional[Path] = typer.Option(None, "--hdri", readable=False, help="studio HDRI (default: castex's built-in studio)"),
     samples: Optional[int] = typer.Option(None, "--samples", help="Cycles samples (protocol: 32)"),
     resolution: Optional[int] = typer.Option(None, "--resolution", help="render size (protocol: 512)"),
     feature_extractor: str = typer.Option("inception", "--feature-extractor", help="inception (the protocol) or random (TEST ONLY)"),
     protocol: Optional[str] = typer.Option(None, "--protocol", help="paper (the public CasTex evaluation code's settings; needs --hdri studio_small_06_2k.hdr) or castex (default)"),
-    blender_executable: Optional[Path] = typer.Option(None, "--blender-executable", help="render with this Blender binary (e.g. 3.3.21, as the paper) instead of the bpy venv"),
+    blender_executable: Optional[Path] = typer.Option(None, "--blender-executable", readable=False, help="render with this Blender binary (e.g. 3.3.21, as the paper) instead of the bpy venv"),
     overrides: List[str] = typer.Option([], "--set", help="eval config override KEY=VALUE, e.g. eval.device=cpu"),
 ) -> None:
     """Render with Blender Cycles (the paper's or castex's protocol) and compute FID/KID."""
@@ -328,8 +330,8 @@ def eval_cmd(
 @app.command("eval-prepare")
 @friendly_errors
 def eval_prepare_cmd(
-    manifest: Path = typer.Argument(..., help="CSV manifest (id, mesh, prompt), e.g. objaverse410/manifest.csv"),
-    out: Path = typer.Option(..., "-o", "--out", help="folder for the prepared meshes and the new manifest.csv"),
+    manifest: Path = typer.Argument(..., readable=False, help="CSV manifest (id, mesh, prompt), e.g. objaverse410/manifest.csv"),
+    out: Path = typer.Option(..., "-o", "--out", readable=False, help="folder for the prepared meshes and the new manifest.csv"),
 ) -> None:
     """Method inputs like Text2Tex's (the public code's preprocessing): OBJ, no materials, xatlas UVs."""
     _commands().eval_prepare(manifest, out)
@@ -339,7 +341,7 @@ def eval_prepare_cmd(
 @friendly_errors
 def doctor(
     preset: str = typer.Option("paper", "--preset", help="the preset to check for (weights, GPU memory, disk): " + PRESET_HELP),
-    out: Path = typer.Option(Path("runs"), "-o", "--out", help="where runs will be written (disk space)"),
+    out: Path = typer.Option(Path("runs"), "-o", "--out", readable=False, help="where runs will be written (disk space)"),
     evaluation: bool = typer.Option(False, "--eval", help="also check Mitsuba (tests) and Blender (castex eval)"),
     as_json: bool = typer.Option(False, "--json", help="print the checks as JSON"),
     overrides: List[str] = typer.Option([], "--set", help="config override KEY=VALUE, e.g. texture.size=4096"),

@@ -100,7 +100,7 @@ def _refuse_symlinks_below(out: Path) -> None:
 def _mesh_inputs(mesh: str | Path) -> list[Path]:
     """The mesh and the files it names (MTL, maps, glTF buffers/images): -o must hold none of them."""
     path = Path(mesh)
-    if not path.is_file():
+    if not path.is_file() or not os.access(path, os.R_OK):  # the mesh's own check then names the problem
         return [path]
     return [path, *referenced_files(path)]
 

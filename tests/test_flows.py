@@ -558,7 +558,7 @@ NOT_FROM_A_SMOKE_RUN = {
     "OUT/reference/<name>/eval/views/": "castex eval --reference (tests/test_eval_cli.py)",
     "OUT/results.csv": "castex eval (tests/test_eval_cli.py)", "OUT/results.json": "castex eval (tests/test_eval_cli.py)",
     "OUT/results.md": "castex eval (tests/test_eval_cli.py)", "results.csv": "castex eval (tests/test_eval_cli.py)",
-    "results.md": "castex eval (tests/test_eval_cli.py)", "runs/": "make demo's output folder (README)",
+    "results.md": "castex eval (tests/test_eval_cli.py)",
     **{f"{folder}/": "a Hugging Face model folder's layout" for folder in
        ("text_encoder", "unet", "scheduler", "image_noising_scheduler", "tokenizer")},
     "results_*/reference/": "castex eval output folders (tests/test_eval_cli.py)",

@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import sysconfig
 import sys
 import zipfile
+from pathlib import Path
 
 import pytest
 
@@ -76,6 +78,14 @@ def test_a_user_project_with_its_own_flows_composes_castex_from_the_wheel(wheel,
     python = venv / "bin" / "python"
     subprocess.run([str(python), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheel)], check=True,
                    timeout=600, capture_output=True)
+    if sys.prefix != sys.base_prefix:  # the suite runs in a venv: --system-site-packages gives the base Python's
+        # packages, not this venv's, so the throw-away venv sees this one's (castex's dependencies) through a .pth
+        # line, after its own site-packages (the wheel's castex comes first; no .pth of this venv runs there), written
+        # after the wheel's install (pip would see this venv's castex through it and skip the install)
+        site_dir = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                                  check=True, capture_output=True, text=True).stdout.strip()
+        outer = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
+        Path(site_dir, "outer-env.pth").write_text("".join(f"{p}\n" for p in sorted(outer)))
     project = tmp_path / "project"
     (project / "flows").mkdir(parents=True)  # no __init__.py: a namespace package, as `prefect init` leaves it
     (project / "flows" / "mine.py").write_text(USER_FLOW)

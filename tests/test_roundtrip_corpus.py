@@ -95,8 +95,8 @@ def test_identity_keeps_material_parameters_and_pixels(corpus, case):
         assert len(ours) == len(theirs)
         for a, b in zip(ours, theirs):
             if path.suffix == ".obj":  # MTL has no flags, transform, emissive map: the factors must match
-                a, b = ({k: _material(x)[k] for k in ("base_color_factor", "metallic_factor", "roughness_factor")}
-                        for x in (a, b))
+                a, b = ([*_material(x)["base_color_factor"], _material(x)["metallic_factor"], _material(x)["roughness_factor"]]
+                        for x in (a, b))  # flat: pytest ≥ 9.2's approx refuses a dict holding a list
                 assert a == pytest.approx(b, abs=1e-6), path
             else:
                 assert _material(b) == _material(a), path
