@@ -76,6 +76,20 @@ def output_folder() -> Path:
         return Path(tempfile.gettempdir())
 
 
+def parent_ignores_sigint(pid: int | None = None) -> bool:
+    """Whether the worker (this process's parent) ignores SIGINT, from ``/proc/PID/status`` (False where
+    that cannot be read). Prefect's worker answers a SIGTERM with a SIGINT to itself; a worker that ignores
+    SIGINT (started with ``&`` by a non-interactive shell, which sets SIGINT to SIG_IGN for it, or from a
+    process that ignored it: the disposition is inherited) then neither stops nor kills this guard, and
+    the flow run goes on to its end."""
+    try:
+        status = Path(f"/proc/{os.getppid() if pid is None else pid}/status").read_text()
+        mask = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigIgn:")), 16)
+    except (OSError, StopIteration, ValueError, IndexError):
+        return False
+    return bool(mask >> (signal.SIGINT - 1) & 1)
+
+
 def _copy(source, sink) -> object:
     """Copy what ``source`` gained since the last call to ``sink``; a sink that broke (the worker is gone)
     becomes None, and the engine's output stays only in its file."""
@@ -118,6 +132,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"castex guard: flow run {run_id}: engine PID {engine.pid} (own session; SIGTERM/SIGINT here are "
           f"forwarded to it; it stops at the next step boundary if this process is killed); output {out_path} "
           f"{err_path}", file=sys.stderr, flush=True)
+    if parent_ignores_sigint():
+        print(f"castex guard: warning: the worker (PID {os.getppid()}) ignores SIGINT, so a SIGTERM to it stops "
+              "neither the worker nor this flow run (Prefect's worker turns SIGTERM into SIGINT to itself); start "
+              "the worker with SIGINT at its default (not with `&` from a script without `set -m`), or cancel "
+              "the run (`prefect flow-run cancel ID`)", file=sys.stderr, flush=True)
     sinks = [sys.stdout.buffer, sys.stderr.buffer]
     with open(out_path, "rb") as out, open(err_path, "rb") as err:
         while True:

@@ -80,3 +80,30 @@ def test_a_signal_that_reaches_guard_and_engine_stops_the_engine_once(tmp_path):
     seen = _seen(tmp_path, engine)
     assert seen["second"] is False and seen["stop"].startswith("probe: probe stopped by SIGTERM"), seen
     assert guard.returncode == 3
+
+
+def test_a_worker_that_ignores_sigint_gets_a_warning(tmp_path):
+    """Prefect's worker answers SIGTERM with SIGINT to itself: ignored (a worker started with `&` by a
+    non-interactive shell), nothing stops the run, so the guard says so on its stderr (the worker's console)."""
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "home"), "GUARD_PROBE_OUT": str(tmp_path / "seen.json"),
+           "PREFECT__FLOW_RUN_ID": "run-1",
+           "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests"), os.environ.get("PYTHONPATH", "")])}
+    # sh ignores SIGINT and stays the guard's parent (the `; exit` keeps it from exec'ing the guard)
+    worker = subprocess.Popen(["sh", "-c", 'trap "" INT; "$0" -m castex_flows.guard guard_probe; exit $?',
+                               sys.executable], env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              start_new_session=True)
+    first = worker.stderr.readline().decode()
+    found = re.match(r"castex guard: flow run run-1: engine PID (\d+)", first)
+    assert found, first
+    warning = worker.stderr.readline().decode()
+    assert warning.startswith(f"castex guard: warning: the worker (PID {worker.pid}) ignores SIGINT"), warning
+    assert worker.stdout.readline().decode().startswith("probe pid "), "the engine's output is relayed"
+    os.kill(int(found.group(1)), signal.SIGTERM)
+    worker.communicate(timeout=60)
+    assert _seen(tmp_path, int(found.group(1)))["stop"].startswith("probe: probe stopped by SIGTERM")
+
+
+def test_no_warning_for_a_worker_with_sigint_at_its_default(tmp_path):
+    from castex_flows.guard import parent_ignores_sigint
+    assert parent_ignores_sigint(os.getpid()) is (signal.getsignal(signal.SIGINT) is signal.SIG_IGN)
+    assert parent_ignores_sigint(2 ** 22 + 7) is False  # no such process: no warning

@@ -44,8 +44,15 @@ def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resume
     out = tmp_path / "terminated"
     steps = MINI + ["stage_1.steps=150"]  # checkpoint_every stays 50: a stop at step 20 must still keep step 20
     params = {"mesh": str(spot_obj), "prompt": "a cow", "out": str(out), "preset": "smoke", "overrides": steps}
-    worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
-                   env, tmp_path / "worker.log")
+    # A worker that ignores SIGINT (inherited: pytest run with `&` from a non-interactive shell) would turn the
+    # SIGTERM into an ignored SIGINT and neither stop nor kill the guard; start it with SIGINT at its default
+    # (exec resets a handled signal to SIG_DFL, an ignored one stays ignored), as a service manager does.
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
+                       env, tmp_path / "worker.log")
+    finally:
+        signal.signal(signal.SIGINT, before)
     engine = None  # the flow-run engine's PID, from the guard's first line in the worker's log
     try:
         dep = server.get("/deployments/name/texture_asset/texture-asset")
@@ -60,6 +67,7 @@ def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resume
         found = re.search(r"castex guard: flow run \S+: engine PID (\d+)", log)
         assert found, log[-3000:]
         engine = int(found.group(1))
+        assert "ignores SIGINT" not in log, log[-3000:]
         deadline = time.time() + 300  # the engine outlives the worker: it stops at a step boundary, then exits
         while _alive(engine) and time.time() < deadline:
             time.sleep(0.5)
