@@ -47,7 +47,7 @@ def _seen(tmp_path: Path, engine: int) -> dict:
 
 
 def _files(tmp_path: Path) -> list[Path]:
-    return sorted((tmp_path / "home" / "castex-flow-runs").glob("run-1-*"))
+    return sorted((tmp_path / "home" / "castex-flow-runs").glob("run-1-*"), key=lambda f: f.suffix)  # .err, .out
 
 
 def test_a_sigkilled_guard_leaves_the_engine_running_and_stopping_by_sigterm(tmp_path):
