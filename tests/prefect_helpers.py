@@ -38,6 +38,19 @@ def base_env(**extra: str) -> dict[str, str]:
     return env
 
 
+def healthy(url: str, proc: subprocess.Popen, timeout: float, interval: float) -> bool:
+    """Poll ``url``/health until it answers 200 (True), ``proc`` exits or ``timeout`` s pass (False)."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if httpx.get(f"{url}/health", timeout=2).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(interval)
+    return False
+
+
 def start(cmd: list[str], env: dict[str, str], log: Path, cwd: Path = REPO) -> subprocess.Popen:
     handle = open(log, "wb")
     return subprocess.Popen(cmd, env=env, cwd=cwd, stdout=handle, stderr=subprocess.STDOUT, start_new_session=True)
@@ -71,16 +84,10 @@ class PrefectServer:
         self._wait_healthy()
 
     def _wait_healthy(self, timeout: float = 240) -> None:
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"prefect server exited: {self.log.read_text(errors='replace')[-3000:]}")
-            try:
-                if httpx.get(f"{self.url}/health", timeout=2).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
+        if healthy(self.url, self.proc, timeout, interval=0.5):
+            return
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"prefect server exited: {self.log.read_text(errors='replace')[-3000:]}")
         raise RuntimeError(f"prefect server not healthy after {timeout} s: {self.log.read_text(errors='replace')[-3000:]}")
 
     def client_env(self, **extra: str) -> dict[str, str]:
@@ -179,14 +186,8 @@ class CliServer:
                      "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port", str(self.port),
                      "--log-level", "error", "--lifespan", "on"], env=env, cwd=self.home, stdin=subprocess.DEVNULL,
                     stdout=handle, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
-            deadline = time.time() + 400
-            while time.time() < deadline and self.proc.poll() is None:
-                try:
-                    if httpx.get(f"{self.url}/health", timeout=2).status_code == 200:
-                        return
-                except httpx.HTTPError:
-                    pass
-                time.sleep(0.2)
+            if healthy(self.url, self.proc, 400, interval=0.2):
+                return
             if self.proc.poll() != 3:
                 break
         stop(self.proc)

@@ -138,7 +138,7 @@ def _symlink_loop(d: Path) -> str:
 
 def _unreadable(d: Path) -> str:
     if os.geteuid() == 0:
-        pytest.skip("root reads files without read permission")  # CI runs as a normal user
+        pytest.skip("root reads files without read permission")  # runs as a non-root user (the fresh-account make test)
     p = Path(quad(d))
     p.chmod(0)
     return str(p)

@@ -15,8 +15,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Function-level imports of own modules, counted as below (one per target module of a statement:
 # ``from .a import b, c`` is a, plus a.b / a.c where those are modules or resolve to a again).
-# Measured when the CLI's command bodies moved into castex.commands: 43 here (144 before), where the issue's
-# ../shared/tools/import_graph.py says 39 — this count adds the API's five import_module("castex_flows…") calls,
+# Measured when the CLI's command bodies moved into castex.commands: 43 here (144 before), where the
+# workplace's import-graph tool (outside this repository) says 39 — this count adds the API's five import_module("castex_flows…") calls,
 # which that tool cannot resolve, and counts `from . import x` once. Lower it when you remove some, never raise it.
 MAX_FUNCTION_LEVEL = 43
 
