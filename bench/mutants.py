@@ -337,6 +337,7 @@ def run_subset(root: Path, subset: list[str], timeout: float, first: list[str] =
     path = [str(root)] + ([str(plugin_dir)] if plugin_dir else [])
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(path), "PYTHONDONTWRITEBYTECODE": "1",
            "CASTEX_MUTANT_FIRST": "\n".join(first)}
+    env.setdefault("OMP_NUM_THREADS", "1")  # --jobs pytest runs share the cores (tests/conftest.py says why)
     cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-rf"]
     for name in UNUSED_PLUGINS:
         cmd += ["-p", f"no:{name}"]

@@ -72,13 +72,20 @@ def module_file(name: str) -> Path | None:
     return None
 
 
-def _imports(name: str, path: Path) -> tuple[set[str], set[str]]:
+def _imports(name: str, path: Path) -> tuple[frozenset[str], frozenset[str]]:
     """(own modules, third-party top-level names) imported anywhere in ``path`` (function bodies too)."""
-    source = path.read_text(encoding="utf-8")
+    return _parsed_imports(name, str(path), path.read_text(encoding="utf-8"))
+
+
+# Keyed by the source text itself, so an edited module is parsed again: each stage's code version walks
+# an overlapping closure, and parsing every module once per stage cost ≈ 5.5 CPU-s of a cached rerun's 28
+# (py-spy, 2-core box); parsed once per process it is ≈ 0.4 s.
+@lru_cache(maxsize=None)
+def _parsed_imports(name: str, path: str, source: str) -> tuple[frozenset[str], frozenset[str]]:
     for attempt in range(5):
         try:
             with _AST_LOCK:
-                tree = ast.parse(source, filename=str(path))
+                tree = ast.parse(source, filename=path)
             break
         except SystemError:
             # the same race with a compile() the lock cannot cover: another thread importing a module from
@@ -86,7 +93,7 @@ def _imports(name: str, path: Path) -> tuple[set[str], set[str]]:
             if attempt == 4:
                 raise
             time.sleep(0.05 * (attempt + 1))
-    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    package = name if path.endswith("__init__.py") else name.rpartition(".")[0]
     own: set[str] = set()
     other: set[str] = set()
 
@@ -113,7 +120,7 @@ def _imports(name: str, path: Path) -> tuple[set[str], set[str]]:
             for alias in node.names:  # `from . import x`: x may be a module
                 if module_file(f"{mod}.{alias.name}") is not None:
                     own.add(f"{mod}.{alias.name}")
-    return own, other
+    return frozenset(own), frozenset(other)
 
 
 def _with_parents(name: str) -> list[str]:

@@ -28,6 +28,15 @@ elif os.environ["PREFECT_HOME"] == os.environ.get("CASTEX_TEST_PREFECT_HOME") \
     os.environ["PREFECT_HOME"] = tempfile.mkdtemp(prefix=f"castex-test-prefect-{_XDIST_WORKER}-")
     os.environ["CASTEX_TEST_PREFECT_HOME"] = ""  # a pytest that this worker's tests start keeps this home
 
+# Under xdist the workers share the cores: each worker (and the castex, Blender and pytest processes its
+# tests start, which inherit this) gets its share of OpenMP threads, unless the user set it. Two workers of
+# two torch threads each on the 2-core box spun against each other: a torch-heavy sample of the suite
+# (test_light, test_render_shading, test_sds, test_sds_core, test_unwrap; -n 2) took 74 CPU-s and 39 s
+# with the default, 43 CPU-s and 25 s with one thread per worker.
+if _XDIST_WORKER and os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    os.environ.setdefault("OMP_NUM_THREADS",
+                          str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DATA_DIR = REPO_ROOT / "tests" / "data"
 EXAMPLES_DIR = REPO_ROOT / "examples"
