@@ -164,7 +164,8 @@ def test_every_config_field_changes_exactly_its_consumers_and_downstream(spot_ob
     hdri = spot_obj.parents[2] / "castex" / "data" / "envmaps" / "mud_road_puresky_1k.hdr"
     switched_on = ["eval.enabled=true", f"eval.hdri={json.dumps(str(hdri))}"]
     base_cfg = load_config("smoke", switched_on)
-    base = {p: keys(p, base_cfg, f) for p, f in runs.items()}
+    base_plans = {p: dag.plan(p, base_cfg, {"prompt": "a cow"}, f) for p, f in runs.items()}
+    base = {p: {n.stage.name: n.key for n in plan} for p, plan in base_plans.items()}
     dumped = base_cfg.model_dump(mode="json")
     unchanged_fields = []
     for leaf in dag.leaf_fields():
@@ -183,15 +184,15 @@ def test_every_config_field_changes_exactly_its_consumers_and_downstream(spot_ob
         for pipeline, files in runs.items():
             names = dag.PIPELINES[pipeline]
             consumers = expected_readers(leaf) & set(names)
-            try:
-                new = keys(pipeline, cfg, files)
+            try:  # one plan per value: its nodes are also what `downstream` walks (the params only key them)
+                new_plan = dag.plan(pipeline, cfg, {"prompt": "a cow"}, files)
             except CastexError:  # switching off a node another one needs: only a switch may do that
                 assert leaf in ("stage_1.enabled", "stage_2.enabled", "qa.enabled", "eval.enabled"), leaf
                 any_change = True
                 continue
-            old = base[pipeline]
+            old, new = base[pipeline], {n.stage.name: n.key for n in new_plan}
             changed = {n for n in set(old) | set(new) if old.get(n) != new.get(n)}
-            nodes = [n for n in dag.plan(pipeline, cfg, {}, files)] + [n for n in dag.plan(pipeline, base_cfg, {}, files)]
+            nodes = [*new_plan, *base_plans[pipeline]]
             expected = dag.downstream(nodes, consumers) & (set(old) | set(new))
             assert changed == expected, f"{leaf}={cfg.model_dump(mode='json') and dag.get_field(cfg.model_dump(mode='json'), leaf)!r} in {pipeline}: changed {sorted(changed)}, declared {sorted(expected)}"
             any_change |= bool(changed)
