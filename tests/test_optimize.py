@@ -60,7 +60,9 @@ def _run(setup, tmp_path, cfg, guidance=None, **kw):
 
 
 def test_loss_falls_and_frozen_maps_stay_bit_identical(setup, tmp_path):
-    cfg = _cfg(steps=30, train_maps=["kd"])
+    """Measured (2-core AMD EPYC CPU, seed 7): mean loss of the last 5 steps / the first 5 = 0.345 after
+    20 steps (0.320 after 30); asserted < 0.5."""
+    cfg = _cfg(steps=20, train_maps=["kd"])
     result = _run(setup, tmp_path, cfg)
     losses = [h["loss"] for h in result.history]
     assert sum(losses[-5:]) < 0.5 * sum(losses[:5]), losses
@@ -114,14 +116,14 @@ class StopAt:
 
 def test_resume_from_checkpoint_equals_uninterrupted_run(setup, tmp_path):
     renderer, target_fn = setup
-    cfg = _cfg()
+    cfg = _cfg(steps=6)  # 6 steps are enough: a checkpoint (step 4) with steps left after it to resume
     fresh = lambda: make_reference_guidance(cfg.guidance, 1, "cpu", target_fn=target_fn, resolution=32)  # noqa: E731
     straight = _run(setup, tmp_path / "a", cfg, guidance=fresh())
-    with pytest.raises(Interrupt):  # crash during step 10, after the checkpoint of step 8
-        _run(setup, tmp_path / "b", cfg, guidance=StopAt(fresh(), 10))
-    assert Checkpoint.latest(tmp_path / "b" / "checkpoints", "k").step == 8
+    with pytest.raises(Interrupt):  # crash during step 6, after the checkpoint of step 4
+        _run(setup, tmp_path / "b", cfg, guidance=StopAt(fresh(), 6))
+    assert Checkpoint.latest(tmp_path / "b" / "checkpoints", "k").step == 4
     resumed = _run(setup, tmp_path / "b", cfg, guidance=fresh())
-    assert resumed.resumed_from == 8
+    assert resumed.resumed_from == 4
     for name, t in straight.maps.tensors().items():
         assert torch.equal(t, getattr(resumed.maps, name)), name
     # a checkpoint written under another run key (other inputs/config) is never resumed from
@@ -137,16 +139,16 @@ def test_previews_of_an_earlier_run_are_removed_but_a_resumed_run_keeps_its_own(
     renderer, target_fn = setup
     fresh = lambda cfg: make_reference_guidance(cfg.guidance, 1, "cpu", target_fn=target_fn, resolution=32)  # noqa: E731
     steps = lambda: sorted(int(p.stem.split("_")[1]) for p in (tmp_path / "previews").glob("step_*.png"))  # noqa: E731
-    first = _cfg(steps=12, preview_every=2)
-    with pytest.raises(Interrupt):  # crash during step 10, after the checkpoint of step 8
-        _run(setup, tmp_path, first, guidance=StopAt(fresh(first), 10))
-    assert steps() == [2, 4, 6, 8]
-    assert _run(setup, tmp_path, first, guidance=fresh(first)).resumed_from == 8
-    assert steps() == [2, 4, 6, 8, 10, 12]
-    other = _cfg(steps=9, preview_every=3)
+    first = _cfg(steps=6, preview_every=2)
+    with pytest.raises(Interrupt):  # crash during step 6, after the checkpoint of step 4
+        _run(setup, tmp_path, first, guidance=StopAt(fresh(first), 6))
+    assert steps() == [2, 4]
+    assert _run(setup, tmp_path, first, guidance=fresh(first)).resumed_from == 4
+    assert steps() == [2, 4, 6]
+    other = _cfg(steps=3, preview_every=3)
     optimize_textures(renderer=renderer, guidance=fresh(other), embeddings=None, init_maps=PBRMaps.constant(32),
                       cfg=other, render_cfg=RENDER, stage_dir=tmp_path, seed=7, run_key="other", progress=False)
-    assert steps() == [3, 6, 9]
+    assert steps() == [3]
 
 
 class NaNEvery:
@@ -180,10 +182,10 @@ def test_checkpoint_with_wrong_shapes_is_ignored_and_the_stage_recomputes(setup,
     """Issue #27: an intact checkpoint record (right run key, matching hash) whose tensors have other shapes —
     forged, or left by other maps — is ignored with a warning; the run equals one that never saw it."""
     renderer, target_fn = setup
-    cfg = _cfg(steps=8)
+    cfg = _cfg(steps=5)
     fresh = lambda: make_reference_guidance(cfg.guidance, 1, "cpu", target_fn=target_fn, resolution=32)  # noqa: E731
     with pytest.raises(Interrupt):  # a 16² run leaves its step-4 checkpoint under the same run key
-        optimize_textures(renderer=renderer, guidance=StopAt(fresh(), 6), embeddings=None,
+        optimize_textures(renderer=renderer, guidance=StopAt(fresh(), 5), embeddings=None,
                           init_maps=PBRMaps.constant(16), cfg=cfg, render_cfg=RENDER, stage_dir=tmp_path / "b",
                           seed=7, run_key="k", progress=False)
     assert Checkpoint.latest(tmp_path / "b" / "checkpoints", "k").maps["kd"].shape[0] == 16
@@ -203,11 +205,11 @@ def test_refused_optimizer_state_leaves_one_configured_optimizer_hooked(setup, t
     refused optimizer's hooks removed (they stayed on the maps, ahead of the new one's): the run equals a
     straight block2 run bit for bit and each map carries exactly one post-accumulate hook."""
     renderer, target_fn = setup
-    adam, block2 = (_cfg(steps=8, optimizer=OptimizerConfig(name="adam")),
-                    _cfg(steps=8, optimizer=OptimizerConfig(second_moment="block2")))
+    adam, block2 = (_cfg(steps=5, optimizer=OptimizerConfig(name="adam")),
+                    _cfg(steps=5, optimizer=OptimizerConfig(second_moment="block2")))
     fresh = lambda: make_reference_guidance(adam.guidance, 1, "cpu", target_fn=target_fn, resolution=32)  # noqa: E731
     with pytest.raises(Interrupt):  # a plain-Adam checkpoint at step 4 under the same run key
-        _run(setup, tmp_path / "b", adam, guidance=StopAt(fresh(), 6))
+        _run(setup, tmp_path / "b", adam, guidance=StopAt(fresh(), 5))
     straight = _run(setup, tmp_path / "a", block2, guidance=fresh())
     made = []
 
