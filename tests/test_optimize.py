@@ -168,7 +168,7 @@ class NaNEvery:
 
 def test_nan_steps_are_skipped_and_k_in_a_row_stop_the_stage(setup, tmp_path, caplog):
     renderer, target_fn = setup
-    cfg = _cfg(steps=10, max_bad_steps=3)
+    cfg = _cfg(steps=7, max_bad_steps=3)  # the third bad step in a row (7) is the last one
     inner = make_reference_guidance(cfg.guidance, 1, "cpu", target_fn=target_fn, resolution=32)
     result = _run(setup, tmp_path / "skip", cfg, guidance=NaNEvery(inner, {3, 4}))
     assert result.skipped_steps == 2
