@@ -79,21 +79,10 @@ def _imports(name: str, path: Path) -> tuple[frozenset[str], frozenset[str]]:
 
 # Keyed by the source text itself, so an edited module is parsed again: each stage's code version walks
 # an overlapping closure, and parsing every module once per stage cost ≈ 5.5 CPU-s of a cached rerun's 28
-# (py-spy, 2-core box); parsed once per process it is ≈ 0.4 s.
+# (py-spy, 2-core box); parsed once per process it is ≈ 0.4 s, and read back from the machine cache
+# (:func:`_import_statements`) ≈ 0.02 s.
 @lru_cache(maxsize=None)
 def _parsed_imports(name: str, path: str, source: str) -> tuple[frozenset[str], frozenset[str]]:
-    for attempt in range(5):
-        try:
-            with _AST_LOCK:
-                tree = ast.parse(source, filename=path)
-            break
-        except SystemError:
-            # the same race with a compile() the lock cannot cover: another thread importing a module from
-            # source (measured: prepare_light failed so while encode_prompt imported). Parsing is deterministic.
-            if attempt == 4:
-                raise
-            time.sleep(0.05 * (attempt + 1))
-    package = name if path.endswith("__init__.py") else name.rpartition(".")[0]
     own: set[str] = set()
     other: set[str] = set()
 
@@ -105,10 +94,52 @@ def _parsed_imports(name: str, path: str, source: str) -> tuple[frozenset[str], 
         elif top and top not in sys.stdlib_module_names:
             other.add(top)
 
+    for mod, names in _import_statements(name, path, source):
+        add(mod)
+        for alias in names or ():  # `from . import x`: x may be a module
+            if module_file(f"{mod}.{alias}") is not None:
+                own.add(f"{mod}.{alias}")
+    return frozenset(own), frozenset(other)
+
+
+IMPORTS_KIND = "code-imports"
+
+
+def _import_statements(name: str, path: str, source: str) -> list[tuple[str, list[str] | None]]:
+    """Every import statement of ``source`` as ``(module, None)`` (``import a.b``) or ``(module, [names])``
+    (``from module import names``, relative imports resolved against ``name``), in source order.
+
+    What the source says, nothing about the file system: so it is kept in the machine cache under the
+    hash of the module's name and source text (a parse of ~130 modules is ≈ 0.4 CPU-s of every castex
+    process) and read back only as this exact shape; anything else is parsed again."""
+    is_package = path.endswith("__init__.py")
+    entry = cache_root() / IMPORTS_KIND / (digest({"name": name, "package": is_package, "source": hashlib.sha256(
+        source.encode("utf-8")).hexdigest(), "python": list(sys.version_info[:2])})[:32] + ".json")
+    try:
+        stored = read_json(entry)
+        if isinstance(stored, list) and all(
+                isinstance(row, list) and len(row) == 2 and isinstance(row[0], str)
+                and (row[1] is None or (isinstance(row[1], list) and all(isinstance(n, str) for n in row[1])))
+                for row in stored):
+            return [(mod, names) for mod, names in stored]
+    except (OSError, ValueError):
+        pass  # not there yet (or not one castex wrote): parse
+    for attempt in range(5):
+        try:
+            with _AST_LOCK:
+                tree = ast.parse(source, filename=path)
+            break
+        except SystemError:
+            # the same race with a compile() the lock cannot cover: another thread importing a module from
+            # source (measured: prepare_light failed so while encode_prompt imported). Parsing is deterministic.
+            if attempt == 4:
+                raise
+            time.sleep(0.05 * (attempt + 1))
+    package = name if is_package else name.rpartition(".")[0]
+    rows: list[tuple[str, list[str] | None]] = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            for alias in node.names:
-                add(alias.name)
+            rows += [(alias.name, None) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")
@@ -116,11 +147,12 @@ def _parsed_imports(name: str, path: str, source: str) -> tuple[frozenset[str], 
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
-            add(mod)
-            for alias in node.names:  # `from . import x`: x may be a module
-                if module_file(f"{mod}.{alias.name}") is not None:
-                    own.add(f"{mod}.{alias.name}")
-    return frozenset(own), frozenset(other)
+            rows.append((mod, [alias.name for alias in node.names]))
+    try:
+        write_json_atomic(entry, [[mod, names] for mod, names in rows])
+    except OSError as exc:  # a read-only cache only means parsing again next time
+        log.debug("cannot write cache entry %s: %s", entry, exc)
+    return rows
 
 
 def _with_parents(name: str) -> list[str]:
@@ -157,9 +189,36 @@ def module_closure(roots: tuple[str, ...]) -> tuple[tuple[str, ...], tuple[str, 
     return tuple(sorted(seen)), tuple(sorted(third))
 
 
+DISTRIBUTIONS_KIND = "distributions"
+
+
 @lru_cache(maxsize=1)
 def _distributions() -> dict[str, list[str]]:
-    return metadata.packages_distributions()
+    """:func:`importlib.metadata.packages_distributions` (≈ 0.25 CPU-s: it reads every installed
+    distribution's file list), kept in the machine cache under the identity of every ``sys.path`` folder:
+    its path and modification time, which installing, upgrading or removing a distribution changes (its
+    ``.dist-info`` / ``.egg-info`` folder is created or removed there)."""
+    places = []
+    for entry in sys.path:
+        try:
+            places.append([entry, Path(entry or ".").stat().st_mtime_ns])
+        except OSError:
+            places.append([entry, None])
+    path = cache_root() / DISTRIBUTIONS_KIND / (digest({"path": places, "executable": sys.executable,
+                                                         "python": list(sys.version_info)})[:32] + ".json")
+    try:
+        stored = read_json(path)
+        if isinstance(stored, dict) and all(isinstance(k, str) and isinstance(v, list) and
+                                            all(isinstance(d, str) for d in v) for k, v in stored.items()):
+            return stored
+    except (OSError, ValueError):
+        pass  # not there yet (or not one castex wrote): read the distributions
+    found = metadata.packages_distributions()
+    try:
+        write_json_atomic(path, found)
+    except OSError as exc:
+        log.debug("cannot write cache entry %s: %s", path, exc)
+    return found
 
 
 def package_versions(import_names: Iterable[str]) -> dict[str, str]:

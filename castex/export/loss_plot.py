@@ -13,7 +13,8 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ..io import write_bytes_atomic
+from ..cache import code_version, digest
+from ..io import read_json, sha256_file, write_bytes_atomic, write_json_atomic
 
 LINE_RGB = (31, 119, 180)  # the raw loss, matplotlib's "tab:blue"
 MEAN_RGB = (214, 39, 40)  # its running mean, "tab:red"
@@ -35,6 +36,39 @@ def running_mean(values: list[float], window: int) -> list[float]:
     return out
 
 
+def _points(history: list[dict[str, Any]]) -> list[tuple[int, float]]:
+    return [(int(h["step"]), float(h["loss"])) for h in history
+            if isinstance(h, dict) and isinstance(h.get("loss"), (int, float)) and isinstance(h.get("step"), int)]
+
+
+def plot_loss_curve_once(history: list[dict[str, Any]], path: str | Path, record: str | Path, *,
+                         title: str) -> dict[str, Any] | None:
+    """:func:`plot_loss_curve`, skipped when ``path`` already holds the PNG drawn from the same points and title
+    by the same code (matplotlib's version included): → the same dict, the same bytes, without drawing.
+
+    Why: a cached rerun rewrote the report's curves although nothing changed, and importing matplotlib and
+    drawing were ≈ 0.6 CPU-s of such a rerun's ≈ 12 (2-core box). ``record`` (JSON, in the run folder's
+    ``.castex/``) keeps the key, the PNG's sha256 and what was drawn; a PNG that is not that regular file
+    (edited, removed, replaced by a link) is drawn again."""
+    path, record = Path(path), Path(record)
+    points = _points(history)
+    if not any(math.isfinite(v) for _, v in points):
+        return None  # what plot_loss_curve returns for it, before drawing anything
+    key = digest({"points": [[s, repr(v)] for s, v in points], "title": title,
+                  "code": code_version(("castex.export.loss_plot",))})
+    try:
+        rec = read_json(record)
+        if (isinstance(rec, dict) and rec.get("key") == key and isinstance(rec.get("drawn"), dict)
+                and path.is_file() and not path.is_symlink() and sha256_file(path) == rec.get("png")):
+            return rec["drawn"]
+    except (OSError, ValueError):
+        pass  # no record (or not one castex wrote): draw
+    drawn = plot_loss_curve(history, path, title=title)
+    if drawn is not None:
+        write_json_atomic(record, {"key": key, "png": sha256_file(path), "drawn": drawn})
+    return drawn
+
+
 def plot_loss_curve(history: list[dict[str, Any]], path: str | Path, *, title: str) -> dict[str, Any] | None:
     """Write loss against step of ``history`` (a stage report's ``history``: ``{"step", "loss", ...}`` per
     step) to the PNG ``path``; → what was drawn, or None when no step has a finite loss (nothing written).
@@ -48,8 +82,7 @@ def plot_loss_curve(history: list[dict[str, Any]], path: str | Path, *, title: s
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    points = [(int(h["step"]), float(h["loss"])) for h in history
-              if isinstance(h, dict) and isinstance(h.get("loss"), (int, float)) and isinstance(h.get("step"), int)]
+    points = _points(history)
     finite = [(s, v) for s, v in points if math.isfinite(v)]
     skipped = [s for s, v in points if not math.isfinite(v)]
     if not finite:

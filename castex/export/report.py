@@ -30,7 +30,7 @@ from .. import __version__
 from ..io import read_json, write_bytes_atomic, write_text_atomic
 from .manifest import MANIFEST_NAME, stage_cost, timing
 from ..stages.dag import STAGES
-from .loss_plot import plot_loss_curve
+from .loss_plot import plot_loss_curve_once
 from ..io import read_glb_json
 from ..camera import eval_cameras
 from ..qa import FLAGS, LEVELS, QA_REPORT, read_flags
@@ -206,7 +206,8 @@ def optimization_stages(run_dir: Path, stages: dict[str, Any]) -> list[dict[str,
                 previews.append({"step": steps, "path": f"{name}/previews/final.png",
                                  "label": f"final (step {steps})" if steps is not None else "final"})
         curve_rel = f"{ASSET_DIR}/loss_{name}.png"
-        curve = plot_loss_curve(history, run_dir / curve_rel, title=f"{name}: loss per step")
+        curve = plot_loss_curve_once(history, run_dir / curve_rel, run_dir / ".castex" / "report" / f"loss_{name}.json",
+                                     title=f"{name}: loss per step")
         stage = stages.get(name) if isinstance(stages.get(name), dict) else {}
         facts = [(k, _fmt(report[k])) for k in ("steps", "resumed_from_step", "skipped_steps", "final_loss",
                                                  "seconds", "guidance", "model_id", "resolution", "views_per_step",
