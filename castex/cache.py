@@ -226,11 +226,20 @@ def package_versions(import_names: Iterable[str]) -> dict[str, str]:
     out: dict[str, str] = {}
     for name in import_names:
         for dist in _distributions().get(name, []):
-            try:
-                out[dist] = metadata.version(dist)
-            except metadata.PackageNotFoundError:
-                continue
+            version = _version(dist)
+            if version is not None:
+                out[dist] = version
     return dict(sorted(out.items()))
+
+
+@lru_cache(maxsize=None)
+def _version(dist: str) -> str | None:
+    """``metadata.version(dist)`` (None: not installed), once per process: it parses the distribution's
+    METADATA, and every stage key and plugin identity asks again for the same few distributions."""
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
 
 
 @lru_cache(maxsize=None)

@@ -14,6 +14,7 @@ import logging
 import os
 import re
 import socket
+import sys
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,8 @@ def library_flow_run_name() -> str:
 
 def worker_identity() -> str:
     """Who runs this code: the Dask worker's name and address when inside one, else ``host:pid``."""
+    if "distributed" not in sys.modules:  # no Dask worker runs in a process that never imported distributed;
+        return f"{socket.gethostname()}:{os.getpid()}"  # importing it only to ask cost ≈ 0.4 CPU-s per run
     try:
         from distributed import get_worker
 
