@@ -23,6 +23,7 @@ import hashlib
 import importlib.util
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -195,15 +196,20 @@ DISTRIBUTIONS_KIND = "distributions"
 @lru_cache(maxsize=1)
 def _distributions() -> dict[str, list[str]]:
     """:func:`importlib.metadata.packages_distributions` (≈ 0.25 CPU-s: it reads every installed
-    distribution's file list), kept in the machine cache under the identity of every ``sys.path`` folder:
-    its path and modification time, which installing, upgrading or removing a distribution changes (its
-    ``.dist-info`` / ``.egg-info`` folder is created or removed there)."""
+    distribution's metadata and file list), kept in the machine cache under what it is made from: the
+    ``.dist-info`` / ``.egg-info`` entries of each ``sys.path`` folder, in order, with their modification
+    times (installing, upgrading or removing a distribution creates or removes one; its name holds the
+    version). Folders without any (a checkout, the working directory) do not change the key."""
     places = []
     for entry in sys.path:
         try:
-            places.append([entry, Path(entry or ".").stat().st_mtime_ns])
+            with os.scandir(entry or ".") as found:
+                infos = sorted([e.name, e.stat().st_mtime_ns] for e in found
+                               if e.name.endswith((".dist-info", ".egg-info")))
         except OSError:
-            places.append([entry, None])
+            continue  # not a folder (a zip, a missing path): importlib.metadata finds nothing there either
+        if infos:
+            places.append([entry, infos])
     path = cache_root() / DISTRIBUTIONS_KIND / (digest({"path": places, "executable": sys.executable,
                                                          "python": list(sys.version_info)})[:32] + ".json")
     try:

@@ -7,7 +7,6 @@ from the machine cache equal those computed from scratch (a parse with ``ast``, 
 
 from __future__ import annotations
 
-import os
 from importlib import metadata
 
 import pytest
@@ -98,13 +97,18 @@ def test_package_versions_from_the_machine_cache_equal_importlib_metadata(tmp_pa
         cache._version.cache_clear()
         assert cache.package_versions(names) == dict(sorted(want.items()))
     assert len(list((tmp_path / "cache" / cache.DISTRIBUTIONS_KIND).glob("*.json"))) == 1
-    # a folder on sys.path that changes (a distribution installed or removed there) is another key
-    extra = tmp_path / "site"
-    extra.mkdir()
-    monkeypatch.syspath_prepend(str(extra))
-    cache._distributions.cache_clear()
-    cache.package_versions(names)
-    os.utime(extra, ns=(1, 1))
-    cache._distributions.cache_clear()
-    cache.package_versions(names)
+    # a distribution installed on sys.path is another key, and is found; so is its upgrade
+    site = tmp_path / "site"
+    info = site / "castex_fake_dist-1.0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: castex-fake-dist\nVersion: 1.0\n")
+    (info / "top_level.txt").write_text("castex_fake_top\n")
+    monkeypatch.syspath_prepend(str(site))
+    for version in ("1.0", "1.1"):
+        if version == "1.1":  # what pip does: the old .dist-info goes, the new one comes
+            info = info.rename(site / "castex_fake_dist-1.1.dist-info")
+            (info / "METADATA").write_text("Metadata-Version: 2.1\nName: castex-fake-dist\nVersion: 1.1\n")
+        cache._distributions.cache_clear()
+        cache._version.cache_clear()
+        assert cache.package_versions(["castex_fake_top"]) == {"castex-fake-dist": version}
     assert len(list((tmp_path / "cache" / cache.DISTRIBUTIONS_KIND).glob("*.json"))) == 3
