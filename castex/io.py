@@ -310,8 +310,9 @@ def save_torch_atomic(path: str | Path, obj: Any) -> Path:
 def cache_root() -> Path:
     """castex's cache folder: ``$CASTEX_CACHE`` if set, else ``$XDG_CACHE_HOME/castex`` (``~/.cache/castex``).
 
-    Holds ``embeddings/`` (prompt embeddings), ``models/`` (the tiny test models)
-    and the renderer's DFG table and prefiltered lights. Safe to delete.
+    Holds ``embeddings/`` (prompt embeddings), ``models/`` (the tiny test models), the renderer's DFG table
+    and prefiltered lights, and what code versions are made from (``code-imports/``, ``distributions/``:
+    castex.cache). Safe to delete.
     """
     env = os.environ.get("CASTEX_CACHE")
     if env:
