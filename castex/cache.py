@@ -23,6 +23,7 @@ import hashlib
 import importlib.util
 import json
 import logging
+import os
 import sys
 import threading
 import time
@@ -79,21 +80,10 @@ def _imports(name: str, path: Path) -> tuple[frozenset[str], frozenset[str]]:
 
 # Keyed by the source text itself, so an edited module is parsed again: each stage's code version walks
 # an overlapping closure, and parsing every module once per stage cost ≈ 5.5 CPU-s of a cached rerun's 28
-# (py-spy, 2-core box); parsed once per process it is ≈ 0.4 s.
+# (py-spy, 2-core box); parsed once per process it is ≈ 0.4 s, and read back from the machine cache
+# (:func:`_import_statements`) ≈ 0.02 s.
 @lru_cache(maxsize=None)
 def _parsed_imports(name: str, path: str, source: str) -> tuple[frozenset[str], frozenset[str]]:
-    for attempt in range(5):
-        try:
-            with _AST_LOCK:
-                tree = ast.parse(source, filename=path)
-            break
-        except SystemError:
-            # the same race with a compile() the lock cannot cover: another thread importing a module from
-            # source (measured: prepare_light failed so while encode_prompt imported). Parsing is deterministic.
-            if attempt == 4:
-                raise
-            time.sleep(0.05 * (attempt + 1))
-    package = name if path.endswith("__init__.py") else name.rpartition(".")[0]
     own: set[str] = set()
     other: set[str] = set()
 
@@ -105,10 +95,52 @@ def _parsed_imports(name: str, path: str, source: str) -> tuple[frozenset[str], 
         elif top and top not in sys.stdlib_module_names:
             other.add(top)
 
+    for mod, names in _import_statements(name, path, source):
+        add(mod)
+        for alias in names or ():  # `from . import x`: x may be a module
+            if module_file(f"{mod}.{alias}") is not None:
+                own.add(f"{mod}.{alias}")
+    return frozenset(own), frozenset(other)
+
+
+IMPORTS_KIND = "code-imports"
+
+
+def _import_statements(name: str, path: str, source: str) -> list[tuple[str, list[str] | None]]:
+    """Every import statement of ``source`` as ``(module, None)`` (``import a.b``) or ``(module, [names])``
+    (``from module import names``, relative imports resolved against ``name``), in source order.
+
+    What the source says, nothing about the file system: so it is kept in the machine cache under the
+    hash of the module's name and source text (a parse of ~130 modules is ≈ 0.4 CPU-s of every castex
+    process) and read back only as this exact shape; anything else is parsed again."""
+    is_package = path.endswith("__init__.py")
+    entry = cache_root() / IMPORTS_KIND / (digest({"name": name, "package": is_package, "source": hashlib.sha256(
+        source.encode("utf-8")).hexdigest(), "python": list(sys.version_info[:2])})[:32] + ".json")
+    try:
+        stored = read_json(entry)
+        if isinstance(stored, list) and all(
+                isinstance(row, list) and len(row) == 2 and isinstance(row[0], str)
+                and (row[1] is None or (isinstance(row[1], list) and all(isinstance(n, str) for n in row[1])))
+                for row in stored):
+            return [(mod, names) for mod, names in stored]
+    except (OSError, ValueError):
+        pass  # not there yet (or not one castex wrote): parse
+    for attempt in range(5):
+        try:
+            with _AST_LOCK:
+                tree = ast.parse(source, filename=path)
+            break
+        except SystemError:
+            # the same race with a compile() the lock cannot cover: another thread importing a module from
+            # source (measured: prepare_light failed so while encode_prompt imported). Parsing is deterministic.
+            if attempt == 4:
+                raise
+            time.sleep(0.05 * (attempt + 1))
+    package = name if is_package else name.rpartition(".")[0]
+    rows: list[tuple[str, list[str] | None]] = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            for alias in node.names:
-                add(alias.name)
+            rows += [(alias.name, None) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")
@@ -116,11 +148,12 @@ def _parsed_imports(name: str, path: str, source: str) -> tuple[frozenset[str], 
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
-            add(mod)
-            for alias in node.names:  # `from . import x`: x may be a module
-                if module_file(f"{mod}.{alias.name}") is not None:
-                    own.add(f"{mod}.{alias.name}")
-    return frozenset(own), frozenset(other)
+            rows.append((mod, [alias.name for alias in node.names]))
+    try:
+        write_json_atomic(entry, [[mod, names] for mod, names in rows])
+    except OSError as exc:  # a read-only cache only means parsing again next time
+        log.debug("cannot write cache entry %s: %s", entry, exc)
+    return rows
 
 
 def _with_parents(name: str) -> list[str]:
@@ -157,9 +190,41 @@ def module_closure(roots: tuple[str, ...]) -> tuple[tuple[str, ...], tuple[str, 
     return tuple(sorted(seen)), tuple(sorted(third))
 
 
+DISTRIBUTIONS_KIND = "distributions"
+
+
 @lru_cache(maxsize=1)
 def _distributions() -> dict[str, list[str]]:
-    return metadata.packages_distributions()
+    """:func:`importlib.metadata.packages_distributions` (≈ 0.25 CPU-s: it reads every installed
+    distribution's metadata and file list), kept in the machine cache under what it is made from: the
+    ``.dist-info`` / ``.egg-info`` entries of each ``sys.path`` folder, in order, with their modification
+    times (installing, upgrading or removing a distribution creates or removes one; its name holds the
+    version). Folders without any (a checkout, the working directory) do not change the key."""
+    places = []
+    for entry in sys.path:
+        try:
+            with os.scandir(entry or ".") as found:
+                infos = sorted([e.name, e.stat().st_mtime_ns] for e in found
+                               if e.name.endswith((".dist-info", ".egg-info")))
+        except OSError:
+            continue  # not a folder (a zip, a missing path): importlib.metadata finds nothing there either
+        if infos:
+            places.append([entry, infos])
+    path = cache_root() / DISTRIBUTIONS_KIND / (digest({"path": places, "executable": sys.executable,
+                                                         "python": list(sys.version_info)})[:32] + ".json")
+    try:
+        stored = read_json(path)
+        if isinstance(stored, dict) and all(isinstance(k, str) and isinstance(v, list) and
+                                            all(isinstance(d, str) for d in v) for k, v in stored.items()):
+            return stored
+    except (OSError, ValueError):
+        pass  # not there yet (or not one castex wrote): read the distributions
+    found = metadata.packages_distributions()
+    try:
+        write_json_atomic(path, found)
+    except OSError as exc:
+        log.debug("cannot write cache entry %s: %s", path, exc)
+    return found
 
 
 def package_versions(import_names: Iterable[str]) -> dict[str, str]:
@@ -167,11 +232,20 @@ def package_versions(import_names: Iterable[str]) -> dict[str, str]:
     out: dict[str, str] = {}
     for name in import_names:
         for dist in _distributions().get(name, []):
-            try:
-                out[dist] = metadata.version(dist)
-            except metadata.PackageNotFoundError:
-                continue
+            version = _version(dist)
+            if version is not None:
+                out[dist] = version
     return dict(sorted(out.items()))
+
+
+@lru_cache(maxsize=None)
+def _version(dist: str) -> str | None:
+    """``metadata.version(dist)`` (None: not installed), once per process: it parses the distribution's
+    METADATA, and every stage key and plugin identity asks again for the same few distributions."""
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
 
 
 @lru_cache(maxsize=None)
