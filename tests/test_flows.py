@@ -21,6 +21,7 @@ import pytest
 import torch
 
 from cli_helpers import castex_cli, cli_env
+from prefect_helpers import MINI
 from report_checks import check_manifest_typed, open_in_chromium, page_images
 
 SMOKE = ["--preset", "smoke"]
@@ -188,15 +189,27 @@ def test_a_run_whose_export_fails_still_has_a_manifest_and_a_report(smoke_run, s
     assert len(curves) == 2 and all(i["ok"] and i["variance"] > 100 for i in res["images"]), res["images"]
 
 
-@pytest.mark.parametrize("stage", ["stage_1", "stage_2"])
-def test_sigkill_during_a_stage_resumes_from_its_safetensors_checkpoint(spot_obj, tmp_path, stage):
-    steps = 16 if stage == "stage_1" else 40
-    args = [*SMOKE, "--set", f"{stage}.steps={steps}", "--set", f"{stage}.checkpoint_every=2",
-            "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
-    reference = tmp_path / "uninterrupted"
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(reference), *args)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+# One config for both kills, so one uninterrupted run is the reference of both. 16 steps a stage with a
+# checkpoint every 2: the kill comes at the first checkpoint (step 2), 14 steps before the stage ends.
+SIGKILL_STEPS = 16
+SIGKILL_ARGS = [*SMOKE, "--set", f"stage_1.steps={SIGKILL_STEPS}", "--set", "stage_1.checkpoint_every=2",
+                "--set", f"stage_2.steps={SIGKILL_STEPS}", "--set", "stage_2.checkpoint_every=2",
+                "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1",
+                "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
 
+
+@pytest.fixture(scope="module")
+def uninterrupted(spot_obj, tmp_path_factory) -> Path:
+    """The reference of both SIGKILL tests: the same command, never interrupted."""
+    reference = tmp_path_factory.mktemp("sigkill") / "uninterrupted"
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(reference), *SIGKILL_ARGS)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return reference
+
+
+@pytest.mark.parametrize("stage", ["stage_1", "stage_2"])
+def test_sigkill_during_a_stage_resumes_from_its_safetensors_checkpoint(spot_obj, uninterrupted, tmp_path, stage):
+    steps, args, reference = SIGKILL_STEPS, SIGKILL_ARGS, uninterrupted
     out = tmp_path / "killed"
     child = subprocess.Popen([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
                               *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=cli_env(),
@@ -245,7 +258,8 @@ def library_manifest(spot_obj, tmp_path_factory):
 
 
 FAST = ["--preset", "smoke", "--set", "stage_1.steps=3", "--set", "stage_2.steps=2", "--set", "texture.size=64",
-        "--set", "export.turntable=false"]
+        "--set", "export.turntable=false", "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1",
+        "--set", "stage_2.resolution=64"]
 
 
 def _check_library(out: Path, proc: subprocess.CompletedProcess) -> dict:
@@ -288,7 +302,7 @@ def test_batch_with_dask_runner_gives_the_same_outputs(library_manifest, threads
 
 
 REFINE = ["--preset", "smoke", "--set", "stage_2.steps=3", "--set", "export.turntable=false",
-          "--set", "export.contact_sheet=false"]
+          "--set", "export.contact_sheet=false", "--set", "stage_2.views_per_step=1", "--set", "stage_2.resolution=64"]
 
 
 @pytest.mark.parametrize("flag,trained", [("--freeze-diffuse", {"roughness", "metallic", "normal"}),
@@ -470,8 +484,30 @@ def node(inputs, cfg, out_dir, params):
     return {"mesh": npz, "report": report}
 '''
 
-FEW = ["--preset", "smoke", "--set", "stage_1.steps=2", "--set", "stage_2.steps=2", "--set", "texture.size=64",
-       "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
+FEW = ["--preset", "smoke", *(a for kv in MINI for a in ("--set", kv)), "--set", "stage_1.steps=2"]
+# FEW with a checkpoint at every step: the planted-pickle test needs checkpoints to plant into
+FEW_RUN = [*FEW, "--set", "stage_1.checkpoint_every=1", "--set", "stage_2.checkpoint_every=1"]
+
+
+@pytest.fixture(scope="module")
+def few_run(spot_obj, tmp_path_factory) -> tuple[Path, Path]:
+    """One FEW_RUN texture run of spot with a machine cache of its own: → (run folder, cache folder). Its users
+    copy both (:func:`_copy_few_run`) and rerun into the copy, so each starts from this same finished run."""
+    root = tmp_path_factory.mktemp("few")
+    out, cache = root / "run", root / "cache"
+    proc = _cli("texture", str(spot_obj), "a cow", "-o", str(out), *FEW_RUN, extra_env={"CASTEX_CACHE": str(cache)})
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return out, cache
+
+
+def _copy_few_run(few_run: tuple[Path, Path], tmp_path: Path) -> tuple[Path, dict[str, str]]:
+    """A copy of :func:`few_run`'s run and cache in ``tmp_path``: → (run folder, env naming the cache copy)."""
+    import shutil
+
+    out, cache = tmp_path / "run", tmp_path / "cache"
+    shutil.copytree(few_run[0], out, symlinks=True)
+    shutil.copytree(few_run[1], cache, symlinks=True)
+    return out, {"CASTEX_CACHE": str(cache)}
 
 
 @pytest.fixture(scope="module")
@@ -482,15 +518,14 @@ def planar_site(tmp_path_factory) -> Path:
                                 {"stage.unwrap.planar": "planar_unwrap:node"}, "planar_unwrap", PLANAR_MODULE)
 
 
-def test_a_third_party_stage_replaces_unwrap_and_reruns_only_downstream(spot_obj, planar_site, tmp_path):
+def test_a_third_party_stage_replaces_unwrap_and_reruns_only_downstream(spot_obj, planar_site, few_run, tmp_path):
     from castex.mesh import MeshData
 
-    out = tmp_path / "run"
-    proc = _cli("texture", str(spot_obj), "a cow", "-o", str(out), *FEW)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out, env = _copy_few_run(few_run, tmp_path)  # a finished run with castex's own unwrap
     before = json.loads((out / "manifest.json").read_text())["stages"]
-    env = {"PYTHONPATH": os.pathsep.join([str(planar_site), os.environ.get("PYTHONPATH", "")])}
-    proc = _cli("texture", str(spot_obj), "a cow", "-o", str(out), *FEW, "--set", "unwrap.impl=planar", extra_env=env)
+    env["PYTHONPATH"] = os.pathsep.join([str(planar_site), os.environ.get("PYTHONPATH", "")])
+    proc = _cli("texture", str(spot_obj), "a cow", "-o", str(out), *FEW_RUN, "--set", "unwrap.impl=planar",
+                extra_env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     after = json.loads((out / "manifest.json").read_text())["stages"]
     downstream = {"unwrap", "stage_1", "stage_2", "export", "qa"}
@@ -502,16 +537,13 @@ def test_a_third_party_stage_replaces_unwrap_and_reruns_only_downstream(spot_obj
 
 
 @pytest.mark.slow
-def test_planted_pickles_never_run_and_the_run_still_finishes(spot_obj, tmp_path):
+def test_planted_pickles_never_run_and_the_run_still_finishes(spot_obj, few_run, tmp_path):
     """A pickle payload replaces every checkpoint, stage record, Prefect result and machine-cache entry."""
     from test_dag import Payload
 
-    cache = tmp_path / "cache"
-    env = {"CASTEX_CACHE": str(cache)}
-    out = tmp_path / "run"
-    args = [*FEW, "--set", "stage_1.checkpoint_every=1", "--set", "stage_2.checkpoint_every=1"]
-    proc = _cli("texture", str(spot_obj), "a cow", "-o", str(out), *args, extra_env=env)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out, env = _copy_few_run(few_run, tmp_path)  # a finished run (checkpoints at every step) and its cache
+    cache = Path(env["CASTEX_CACHE"])
+    args = FEW_RUN
     reference = (out / "stage_2" / "maps.pt").read_bytes()
     marker = tmp_path / "marker"
     bad = __import__("pickle").dumps(Payload(marker))

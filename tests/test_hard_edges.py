@@ -186,7 +186,9 @@ def test_cli_smoke_flat_height_field(tmp_path, variant, gltf_validate, bpy_pytho
     src.write_text(text)
     out = tmp_path / "run"
     proc = castex_cli("texture", str(src), "rusty metal", "-o", str(out), "--preset", "smoke", "--texture-size", "32",
-                      "--set", "stage_1.steps=2", "--set", "stage_2.steps=1", "--set", "export.turntable=false")
+                      "--set", "stage_1.steps=2", "--set", "stage_2.steps=1", "--set", "export.turntable=false",
+                      "--set", "export.contact_sheet=false", "--set", "stage_1.views_per_step=1",
+                      "--set", "stage_2.views_per_step=1", "--set", "stage_2.resolution=64")
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     glb = trimesh.load(out / "asset.glb", force="mesh", process=False)
     assert len(glb.faces) == len(faces)

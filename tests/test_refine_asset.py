@@ -200,7 +200,8 @@ def test_refine_castex_glb_training_roughness_metallic_keeps_albedo_and_normal(s
     albedo and normal bit-identical to the input's (GLB images and map files), roughness and metallic changed."""
     from castex.images import read_image
 
-    quick = ["--preset", "smoke", "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
+    quick = ["--preset", "smoke", "--set", "export.turntable=false", "--set", "export.contact_sheet=false",
+             "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1", "--set", "stage_2.resolution=64"]
     first = tmp_path / "textured"
     proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(first), *quick, "--set", "stage_1.steps=4",
                       "--set", "stage_2.steps=2")
