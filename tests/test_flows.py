@@ -353,7 +353,7 @@ def test_refine_rejects_contradictory_flags(spot_obj, tmp_path):
 # colour must equal the texture file; everything else is the real pipeline.
 MATERIAL = ["--preset", "smoke", "--set", "stage_1.impl=material", "--set", "stage_2.enabled=false",
             "--set", "unwrap.mode=keep", "--set", "texture.size=64", "--set", "export.gutter_texels=0",
-            "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
+            "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "qa.resolution=64"]
 
 
 def _cli(*args: str, extra_env: dict | None = None) -> subprocess.CompletedProcess:
@@ -484,7 +484,8 @@ def node(inputs, cfg, out_dir, params):
     return {"mesh": npz, "report": report}
 '''
 
-FEW = ["--preset", "smoke", *(a for kv in MINI for a in ("--set", kv)), "--set", "stage_1.steps=2"]
+FEW = ["--preset", "smoke", *(a for kv in MINI for a in ("--set", kv)), "--set", "stage_1.steps=2",
+       "--set", "qa.resolution=64"]
 # FEW with a checkpoint at every step: the planted-pickle test needs checkpoints to plant into
 FEW_RUN = [*FEW, "--set", "stage_1.checkpoint_every=1", "--set", "stage_2.checkpoint_every=1"]
 
