@@ -892,8 +892,7 @@ def test_sigint_lock_resume_and_a_long_prompt(tmp_path, spot_obj, tiny_cache):
     prompt = ("a cow " * 1667)[:10000]
     args = [sys.executable, "-m", "castex.cli", "texture", str(spot_obj), prompt, "-o", str(out), "--preset", "smoke",
             "--set", "stage_1.steps=40", "--set", "stage_1.checkpoint_every=1", "--set", "stage_2.enabled=false",
-            "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "texture.size=64",
-            "--set", "stage_1.views_per_step=1"]
+            "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
     env = {**cli_env(), "CASTEX_CACHE": str(tiny_cache)}
     env.pop("PREFECT_API_URL", None)
     first = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -967,13 +966,12 @@ def test_real_batch_fifo_row_and_ctrl_c(tmp_path, tiny_cache):
     manifest = w(lib / "lib.csv", "id,mesh,prompt,overrides\n"
                                   "fifo,fifo/m.obj,a cow,\n"
                                   f"done,quad.obj,a cow,{short}\n"
-                                  "long,quad.obj,a cow,stage_1.steps=60; stage_1.checkpoint_every=1; "
+                                  "long,quad.obj,a cow,stage_1.steps=120; stage_1.checkpoint_every=1; "
                                   "stage_2.enabled=false\n"
                                   f"later,quad.obj,a cow,{short}\n")
     out = tmp_path / "out"
     args = [sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(out), "--preset", "smoke",
-            "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "qa.enabled=false",
-            "--set", "texture.size=64"]
+            "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "qa.enabled=false"]
     env = {**cli_env(), "CASTEX_CACHE": str(tiny_cache)}
     env.pop("PREFECT_API_URL", None)
     first = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
