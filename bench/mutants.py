@@ -14,6 +14,15 @@ back to its whole selection (after that selection's unmutated baseline) only if 
 verdict is the selection's. Mutants run two at a time (``--jobs``), each fallback selection ordered
 with the tests that killed earlier mutants first.
 
+Each pytest run is a child forked from one fork server (``ForkServer``) that imported torch, numpy,
+scipy, trimesh, pydantic, pytest … once (never castex or the tests: the child imports those from its
+own copy); ``--subprocess`` runs each as a fresh ``python -m pytest`` instead, as before. Measured
+(2-core box, heavily loaded by other jobs, load average 5-13; CPU seconds, OMP_NUM_THREADS=1,
+``pytest -p cpuprof tests/test_mutants.py``): 379 CPU-s before (fresh processes, the four paper-metric
+mutants killed by the 160-render FID/KID test), 223 CPU-s after (fork server; their killer is the
+8-render KID test). A killer run still costs ≈ 2.4 CPU-s: castex's own import (castex.config's
+pydantic models ≈ 1 s) and collection, in every copy.
+
     python bench/mutants.py                  # all mutants, appends the table to bench/RESULTS.md
     python bench/mutants.py --no-write --only cfg_sign_flipped,uvs_flipped
 """
@@ -21,15 +30,19 @@ with the tests that killed earlier mutants first.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
+import resource
+import select
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,6 +75,8 @@ T_MI = "tests/test_render_mitsuba.py::test_sphere_matches_converged_mitsuba"  # 
 T_UNWRAP, T_MAPS, T_METRICS = "tests/test_unwrap.py", "tests/test_export_maps.py", "tests/test_eval_metrics.py"
 T_IMPORT = "tests/test_import_known_answers.py"  # hand-written glTF (permuted textures) and OBJ/MTL known answers
 T_PAPER = "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation"
+# the same four protocol facts at unit cost (8 + 8 renders, no CLI): the paper-metric mutants' killer
+T_PAPER_KID = "tests/test_eval_paper_metrics.py::test_paper_kid_of_a_few_16bit_renders_equals_an_independent_computation"
 
 MUTANTS = [
     Mutant("noise_coefficients_swapped", "castex/guidance/sds.py",
@@ -192,18 +207,18 @@ MUTANTS = [
     # eval (issue #23 item 6): the paper protocol's metric side, against an independent scipy/numpy computation
     Mutant("paper_resize_bicubic", "castex/eval/protocol.py",
            'resize="lanczos", inception_preprocess="pytorch-fid",', 'resize="bicubic", inception_preprocess="pytorch-fid",',
-           "paper protocol resizes with bicubic, not the public code's Lanczos", (T_PAPER,)),
+           "paper protocol resizes with bicubic, not the public code's Lanczos", (T_PAPER_KID, T_PAPER)),
     Mutant("paper_kid_degree_3_first", "castex/eval/protocol.py",
            "kid_degrees=(4, 3), kid_gamma=None", "kid_degrees=(3, 4), kid_gamma=None",
-           "paper protocol's KID with torchmetrics' degree 3, not the public code's degree 4", (T_PAPER,)),
+           "paper protocol's KID with torchmetrics' degree 3, not the public code's degree 4", (T_PAPER_KID, T_PAPER)),
     Mutant("kid_subset_off_by_one", "castex/eval/metrics.py",
            "subset = int(min(subset_size, real.shape[0], fake.shape[0]))",
            "subset = int(min(subset_size, real.shape[0], fake.shape[0])) - 1",
-           "KID subsets one image smaller than asked (not the whole set)", (T_PAPER,)),
+           "KID subsets one image smaller than asked (not the whole set)", (T_PAPER_KID, T_PAPER)),
     Mutant("gamma_on_16bit_renders", "castex/eval/metrics.py",
            "px = np.rint(np.clip(unit, 0.0, 1.0) * 255.0).astype(np.uint8)",
            "px = np.rint(np.clip(unit, 0.0, 1.0) ** (1.0 / 2.2) * 255.0).astype(np.uint8)",
-           "16-bit renders gamma-encoded again on the way to 8 bits", (T_PAPER,)),
+           "16-bit renders gamma-encoded again on the way to 8 bits", (T_PAPER_KID, T_PAPER)),
     Mutant("composite_as_premultiplied", "castex/eval/metrics.py",
            "np.clip(rgb * a + 255.0 * (1.0 - a) + 0.5, 0, 255)", "np.clip(rgb + 255.0 * (1.0 - a) + 0.5, 0, 255)",
            "straight-alpha renders composited as if premultiplied (edges too bright)",
@@ -279,10 +294,10 @@ KILLERS = {
     "albedo_written_linear": "tests/test_export_maps.py::test_albedo_is_srgb_encoded",
     "gutter_unbounded": "tests/test_export_gutter.py::test_dilate_against_brute_force_nearest_texel",
     "composite_on_black": "tests/test_eval_metrics.py::test_composite_on_white_known_values",
-    "paper_resize_bicubic": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
-    "paper_kid_degree_3_first": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
-    "kid_subset_off_by_one": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
-    "gamma_on_16bit_renders": "tests/test_eval_paper_metrics.py::test_paper_fid_and_kid_equal_an_independent_computation",
+    "paper_resize_bicubic": "tests/test_eval_paper_metrics.py::test_paper_kid_of_a_few_16bit_renders_equals_an_independent_computation",
+    "paper_kid_degree_3_first": "tests/test_eval_paper_metrics.py::test_paper_kid_of_a_few_16bit_renders_equals_an_independent_computation",
+    "kid_subset_off_by_one": "tests/test_eval_paper_metrics.py::test_paper_kid_of_a_few_16bit_renders_equals_an_independent_computation",
+    "gamma_on_16bit_renders": "tests/test_eval_paper_metrics.py::test_paper_kid_of_a_few_16bit_renders_equals_an_independent_computation",
     "composite_as_premultiplied": "tests/test_eval_metrics.py::test_composite_on_white_known_values",
     "gltf_texture_source_ignored": "tests/test_import_known_answers.py::test_load_maps_each_permuted_texture_to_its_own_image",
     "base_color_factor_ignored": "tests/test_import_known_answers.py::test_load_reads_factors_cutoff_and_transform",
@@ -330,29 +345,175 @@ def pytest_collection_modifyitems(session, config, items):
 '''
 
 
-def run_subset(root: Path, subset: list[str], timeout: float, first: list[str] = (),
-               plugin_dir: Path | None = None) -> tuple[bool, str, float, str]:
-    """(passed, first failing test or '', seconds, output tail) for ``pytest -x`` in ``root``;
-    ``first``: node ids to run before the others (``plugin_dir`` holds ORDER_PLUGIN)."""
-    path = [str(root)] + ([str(plugin_dir)] if plugin_dir else [])
+# --- fork server -------------------------------------------------------------------------------------
+# Each pytest run used to be a fresh `python -m pytest` process, and most of its ~4 CPU-s went to importing
+# torch, numpy, scipy, pytest (measured: `import torch` alone 2.3-2.8 CPU-s). The fork server is one process
+# that imports those third-party libraries once and then forks one child per run; the child sets up what a
+# fresh `python -m pytest` in the copy would have (cwd, environment, sys.path with the copy first, argv) and
+# runs pytest's own entry point, then exits like an interpreter does (atexit, flushing). castex, castex_flows
+# and the tests are never imported by the server (checked): every child imports them from its own copy.
+# torch and fork: the server runs no torch op, so no OpenMP/intra-op thread pool exists at the fork (checked:
+# the server has one thread), and its OMP_NUM_THREADS is the children's (libgomp reads it when loaded).
+PRELOAD = ("numpy", "scipy.linalg", "scipy.ndimage", "scipy.spatial", "torch", "PIL.Image", "trimesh", "embreex",
+           "pydantic", "yaml", "typer", "rich", "pytest")
+REPO_MODULES = ("castex", "castex_flows", "conftest", "tests")
+
+
+def _serve() -> int:
+    """The fork server's loop (``mutants.py --fork-server``): JSON requests on stdin, one line each
+    (``id, cwd, path, env, args, log, timeout``), replies ``{id, rc, timeout, cpu}`` on stdout when that
+    run's child has exited. A child past its ``timeout`` is killed (its process group)."""
+    for name in PRELOAD:
+        __import__(name)
+    leaked = sorted(m for m in sys.modules if m.split(".")[0] in REPO_MODULES)
+    if leaked:  # a child would run these, not its copy's: the verdicts would mean nothing
+        raise SystemExit(f"fork server: preloading imported repository modules {leaked}")
+    if len(os.listdir("/proc/self/task")) != 1:
+        raise SystemExit("fork server: preloading started threads; forking would copy their locks, not them")
+    replies = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)  # a stray print from a library goes to stderr, never into the replies
+    base_path = sys.path[1:]  # without the script's folder: a child's sys.path is `python -m pytest`'s
+    running: dict[int, list] = {}  # pid → [request id, deadline, killed]
+    buf, eof = b"", False
+    while not eof or running:
+        ready, _, _ = select.select([] if eof else [0], [], [], 0.05 if running else None)
+        if ready:
+            data = os.read(0, 1 << 16)
+            eof, buf = not data, buf + data
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                req = json.loads(line)
+                sys.stdout.flush()
+                sys.stderr.flush()
+                pid = os.fork()
+                if pid == 0:
+                    replies.close()
+                    return _child(req, base_path)
+                running[pid] = [req["id"], time.monotonic() + float(req["timeout"]), False]
+        while running:
+            pid, status, usage = os.wait4(-1, os.WNOHANG)
+            if pid == 0:
+                break
+            rid, _, killed = running.pop(pid)
+            replies.write(json.dumps({"id": rid, "rc": os.waitstatus_to_exitcode(status), "timeout": killed,
+                                      "cpu": usage.ru_utime + usage.ru_stime}) + "\n")
+        now = time.monotonic()
+        for pid, entry in running.items():
+            if not entry[2] and now > entry[1]:
+                entry[2] = True
+                try:
+                    os.killpg(pid, signal.SIGKILL)
+                except ProcessLookupError:  # not yet its own group leader
+                    os.kill(pid, signal.SIGKILL)
+    return 0
+
+
+def _child(req: dict, base_path: list[str]) -> int:
+    """In the forked child: become ``python -m pytest ARGS`` run in ``req["cwd"]`` with ``req["env"]``; the
+    return value goes up to ``sys.exit`` so the interpreter exits as pytest's own would."""
+    os.setpgid(0, 0)
+    null = os.open(os.devnull, os.O_RDONLY)
+    log = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(null, 0)
+    os.dup2(log, 1)
+    os.dup2(log, 2)
+    os.close(null)
+    os.close(log)
+    os.chdir(req["cwd"])
+    os.environ.clear()
+    os.environ.update(req["env"])
+    sys.path[:] = [req["cwd"], *req["path"], *base_path]  # `python -m` puts the cwd first, then PYTHONPATH
+    import pytest
+    import pytest.__main__ as entry
+
+    sys.argv = [entry.__file__, *req["args"]]
+    return pytest.console_main()
+
+
+class ForkServer:
+    """The client side: ``run`` (any thread) sends one request and waits for that run's exit status."""
+
+    def __init__(self, env: dict[str, str]):
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--fork-server"], env=env,
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        self.lock, self.waiting, self.count = threading.Lock(), {}, 0
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            msg = json.loads(line)
+            with self.lock:
+                fut = self.waiting.pop(msg["id"])
+            fut.set_result(msg)
+        with self.lock:
+            for fut in self.waiting.values():
+                fut.set_exception(RuntimeError(f"the fork server exited (status {self.proc.wait()})"))
+            self.waiting.clear()
+
+    def run(self, cwd: Path, path: list[str], env: dict[str, str], args: list[str], log: Path,
+            timeout: float) -> dict:
+        fut: Future = Future()
+        with self.lock:
+            self.count += 1
+            self.waiting[self.count] = fut
+            self.proc.stdin.write(json.dumps({"id": self.count, "cwd": str(cwd), "path": path, "env": env,
+                                              "args": args, "log": str(log), "timeout": timeout}) + "\n")
+            self.proc.stdin.flush()
+        return fut.result()
+
+    def close(self) -> int:
+        self.proc.stdin.close()
+        rc = self.proc.wait()  # waited for: its children's CPU time counts in ours (RUSAGE_CHILDREN)
+        self.reader.join()
+        return rc
+
+
+SERVER: list[ForkServer] = []  # set by main (empty: --subprocess, each run a fresh `python -m pytest`)
+
+
+def child_env(path: list[str], first: list[str] = ()) -> dict[str, str]:
+    """The environment of a pytest run (with ``path`` as PYTHONPATH); the fork server gets the same one."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(path), "PYTHONDONTWRITEBYTECODE": "1",
            "CASTEX_MUTANT_FIRST": "\n".join(first)}
     env.setdefault("OMP_NUM_THREADS", "1")  # --jobs pytest runs share the cores (tests/conftest.py says why)
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-rf"]
+    return env
+
+
+def run_subset(root: Path, subset: list[str], timeout: float, first: list[str] = (),
+               plugin_dir: Path | None = None) -> tuple[bool, str, float, float, str]:
+    """(passed, first failing test or '', seconds, CPU seconds, output tail) for ``pytest -x`` in ``root``;
+    ``first``: node ids to run before the others (``plugin_dir`` holds ORDER_PLUGIN)."""
+    path = [str(root)] + ([str(plugin_dir)] if plugin_dir else [])
+    env = child_env(path, first)
+    args = ["-x", "-q", "-p", "no:cacheprovider", "-rf"]
     for name in UNUSED_PLUGINS:
-        cmd += ["-p", f"no:{name}"]
+        args += ["-p", f"no:{name}"]
     if plugin_dir:
-        cmd += ["-p", "castex_mutant_order"]
-    cmd += subset
+        args += ["-p", "castex_mutant_order"]
+    args += subset
     t0 = time.perf_counter()
-    try:
-        proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        return False, "(timeout)", time.perf_counter() - t0, ""
+    if SERVER:
+        fd, log = tempfile.mkstemp(prefix="pytest-", suffix=".log", dir=root.parent)
+        os.close(fd)
+        try:
+            reply = SERVER[0].run(root, path, env, args, Path(log), timeout)
+            out = Path(log).read_text(errors="replace")
+        finally:
+            os.unlink(log)
+        if reply["timeout"]:
+            return False, "(timeout)", time.perf_counter() - t0, reply["cpu"], ""
+        returncode, cpu = reply["rc"], reply["cpu"]
+    else:
+        try:
+            proc = subprocess.run([sys.executable, "-m", "pytest", *args], cwd=root, env=env, capture_output=True,
+                                  text=True, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return False, "(timeout)", time.perf_counter() - t0, float("nan"), ""
+        returncode, out, cpu = proc.returncode, proc.stdout + proc.stderr, float("nan")  # (not per run here)
     seconds = time.perf_counter() - t0
-    out = proc.stdout + proc.stderr
     failed = re.findall(r"^(?:FAILED|ERROR) (\S+)", out, flags=re.M)
-    return proc.returncode == 0, (failed[0] if failed else ""), seconds, out[-2000:]
+    return returncode == 0, (failed[0] if failed else ""), seconds, cpu, out[-2000:]
 
 
 def in_selection(nodeid: str, selection: tuple[str, ...]) -> bool:
@@ -378,9 +539,9 @@ class Baselines:
         with self.lock:  # one baseline run at a time
             missing = [t for t in dict.fromkeys(tests) if t not in self.done]
             if missing:
-                passed, first, secs, tail = run_subset(self.base, missing, self.timeout)
+                passed, first, secs, cpu, tail = run_subset(self.base, missing, self.timeout)
                 print(f"baseline of {len(missing)} more selection entries: {'pass' if passed else 'FAIL ' + first} "
-                      f"({secs:.0f} s)", flush=True)
+                      f"({secs:.0f} s, {cpu:.1f} CPU-s)", flush=True)
                 for t in missing:  # a failing run fails every entry it ran: the mutant then stops the script
                     self.done[t] = (passed, first, tail)
             bad = [self.done[t] for t in tests if not self.done[t][0]]
@@ -388,8 +549,8 @@ class Baselines:
 
 
 def run_mutant(m: Mutant, base: Path, tmp: Path, timeout: float, killers: list[str], lock: threading.Lock,
-               plugin_dir: Path, baselines: Baselines) -> tuple[Mutant, str, str, float]:
-    """One mutant in its own copy of ``base`` → (mutant, status, first failing test or error, seconds).
+               plugin_dir: Path, baselines: Baselines) -> tuple[Mutant, str, str, float, float]:
+    """One mutant in its own copy of ``base`` → (mutant, status, first failing test or error, seconds, CPU-s).
 
     Its recorded killer (KILLERS) runs alone first; only if the mutant survives that does its whole selection
     run (after that selection's unmutated baseline). The verdict is the one the whole selection gives: a failing
@@ -400,28 +561,28 @@ def run_mutant(m: Mutant, base: Path, tmp: Path, timeout: float, killers: list[s
     try:
         apply(m, root)
     except RuntimeError as exc:
-        return m, "NOT APPLICABLE", str(exc), 0.0
+        return m, "NOT APPLICABLE", str(exc), 0.0, 0.0
     killer = recorded_killer(m)
-    secs = 0.0
+    secs = cpu = 0.0
     if killer:
-        passed, failing, secs, _ = run_subset(root, [killer], timeout)
+        passed, failing, secs, cpu, _ = run_subset(root, [killer], timeout)
         if not passed and failing == killer:
             shutil.rmtree(root, ignore_errors=True)
-            return m, "killed", failing, secs
+            return m, "killed", failing, secs, cpu
     ok, first_base, tail = baselines.check(m.tests)
     if not ok:
         shutil.rmtree(root, ignore_errors=True)
-        return m, "BASELINE FAILED", f"{first_base} fails on the unmutated copy\n{tail}", secs
+        return m, "BASELINE FAILED", f"{first_base} fails on the unmutated copy\n{tail}", secs, cpu
     with lock:
         first = list(killers)
-    passed, failing, more, _ = run_subset(root, list(m.tests), timeout, first, plugin_dir)
-    secs += more
+    passed, failing, more, more_cpu, _ = run_subset(root, list(m.tests), timeout, first, plugin_dir)
+    secs, cpu = secs + more, cpu + more_cpu
     if failing and failing != "(timeout)":
         with lock:
             if failing not in killers:
                 killers.insert(0, failing)
     shutil.rmtree(root, ignore_errors=True)
-    return m, "survived" if passed else "killed", failing, secs
+    return m, "survived" if passed else "killed", failing, secs, cpu
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -431,58 +592,77 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-write", action="store_true", help="do not append to bench/RESULTS.md")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
                     help="mutants run at once (default: 2, or 1 on a 1-core machine)")
+    ap.add_argument("--subprocess", action="store_true",
+                    help="run each pytest as a fresh `python -m pytest` process instead of a fork-server child")
+    argv = sys.argv[1:] if argv is None else argv
+    if argv == ["--fork-server"]:
+        return _serve()
     args = ap.parse_args(argv)
     chosen = [m for m in MUTANTS if not args.only or m.name in args.only.split(",")]
     t_start = time.perf_counter()
     load_before = Path("/proc/loadavg").read_text().split()[:3]
     rows, ok = [], True
-    with tempfile.TemporaryDirectory(prefix="castex-mutants-") as tmp:
-        base = copy_tree(Path(tmp) / "base")
-        # the unmutated copy first: every recorded killer must pass there (else its kill means nothing); a
-        # mutant whose killer does not kill it gets its whole selection's baseline before its own run (Baselines)
-        union = list(dict.fromkeys(k for m in chosen if (k := recorded_killer(m))))
-        passed, first, base_secs, tail = run_subset(base, union, args.timeout) if union else (True, "", 0.0, "")
-        print(f"baseline of the {len(union)} recorded killers: {'pass' if passed else 'FAIL ' + first} "
-              f"({base_secs:.0f} s)", flush=True)
-        if not passed:
-            print(tail)
-            return 2
-        baselines = Baselines(base, args.timeout)
-        plugin_dir = Path(tmp) / "plugin"
-        plugin_dir.mkdir()
-        (plugin_dir / "castex_mutant_order.py").write_text(ORDER_PLUGIN)
-        killers: list[str] = []
-        lock = threading.Lock()
-        # the mutants are independent copies: run --jobs of them at once (their pytest runs wait on
-        # imports and single-threaded Python much of the time, so 2 share 2 cores well)
-        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-            futures = [pool.submit(run_mutant, m, base, Path(tmp), args.timeout, killers, lock, plugin_dir,
-                                   baselines) for m in chosen]
-            for future in as_completed(futures):
-                m, status, first, secs = future.result()
-                ok &= status == "killed"
-                if status == "BASELINE FAILED":
-                    print(f"{m.name}: {first}", flush=True)
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    return 2
-                if status == "NOT APPLICABLE":
-                    print(first, flush=True)
-                else:
-                    print(f"{m.name:<36} {status:<8} {secs:6.1f} s  {first}", flush=True)
-            rows = [f.result() for f in futures]  # table in MUTANTS order
+    cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if not args.subprocess:
+        env = child_env([])
+        del env["PYTHONPATH"], env["CASTEX_MUTANT_FIRST"]
+        SERVER.append(ForkServer(env))
+    try:
+        with tempfile.TemporaryDirectory(prefix="castex-mutants-") as tmp:
+            base = copy_tree(Path(tmp) / "base")
+            # the unmutated copy first: every recorded killer must pass there (else its kill means nothing); a
+            # mutant whose killer does not kill it gets its whole selection's baseline before its own run (Baselines)
+            union = list(dict.fromkeys(k for m in chosen if (k := recorded_killer(m))))
+            passed, first, base_secs, base_cpu, tail = (run_subset(base, union, args.timeout) if union
+                                                        else (True, "", 0.0, 0.0, ""))
+            print(f"baseline of the {len(union)} recorded killers: {'pass' if passed else 'FAIL ' + first} "
+                  f"({base_secs:.0f} s, {base_cpu:.1f} CPU-s)", flush=True)
+            if not passed:
+                print(tail)
+                return 2
+            baselines = Baselines(base, args.timeout)
+            plugin_dir = Path(tmp) / "plugin"
+            plugin_dir.mkdir()
+            (plugin_dir / "castex_mutant_order.py").write_text(ORDER_PLUGIN)
+            killers: list[str] = []
+            lock = threading.Lock()
+            # the mutants are independent copies: run --jobs of them at once (their pytest runs wait on
+            # imports and single-threaded Python much of the time, so 2 share 2 cores well)
+            with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+                futures = [pool.submit(run_mutant, m, base, Path(tmp), args.timeout, killers, lock, plugin_dir,
+                                       baselines) for m in chosen]
+                for future in as_completed(futures):
+                    m, status, first, secs, cpu = future.result()
+                    ok &= status == "killed"
+                    if status == "BASELINE FAILED":
+                        print(f"{m.name}: {first}", flush=True)
+                        pool.shutdown(wait=False, cancel_futures=True)
+                        return 2
+                    if status == "NOT APPLICABLE":
+                        print(first, flush=True)
+                    else:
+                        print(f"{m.name:<36} {status:<8} {secs:6.1f} s {cpu:5.1f} CPU-s  {first}", flush=True)
+                rows = [f.result() for f in futures]  # table in MUTANTS order
+    finally:
+        if SERVER:
+            SERVER.pop().close()
+    cpu_after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_all = (cpu_after.ru_utime - cpu_before.ru_utime) + (cpu_after.ru_stime - cpu_before.ru_stime)
     load_after = Path("/proc/loadavg").read_text().split()[:3]
     lines = ["", "## Mutants (bench/mutants.py)", "",
              f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; command: `python bench/mutants.py"
              + (f" --only {args.only}" if args.only else "") + "`",
              f"- machine: {os.cpu_count()} CPU cores, shared; load average before/after {' '.join(load_before)} / "
              f"{' '.join(load_after)} (times are under that load)",
+             f"- runs: {'each a fresh `python -m pytest` process' if args.subprocess else 'fork-server children (bench/mutants.py PRELOAD)'}; "
+             f"CPU time of all of them {cpu_all:.0f} s (user + sys)",
              f"- SDS-core mutants run the fast subset ({', '.join(f'`{s}`' for s in FAST_SUBSET)}), the others their own "
              "tests (column 'tests'), each with `pytest -x` against a mutated copy",
              f"- the unmutated copy passed the {len(union)} recorded killers first, in {base_secs:.0f} s, and each "
              f"fallback selection before its mutant ran it ({len(baselines.done)} such)", "",
-             "| mutant | bug | result | first failing test | run time (s) |", "|---|---|---|---|---|"]
-    for m, status, first, secs in rows:
-        lines.append(f"| `{m.name}` | {m.what} (`{m.path}`) | {status} | `{first}` | {secs:.1f} |")
+             "| mutant | bug | result | first failing test | run time (s) | CPU (s) |", "|---|---|---|---|---|---|"]
+    for m, status, first, secs, cpu in rows:
+        lines.append(f"| `{m.name}` | {m.what} (`{m.path}`) | {status} | `{first}` | {secs:.1f} | {cpu:.1f} |")
     lines.append(f"- every mutant killed: {'yes' if ok else 'NO'}; total wall time {time.perf_counter() - t_start:.0f} s")
     text = "\n".join(lines) + "\n"
     print(text)

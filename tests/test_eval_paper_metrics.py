@@ -32,7 +32,7 @@ from typer.testing import CliRunner
 
 from castex.cli import app
 from castex.config import load_config
-from castex.eval.metrics import RandomCNN
+from castex.eval.metrics import RandomCNN, fid_kid_images
 from castex.stages import evaluate
 
 N = 160  # > the random CNN's 128 features, so both covariances have full rank (FID's sqrtm is well posed)
@@ -181,3 +181,29 @@ def test_the_same_renders_as_reference_score_their_closed_form(paper_eval):
     x = paper_eval["fake"]
     assert abs(r["fid"]) < 1e-6 and r["kid_degree"] == 4
     assert r["kid"] == pytest.approx(kid(x, x, 4), rel=1e-6) and kid(x, x, 4) < 0
+
+
+def test_paper_kid_of_a_few_16bit_renders_equals_an_independent_computation(tmp_path):
+    """The paper protocol's scoring alone, cheaply (castex.eval.metrics.fid_kid_images; no CLI, no 2×160 renders):
+    8 reference renders as 16-bit PNGs against 8 method renders as 8-bit PNGs. Its KID of degree 4 (the paper's,
+    reported first) and of degree 3 equal the public code's polynomial_mmd over the whole sets (subset size ≥ set
+    size: exact, std 0) on random-CNN features of the PNG-spec composite on white and Pillow's Lanczos resize,
+    computed here. So it pins the same four things as the 160-render test above (Lanczos, degree 4 first, the
+    whole set as the subset, 16-bit values brought to 8 bits without a gamma) at unit-test cost; bench/mutants.py
+    kills those four bugs with it. FID needs > 128 images per set (full-rank covariances): it stays above."""
+    n = 8
+    method, reference = disc_renders(n, seed=1, shift=0.0), disc_renders(n, seed=2, shift=0.15)
+    fake_files, real_files = [tmp_path / f"view_{i:03d}.png" for i in range(n)], [tmp_path / f"ref_{i:03d}.png" for i in range(n)]
+    for px, path in zip(method, fake_files):
+        Image.fromarray(px).save(path)
+    for px, path in zip(reference, real_files):
+        png16(path, px)
+    r = fid_kid_images(real_files, fake_files, feature_extractor="random", protocol="paper", kid_subset_size=1000)
+    real, fake = features(reference), features(method)
+    want_k4, want_k3 = kid(real, fake, 4), kid(real, fake, 3)
+    assert want_k4 > 1e-4 and want_k3 > 1e-4  # different sets: a bug that zeroes both sides cannot pass
+    assert r["kid"] == pytest.approx(want_k4, rel=1e-6)  # the paper protocol's KID: degree 4
+    assert r["kid_by_degree"]["4"]["kid"] == pytest.approx(want_k4, rel=1e-6)
+    assert r["kid_by_degree"]["3"]["kid"] == pytest.approx(want_k3, rel=1e-6)
+    assert r["kid_std"] == pytest.approx(0.0, abs=1e-9 * want_k4)  # every subset is the whole set
+    assert (r["n_real"], r["n_fake"], r["kid_subset_size"], r["kid_degree"], r["resize"]) == (n, n, n, 4, "lanczos")
