@@ -15,9 +15,10 @@
 #
 # Environment: GPU_CHECK_DIR (where the section scripts are; default: this folder),
 # GPU_CHECK_BUDGET_S (total, default 470 on CUDA, 170 dry run), GPU_CHECK_TIMEOUT_S
-# (cap per section), PYTHON (default: python). Sections share a scratch folder,
-# GPU_CHECK_WORK (the raster section, run first, records there whether nvdiffrast built; the
-# others then rasterize with nvdiffrast, or with Embree when it did not).
+# (cap per section), PYTHON (default: python), GPU_CHECK_FORK_SERVER=0 (dry run: a fresh
+# interpreter per section, as on a GPU; default: one fork server, bench/gpucheck_forkserver.py).
+# Sections share a scratch folder, GPU_CHECK_WORK (the raster section, run first, records there
+# whether nvdiffrast built; the others then rasterize with nvdiffrast, or with Embree when it did not).
 set -u
 
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -76,6 +77,23 @@ mkdir -p "$GPU_CHECK_WORK"
 export PYTHONPATH="$REPO${PYTHONPATH:+:$PYTHONPATH}"
 export PYTHONUNBUFFERED=1
 
+# Dry run only: the sections run as children of one interpreter that imported torch, diffusers and castex
+# once (bench/gpucheck_forkserver.py); where it does not come up, each runs in a fresh interpreter, as on a GPU.
+RUN=("$PY")
+server=""
+if [ "$DRY" = 1 ] && [ "$SECTIONS_DIR" = "$HERE" ] && [ "${GPU_CHECK_FORK_SERVER:-1}" != 0 ]; then
+  sock="$WORK/forkserver.sock"
+  "$PY" "$HERE/gpucheck_forkserver.py" serve "$sock" > "$WORK/forkserver.log" 2>&1 &
+  server=$!
+  for _ in $(seq 1 1800); do
+    { [ -S "$sock" ] || ! kill -0 "$server" 2>/dev/null; } && break
+    sleep 0.1
+  done
+  if [ -S "$sock" ]; then RUN=("$PY" "$HERE/gpucheck_forkserver.py" run "$sock")
+  else echo "[gpu_check] fork server did not start: fresh interpreters ($(tail -n 1 "$WORK/forkserver.log"))" >&2; fi
+fi
+trap '[ -n "$server" ] && kill "$server" 2>/dev/null; rm -rf "$WORK"' EXIT
+
 start=$(date +%s)
 failed=0
 summary=()
@@ -85,6 +103,7 @@ for name in "${sections[@]}"; do
   elapsed=$(( $(date +%s) - start ))
   left=$(( BUDGET - elapsed ))
   limit="${LIMIT[$name]:-$DEFAULT_LIMIT}"
+  [ "$DRY" = 1 ] && limit="$BUDGET"  # the GPU limits do not fit a shared CPU: a dry run is capped by its budget
   [ -n "${GPU_CHECK_TIMEOUT_S:-}" ] && [ "$GPU_CHECK_TIMEOUT_S" -lt "$limit" ] && limit="$GPU_CHECK_TIMEOUT_S"
   [ "$left" -lt "$limit" ] && limit="$left"
   if [ "$limit" -lt 5 ]; then
@@ -93,7 +112,7 @@ for name in "${sections[@]}"; do
   fi
   t0=$(date +%s)
   echo "[gpu_check] $name (limit ${limit}s)" >&2
-  timeout --kill-after=10 "$limit" "$PY" "$SECTIONS_DIR/gpu_check_$name.py" "${FLAG[@]}" \
+  timeout --kill-after=10 "$limit" "${RUN[@]}" "$SECTIONS_DIR/gpu_check_$name.py" "${FLAG[@]}" \
     > "$WORK/$name.out" 2> "$WORK/$name.err"
   rc=$?
   dt=$(( $(date +%s) - t0 ))
@@ -114,6 +133,9 @@ for name in "${sections[@]}"; do
   echo "[gpu_check] $name: rc=$rc in ${dt}s" >&2
 done
 total=$(( $(date +%s) - start ))
+if [ -n "$server" ]; then  # waited for: its sections' CPU time counts in ours
+  kill "$server" 2>/dev/null; wait "$server" 2>/dev/null; server=""
+fi
 
 tmp="$OUT.tmp.$$"
 {
@@ -125,6 +147,7 @@ tmp="$OUT.tmp.$$"
   echo
   echo "- command: \`bash bench/gpu_check.sh${FLAG[*]:+ ${FLAG[*]}}\`; total wall time ${total} s (budget ${BUDGET} s)"
   echo "- written: $(date -u '+%Y-%m-%d %H:%M UTC')"
+  [ "${#RUN[@]}" -gt 1 ] && echo "- dry run: each section a child of one interpreter that imported torch, diffusers and castex once (bench/gpucheck_forkserver.py)"
   echo
   echo "| section | status | seconds |"
   echo "|---|---|---|"
