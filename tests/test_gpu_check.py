@@ -1,9 +1,12 @@
 """bench/gpu_check.sh, the one prepared device check (issue #15): its CPU dry run, its runner, the CUDA extra.
 
 The dry run executes every section script on tiny shapes on the CPU, so the script a
-GPU session runs unprepared cannot rot. Measured: the dry run took 1.5 min of CPU
-time (user) on the 2-core CI machine; wall time under load from other jobs was
-several minutes, so the time limits are raised here and the format is what is checked.
+GPU session runs unprepared cannot rot. Most of a section's CPU time was importing torch, diffusers and
+castex (each section alone, 2-core CI box under load: env 3.2, raster 9.8, step 15.3, memory 19.4, oom 16.0,
+sd 12.8 CPU-s), so the dry run forks every section from one interpreter that imported them once
+(bench/gpucheck_forkserver.py). Wall time under load from other jobs is several minutes, so the time
+limits are raised here (a dry-run section is capped by the budget and GPU_CHECK_TIMEOUT_S, not the GPU
+limits) and the format is what is checked.
 """
 
 from __future__ import annotations
