@@ -257,7 +257,8 @@ MUTANTS = [
 ]
 
 # The test that killed each mutant in the last full runs (bench/RESULTS.md's tables and the 2026-12-24 run of
-# this runner; refresh it from a run's output). The two mitsuba-selection mutants timed out there: none recorded.
+# this runner; refresh it from a run's output; the two mitsuba-selection mutants' from the fork-server run of
+# 2026-12-24 05:30 UTC).
 # run_mutant runs it alone first: most mutants then cost one short pytest instead of their whole selection.
 # Only an order, never the verdict: a killer that is stale, not in the mutant's selection, or that no longer
 # kills it sends the mutant to its whole selection, as before.
@@ -277,6 +278,8 @@ KILLERS = {
     "dielectric_f0_zero": "tests/test_render_shading.py::test_furnace_specular_is_f0_a_plus_b[black_dielectric]",
     "tangent_handedness_ignored": "tests/test_render_shading.py::test_mirrored_uvs_keep_the_bitangent_up",
     "metal_keeps_diffuse": "tests/test_render_shading.py::test_white_furnace_rough_metal",
+    "reflection_is_view_direction": "tests/test_render_mitsuba.py::test_sphere_matches_converged_mitsuba[mirror-mud_road]",
+    "dominant_direction_dropped": "tests/test_render_mitsuba.py::test_sphere_matches_converged_mitsuba[metal_0.6-venice]",
     "dfg_fresnel_power_4": "tests/test_light.py::test_dfg_table_matches_independent_monte_carlo",
     "prefilter_unweighted": "tests/test_light.py::test_uniform_sky_prefilters_to_itself",
     "irradiance_solid_angle_dropped": "tests/test_light.py::test_irradiance_of_a_linear_sky_is_closed_form",
