@@ -20,7 +20,7 @@ own copy); ``--subprocess`` runs each as a fresh ``python -m pytest`` instead, a
 (2-core box, heavily loaded by other jobs, load average 5-13; CPU seconds, OMP_NUM_THREADS=1,
 ``pytest -p cpuprof tests/test_mutants.py``): 379 CPU-s before (fresh processes, the four paper-metric
 mutants killed by the 160-render FID/KID test), 223 CPU-s after (fork server; their killer is the
-8-render KID test). A killer run still costs ≈ 2.4 CPU-s: castex's own import (castex.config's
+8-render KID test), 207 CPU-s / 213 s wall with every killer recorded (box nearly quiet by then, load 5 → 1). A killer run still costs ≈ 2.4 CPU-s: castex's own import (castex.config's
 pydantic models ≈ 1 s) and collection, in every copy.
 
     python bench/mutants.py                  # all mutants, appends the table to bench/RESULTS.md
