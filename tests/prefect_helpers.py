@@ -193,6 +193,12 @@ class CliServer:
         stop(self.proc)
         raise RuntimeError(f"the tests' CLI Prefect server did not start: {self.log.read_text(errors='replace')[-3000:]}")
 
+    def client_env(self, **extra: str) -> dict[str, str]:
+        """An environment whose Prefect API is this server, with a client home of its own (not the server's)."""
+        return base_env(PREFECT_API_URL=self.url, PREFECT_HOME=str(self.home / "client"), **extra)
+
+    get = PrefectServer.get  # the same REST reads as the `prefect server start` one
+
     def stop(self) -> None:
         stop(self.proc, timeout=5)
 

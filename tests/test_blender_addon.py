@@ -48,15 +48,14 @@ def addon_zip(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def prefect_server(tmp_path_factory):
-    """One real Prefect server for the module: castex's runs report there (no ephemeral server per run,
-    which costs tens of seconds on a loaded machine) and the Prefect-mode test deploys to it."""
-    from prefect_helpers import PrefectServer
+def prefect_api():
+    """The real Prefect API server this pytest process's CLI runs report to (prefect_helpers.CliServer: the
+    app `prefect server start` serves, without its UI): castex's runs report there (no embedded server per
+    run, which costs tens of seconds on a loaded machine) and the Prefect-mode test deploys to it. Not a
+    `prefect server start` of this module's own: that one cost ≈ 25 CPU-s to start (measured, loaded box)."""
+    from prefect_helpers import cli_server
 
-    root = tmp_path_factory.mktemp("addon-prefect")
-    srv = PrefectServer(root / "home", root)
-    yield srv
-    srv.stop()
+    return cli_server()
 
 
 def castex_wrapper(root: Path, tiny_cache: Path, api_url: str) -> Path:
@@ -87,9 +86,9 @@ def run_session(bpy_python: Path, addon_zip: Path, root: Path, actions: list[dic
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory, bpy_python, addon_zip, tiny_cache, prefect_server) -> dict:
+def session(tmp_path_factory, bpy_python, addon_zip, tiny_cache, prefect_api) -> dict:
     root = tmp_path_factory.mktemp("blender-addon")
-    castex = castex_wrapper(root, tiny_cache, prefect_server.url)
+    castex = castex_wrapper(root, tiny_cache, prefect_api.url)
     cache = root / "jobs"
     common = {"castex": str(castex), "cache": str(cache), "overrides": FAST}
     actions = [
@@ -225,13 +224,14 @@ def test_second_press_with_same_inputs_is_served_from_castexs_cache(session):
 
 
 def test_prefect_mode_runs_on_a_server_and_worker_and_applies(tmp_path, session, bpy_python, addon_zip, tiny_cache,
-                                                             prefect_server):
-    """The add-on's Prefect mode against a real `prefect server start`, prefect.yaml's texture-asset
-    deployment and a process worker: the flow run appears on the server, completes, and is applied.
+                                                             prefect_api):
+    """The add-on's Prefect mode against a real Prefect API server (a separate process: the app `prefect
+    server start` serves), prefect.yaml's texture-asset deployment and a process worker: the flow run
+    appears on the server, completes, and is applied.
     It shares the session's job folders: the same cube and prompt may be served from castex's cache."""
     from prefect_helpers import start, stop
 
-    server = prefect_server
+    server = prefect_api
     worker = None
     try:
         env = server.client_env(CASTEX_HOME=str(REPO), CASTEX_CACHE=str(tiny_cache),

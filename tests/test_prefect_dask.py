@@ -127,9 +127,12 @@ def test_dask_address_with_a_real_scheduler_and_two_workers(spot_obj, tiny_cache
             stop(p)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "INFO" not in proc.stderr, f"Dask/Prefect INFO lines on the terminal:\n{proc.stderr[-2000:]}"
-    reference = _library(tmp_path / "threads", manifest, "--concurrency", "2", env=env)
+    # the reference (threads) run reports to this process's CLI server (tests/cli_helpers.py): the embedded
+    # server is the dask run's point, not the reference's, and a second one cost ≈ 8 CPU-s more
+    reference = _library(tmp_path / "threads", manifest, "--concurrency", "2",
+                         env={**cli_env(), "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": env["PYTHONPATH"]})
     assert reference.returncode == 0, reference.stdout + reference.stderr
-    # embedded mode: the one Prefect home (here the session's PREFECT_HOME), no database per run folder
+    # embedded mode (the dask run): the one Prefect home (here the session's PREFECT_HOME), no database per run folder
     assert (Path(env["PREFECT_HOME"]) / "prefect.db").is_file()
     assert not list((tmp_path / "threads").rglob("prefect.db")) and not list((tmp_path / "dask").rglob("prefect.db"))
 

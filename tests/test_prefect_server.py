@@ -33,6 +33,37 @@ def _sets(values: list[str]) -> list[str]:
     return [arg for v in values for arg in ("--set", v)]
 
 
+class SharedWorker:
+    """ONE `prefect worker start --type process` for this module's deployment runs (each test used to start
+    its own: ≈ 4 CPU-s each, and a poll before its first run). Started on first use, after that test's
+    `_deploy_all` created the pool, in an empty folder: the git_clone test's entrypoint can then only come
+    from the clone. The tests run one flow run at a time and each reads its own part of the log. The
+    SIGTERM test (test_prefect_worker_sigterm.py) stops its worker, so it starts its own."""
+
+    def __init__(self, root: Path):
+        self.root, self.log, self.proc = root, root / "worker.log", None
+
+    def __call__(self, env: dict[str, str]) -> tuple[subprocess.Popen, int]:
+        """The worker (started with ``env`` if none runs) and the size of its log now: this test's part starts there."""
+        if self.proc is None or self.proc.poll() is not None:
+            work = self.root / "worker-cwd"
+            work.mkdir(exist_ok=True)
+            self.proc = start([sys.executable, "-m", "prefect", "--no-prompt", "worker", "start", "--pool",
+                               "castex-pool", "--type", "process", "--limit", "1"], env, self.log, cwd=work)
+        return self.proc, self.log.stat().st_size
+
+    def since(self, offset: int) -> str:
+        return self.log.read_bytes()[offset:].decode(errors="replace")
+
+
+@pytest.fixture(scope="module")
+def shared_worker(server, tmp_path_factory):
+    worker = SharedWorker(tmp_path_factory.mktemp("prefect-worker"))
+    yield worker
+    if worker.proc is not None:
+        stop(worker.proc)
+
+
 def _profile_env(server: PrefectServer, tiny_cache: Path, tmp_path: Path) -> tuple[dict[str, str], Path]:
     """A user whose active Prefect profile (not the environment) names ``server``."""
     from prefect_helpers import base_env
@@ -158,7 +189,7 @@ def _wait_final(server: PrefectServer, run_id: str, timeout: float, watch: list[
     raise AssertionError(f"flow run {run_id} not finished after {timeout} s: {run['state_type']}")
 
 
-def test_prefect_yaml_deploys_and_a_worker_runs_the_library(server, spot_obj, tiny_cache, tmp_path):
+def test_prefect_yaml_deploys_and_a_worker_runs_the_library(server, shared_worker, spot_obj, tiny_cache, tmp_path):
     lib = tmp_path / "lib"
     lib.mkdir()
     (lib / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nthis is not an obj line at all\nf 1 2 9\n")
@@ -166,22 +197,18 @@ def test_prefect_yaml_deploys_and_a_worker_runs_the_library(server, spot_obj, ti
     manifest.write_text(f"id,mesh,prompt\ncow,{spot_obj},a cow\ncow_red,{spot_obj},a red cow\nbroken,broken.obj,a broken thing\n")
     out = tmp_path / "library-out"
     env = _deploy_env(server, tiny_cache, manifest, out)
-    prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
-
     _deploy_all(server, env)
     # "one GPU slot": the documented tag concurrency limit (docs/prefect.md), here with two assets at a time
     server.post("/concurrency_limits/", {"tag": "castex-gpu", "concurrency_limit": 1})
-    worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
-                   env, tmp_path / "worker.log")
+    worker, log_at = shared_worker(env)
     try:
         dep = server.get("/deployments/name/texture_library/nightly-library")
         run = server.post(f"/deployments/{dep['id']}/create_flow_run",
                           {"parameters": {"preset": "smoke", "overrides": MINI}})
         final = _wait_final(server, run["id"], 900, [worker])
     finally:
-        stop(worker)
         httpx.delete(f"{server.url}/concurrency_limits/tag/castex-gpu", timeout=30)
-    worker_log = (tmp_path / "worker.log").read_text(errors="replace")
+    worker_log = shared_worker.since(log_at)
     assert final["state_type"] == "FAILED", (final["state"], worker_log[-3000:])
     assert "TypeError" not in worker_log and "Unexpected result" not in worker_log, worker_log[-3000:]
     assert final["state"]["message"].startswith("1 of 3 assets failed: broken:"), final["state"]["message"]
@@ -259,8 +286,8 @@ def _seconds(run: dict) -> float:
     return (datetime.fromisoformat(run["end_time"]) - datetime.fromisoformat(run["start_time"])).total_seconds()
 
 
-def test_deploy_refuses_unset_variables_and_a_git_clone_deployment_runs_the_preflight(server, spot_obj, tiny_cache,
-                                                                                      tmp_path):
+def test_deploy_refuses_unset_variables_and_a_git_clone_deployment_runs_the_preflight(server, shared_worker, spot_obj,
+                                                                                      tiny_cache, tmp_path):
     """`prefect deploy` names the unset variable; code cloned from a (local, bare) git repository runs;
     the default paper preset on a CPU worker is refused by the pre-flight: Failed, one line, < 5 s."""
     env = _deploy_env(server, tiny_cache, tmp_path / "m.csv", tmp_path / "lib")
@@ -284,17 +311,12 @@ def test_deploy_refuses_unset_variables_and_a_git_clone_deployment_runs_the_pref
     dep = server.get("/deployments/name/texture_asset/texture-asset-git")
     assert dep["pull_steps"][0]["prefect.deployments.steps.git_clone"]["repository"] == bare.as_uri()
 
-    work = tmp_path / "worker-cwd"
-    work.mkdir()
-    worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
-                   env, tmp_path / "worker.log", cwd=work)
-    try:
-        run = server.post(f"/deployments/{dep['id']}/create_flow_run",
-                          {"parameters": {"mesh": str(spot_obj), "prompt": "a cow", "out": str(tmp_path / "paper")}})
-        final = _wait_final(server, run["id"], 600, [worker])
-    finally:
-        stop(worker)
-    log = (tmp_path / "worker.log").read_text(errors="replace")
+    worker, log_at = shared_worker(env)  # runs in an empty folder (SharedWorker)
+    assert not any((shared_worker.root / "worker-cwd").iterdir())
+    run = server.post(f"/deployments/{dep['id']}/create_flow_run",
+                      {"parameters": {"mesh": str(spot_obj), "prompt": "a cow", "out": str(tmp_path / "paper")}})
+    final = _wait_final(server, run["id"], 600, [worker])
+    log = shared_worker.since(log_at)
     assert final["state_type"] == "FAILED", (final["state"], log[-3000:])
     message = final["state"]["message"]
     assert message.startswith("render.device: no CUDA device") and "\n" not in message, message
@@ -305,33 +327,29 @@ def test_deploy_refuses_unset_variables_and_a_git_clone_deployment_runs_the_pref
     print(f"API evidence (pre-flight): {final['state_type']} in {_seconds(final):.2f} s: {message}")
 
 
-def test_a_prefect_cancel_checkpoints_at_the_next_step_and_the_rerun_resumes(server, spot_obj, tiny_cache, tmp_path):
+def test_a_prefect_cancel_checkpoints_at_the_next_step_and_the_rerun_resumes(server, shared_worker, spot_obj, tiny_cache,
+                                                                             tmp_path):
     """Cancel from the API during stage I: the worker's SIGTERM stops it at the next step boundary with a
     checkpoint (not the last checkpoint_every one), manifest status `cancelled`, and the rerun resumes."""
     env = _deploy_env(server, tiny_cache, tmp_path / "m.csv", tmp_path / "lib")
     _deploy_all(server, env)
-    prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
     out = tmp_path / "cancelled"
     steps = MINI + ["stage_1.steps=150"]  # checkpoint_every stays 50: a cancel at step 20 must still keep step 20
     params = {"mesh": str(spot_obj), "prompt": "a cow", "out": str(out), "preset": "smoke", "overrides": steps}
-    worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
-                   env, tmp_path / "worker.log")
-    try:
-        dep = server.get("/deployments/name/texture_asset/texture-asset")
-        run = server.post(f"/deployments/{dep['id']}/create_flow_run", {"parameters": params})
-        deadline = time.time() + 600
-        while time.time() < deadline:
-            subflows = [run["id"]]
-            if any("stage_1 step" in e["message"] for e in server.logs(subflows)):
-                break
-            assert worker.poll() is None
-            time.sleep(0.5)
-        server.post(f"/flow_runs/{run['id']}/set_state", {"state": {"type": "CANCELLING", "name": "Cancelling"},
-                                                          "force": True})
-        final = _wait_final(server, run["id"], 300, [worker])
-    finally:
-        stop(worker)
-    log = (tmp_path / "worker.log").read_text(errors="replace")
+    worker, log_at = shared_worker(env)
+    dep = server.get("/deployments/name/texture_asset/texture-asset")
+    run = server.post(f"/deployments/{dep['id']}/create_flow_run", {"parameters": params})
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        subflows = [run["id"]]
+        if any("stage_1 step" in e["message"] for e in server.logs(subflows)):
+            break
+        assert worker.poll() is None
+        time.sleep(0.5)
+    server.post(f"/flow_runs/{run['id']}/set_state", {"state": {"type": "CANCELLING", "name": "Cancelling"},
+                                                      "force": True})
+    final = _wait_final(server, run["id"], 300, [worker])
+    log = shared_worker.since(log_at)
     assert final["state_type"] == "CANCELLED", (final["state"], log[-3000:])
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "cancelled", manifest
