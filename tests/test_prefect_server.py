@@ -57,7 +57,7 @@ class SharedWorker:
 
 
 @pytest.fixture(scope="module")
-def shared_worker(server, tmp_path_factory):
+def shared_worker(prefect_server, tmp_path_factory):
     worker = SharedWorker(tmp_path_factory.mktemp("prefect-worker"))
     yield worker
     if worker.proc is not None:
