@@ -334,7 +334,7 @@ def test_a_prefect_cancel_checkpoints_at_the_next_step_and_the_rerun_resumes(ser
     env = _deploy_env(server, tiny_cache, tmp_path / "m.csv", tmp_path / "lib")
     _deploy_all(server, env)
     out = tmp_path / "cancelled"
-    steps = MINI + ["stage_1.steps=150"]  # checkpoint_every stays 50: a cancel at step 20 must still keep step 20
+    steps = MINI + ["stage_1.steps=150", "stage_1.checkpoint_every=50"]  # the smoke preset says 4: a cancel at step 21 must still keep step 21
     params = {"mesh": str(spot_obj), "prompt": "a cow", "out": str(out), "preset": "smoke", "overrides": steps}
     worker, log_at = shared_worker(env)
     dep = server.get("/deployments/name/texture_asset/texture-asset")
@@ -354,7 +354,8 @@ def test_a_prefect_cancel_checkpoints_at_the_next_step_and_the_rerun_resumes(ser
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "cancelled", manifest
     ckpts = sorted(int(p.stem.split("_")[1]) for p in (out / "stage_1" / "checkpoints").glob("step_*.json"))
-    assert ckpts and ckpts[-1] % 50 != 0 and 1 <= ckpts[-1] < 150, ckpts  # kept where it stopped
+    assert ckpts and 1 <= ckpts[-1] < 150 and all(c % 50 == 0 for c in ckpts[:-1]), ckpts  # + where it stopped
+    assert f"after step {ckpts[-1]} of 150" in manifest.get("interrupted", ""), manifest  # the stop wrote it
 
     user = tmp_path / "user-prefect"
     user.mkdir()

@@ -42,7 +42,7 @@ def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resume
     _deploy_all(server, env)
     prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
     out = tmp_path / "terminated"
-    steps = MINI + ["stage_1.steps=150"]  # checkpoint_every stays 50: a stop at step 20 must still keep step 20
+    steps = MINI + ["stage_1.steps=150", "stage_1.checkpoint_every=50"]  # the smoke preset says 4: a stop at step 21 must still keep step 21
     params = {"mesh": str(spot_obj), "prompt": "a cow", "out": str(out), "preset": "smoke", "overrides": steps}
     # A worker that ignores SIGINT (inherited: pytest run with `&` from a non-interactive shell) would turn the
     # SIGTERM into an ignored SIGINT and neither stop nor kill the guard; start it with SIGINT at its default
@@ -78,7 +78,7 @@ def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resume
             os.kill(engine, signal.SIGKILL)
     log = (tmp_path / "worker.log").read_text(errors="replace")
     ckpts = sorted(int(p.stem.split("_")[1]) for p in (out / "stage_1" / "checkpoints").glob("step_*.json"))
-    assert ckpts and ckpts[-1] % 50 != 0 and 1 <= ckpts[-1] < 150, ckpts  # kept where it stopped
+    assert ckpts and 1 <= ckpts[-1] < 150 and all(c % 50 == 0 for c in ckpts[:-1]), ckpts  # + where it stopped
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "cancelled", (manifest.get("status"), log[-3000:])
     reason = manifest["interrupted"]
