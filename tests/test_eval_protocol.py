@@ -122,8 +122,13 @@ def _bilinear_half_pixel(img: np.ndarray, out: int) -> np.ndarray:
 
 
 def test_pytorch_fid_preprocessing_known_values():
-    assert torch.equal(M.pytorch_fid_preprocess(torch.full((1, 3, 4, 4), 255, dtype=torch.uint8)), torch.ones(1, 3, 299, 299))
-    assert torch.equal(M.pytorch_fid_preprocess(torch.zeros((1, 3, 4, 4), dtype=torch.uint8)), -torch.ones(1, 3, 299, 299))
+    # a constant image resizes to the constant, to float32 rounding: torch's one-thread bilinear kernel gives
+    # 1 − 2.4e-7 (2 ulp) where two threads give exactly 1 (measured, torch 2.13 CPU; the suite runs 1 thread)
+    ulp = torch.finfo(torch.float32).eps
+    torch.testing.assert_close(M.pytorch_fid_preprocess(torch.full((1, 3, 4, 4), 255, dtype=torch.uint8)),
+                               torch.ones(1, 3, 299, 299), rtol=0, atol=4 * ulp)
+    torch.testing.assert_close(M.pytorch_fid_preprocess(torch.zeros((1, 3, 4, 4), dtype=torch.uint8)),
+                               -torch.ones(1, 3, 299, 299), rtol=0, atol=4 * ulp)
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (1, 3, 7, 5), dtype=np.uint8)
     got = M.pytorch_fid_preprocess(torch.from_numpy(img)).numpy()

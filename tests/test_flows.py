@@ -608,6 +608,8 @@ NOT_FROM_A_SMOKE_RUN = {
     "chair.glb": "a user's file in an example", "nul.txt": "an example of a refused file name",
     "import_asset.json": "refine from an asset (tests/test_refine_asset.py)",
     "server.log": "the embedded Prefect home's server log (castex_flows.server)",
+    "code-imports/": "the machine cache's parsed imports, not a run's (castex.cache; tests/test_startup_caches.py)",
+    "distributions/": "the machine cache's distribution table, not a run's (castex.cache; tests/test_startup_caches.py)",
     "kloofendal_28d_misty_puresky_2k.hdr": "the public code's HDRI, not shipped", "studio_small_06_2k.hdr":
         "Poly Haven HDRI of the paper's Blender protocol, not shipped",
     "bench/RESULTS-gpu.md": "written by bench/gpu_check.sh on a GPU machine",
