@@ -100,24 +100,38 @@ def score_recovery(mesh: MeshData, light, render_cfg: RenderConfig, maps: PBRMap
                    resolution: int, views: ViewBatch | None = None, device: str | torch.device = "cpu") -> RecoveryScore:
     """Compare renders of ``maps`` and ``reference`` under ``light`` on ``views`` (default: the 20
     protocol views), and the albedo in texture space (all island texels / those the views see)."""
+    return score_recoveries(mesh, light, render_cfg, [maps], reference, resolution, views, device)[0]
+
+
+def score_recoveries(mesh: MeshData, light, render_cfg: RenderConfig, maps: list[PBRMaps], reference: PBRMaps,
+                     resolution: int, views: ViewBatch | None = None,
+                     device: str | torch.device = "cpu") -> list[RecoveryScore]:
+    """:func:`score_recovery` of each of ``maps`` against one ``reference``: the reference's renders, its
+    islands and the visible texels (a 2·resolution render with its backward of every view: the costly part)
+    depend only on the mesh, light, views, resolution and map size, so they are computed once for all."""
     views = (views or protocol_views()).to(torch.device(device))
     renderer = Renderer(mesh, light, render_cfg, device)
-    outs = []
-    for m in (maps, reference):
-        out = renderer.render(m.to(device), views.cameras, resolution, light_rotation_deg=views.light_rotation_deg,
-                              background=views.background)
-        outs.append(out)
-    pred, target = (linear_to_srgb(o.rgb.clamp(0, 1)) for o in outs)
-    mask = outs[1].alpha[..., 0] > 0.999
-    view_psnr = masked_psnr(pred, target, mask)
-    view_ssim = ssim(pred, target)
 
-    size = maps.size[0]
-    if reference.size != maps.size:
-        raise ValueError(f"maps {maps.size} and reference {reference.size} differ in size")
+    def render(m: PBRMaps):
+        return renderer.render(m.to(device), views.cameras, resolution, light_rotation_deg=views.light_rotation_deg,
+                               background=views.background)
+
+    ref_out = render(reference)
+    target = linear_to_srgb(ref_out.rgb.clamp(0, 1))
+    mask = ref_out.alpha[..., 0] > 0.999
+    size = reference.size[0]
+    for m in maps:
+        if m.size != reference.size:
+            raise ValueError(f"maps {m.size} and reference {reference.size} differ in size")
     islands = torch.from_numpy(rasterize_uv(mesh.uvs, mesh.faces, size) >= 0)
-    pred_kd, ref_kd = linear_to_srgb(maps.kd.cpu()), linear_to_srgb(reference.kd.cpu())
-    tex_psnr = masked_psnr(pred_kd, ref_kd, islands)
+    ref_kd = linear_to_srgb(reference.kd.cpu())
     with torch.enable_grad():
         seen = visible_texels(renderer, views, resolution, size) & islands
-    return RecoveryScore(view_psnr, view_ssim, tex_psnr, resolution, masked_psnr(pred_kd, ref_kd, seen))
+    scores = []
+    for m in maps:
+        pred = linear_to_srgb(render(m).rgb.clamp(0, 1))
+        pred_kd = linear_to_srgb(m.kd.cpu())
+        scores.append(RecoveryScore(masked_psnr(pred, target, mask), ssim(pred, target),
+                                    masked_psnr(pred_kd, ref_kd, islands), resolution,
+                                    masked_psnr(pred_kd, ref_kd, seen)))
+    return scores

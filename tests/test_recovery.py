@@ -13,13 +13,9 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
-import torch
-
 from castex.config import config_from_yaml
 from castex.mesh import MeshData
-import castex.recovery
-from castex.recovery import score_recovery
+from castex.recovery import score_recoveries, score_recovery
 from castex.render.light import EnvLight
 from castex.stages.texturing import reference_maps
 from castex.textures import PBRMaps
@@ -35,41 +31,7 @@ SETTINGS = ["--preset", "bake", "--texture-size", "512", "--uv", "keep",
             "--set", "export.turntable=false"]
 
 
-CAMERA_FIELDS = ("world_to_cam", "fov_deg", "eye", "azimuth_deg", "elevation_deg")
-
-
-def _visible_texels_once(monkeypatch):
-    """score_recovery's visible texels depend on the mesh, the views, the light, the resolution and the map
-    size, not on the maps scored: stage I and stage II at one light and resolution get the same mask. Compute
-    each once (same inputs, same deterministic CPU code: bit-identical scores), not once per scored maps;
-    the mask costs a 2·resolution render with its backward of all 20 views."""
-    real, done = castex.recovery.visible_texels, []
-
-    def same_light(a, b) -> bool:
-        return (a.scale == b.scale and torch.equal(a.irradiance, b.irradiance) and torch.equal(a.dfg, b.dfg)
-                and len(a.specular) == len(b.specular) and all(map(torch.equal, a.specular, b.specular)))
-
-    def same_views(a, b) -> bool:
-        ta = [a.light_rotation_deg, a.background, *(getattr(a.cameras, f) for f in CAMERA_FIELDS)]
-        tb = [b.light_rotation_deg, b.background, *(getattr(b.cameras, f) for f in CAMERA_FIELDS)]
-        return all(x.shape == y.shape and torch.equal(x, y) for x, y in zip(ta, tb))
-
-    def same_mesh(a, b) -> bool:
-        return all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("positions", "faces", "uvs", "normals"))
-
-    def once(renderer, views, resolution, size):
-        for (r, n, light, v, cfg, mesh), seen in done:
-            if ((r, n) == (resolution, size) and cfg == renderer.cfg and same_light(light, renderer.light)
-                    and same_views(v, views) and same_mesh(mesh, renderer.mesh)):
-                return seen
-        seen = real(renderer, views, resolution, size)
-        done.append(((resolution, size, renderer.light, views, renderer.cfg, renderer.mesh), seen))
-        return seen
-
-    monkeypatch.setattr(castex.recovery, "visible_texels", once)
-
-
-def test_bake_recovers_spots_texture_on_protocol_views_relit(spot_obj, sky_hdr, tmp_path, monkeypatch):
+def test_bake_recovers_spots_texture_on_protocol_views_relit(spot_obj, sky_hdr, tmp_path):
     """Measured (2-core AMD EPYC CPU, seed 0): see MEASURED; asserted ~3 dB below each, the
     issue's bars (relit stage II ≥ 30 dB, stage II > stage I) included."""
     out = tmp_path / "bake"
@@ -86,13 +48,12 @@ def test_bake_recovers_spots_texture_on_protocol_views_relit(spot_obj, sky_hdr, 
     reference = reference_maps(mesh, 512, g.reference_roughness, g.reference_metallic, spot_obj)
     stage_1 = PBRMaps.load(out / "stage_1" / "maps.pt")
     stage_2 = PBRMaps.load(out / "stage_2" / "maps.pt")
-    _visible_texels_once(monkeypatch)
+    # stage I and II share each light's reference renders and visible texels (score_recoveries)
+    lit = score_recoveries(mesh, light, cfg.render, [stage_1, stage_2], reference, 256)
+    relit = score_recoveries(mesh, relight, cfg.render, [stage_1, stage_2], reference, 256)
     scores = {
         "stage_1@64": score_recovery(mesh, light, cfg.render, stage_1, reference, 64),
-        "stage_1@256": score_recovery(mesh, light, cfg.render, stage_1, reference, 256),
-        "stage_2@256": score_recovery(mesh, light, cfg.render, stage_2, reference, 256),
-        "stage_1@256 relit": score_recovery(mesh, relight, cfg.render, stage_1, reference, 256),
-        "stage_2@256 relit": score_recovery(mesh, relight, cfg.render, stage_2, reference, 256),
+        "stage_1@256": lit[0], "stage_2@256": lit[1], "stage_1@256 relit": relit[0], "stage_2@256 relit": relit[1],
     }
     print(json.dumps({k: v.as_dict() for k, v in scores.items()}))
     s1, s2 = scores["stage_1@256 relit"], scores["stage_2@256 relit"]
@@ -117,3 +78,25 @@ def test_protocol_views_and_visible_texels(uv_sphere):
     seen = visible_texels(renderer, views, 64, 64)
     assert seen[:8].all() and seen[-8:].float().mean() < 0.1
     assert 0.85 < float(seen.float().mean()) < 0.92
+
+
+def test_scoring_several_maps_at_once_equals_scoring_each(uv_sphere):
+    """score_recoveries shares the reference's renders and the visible texels: each score must be exactly
+    what score_recovery gives for those maps alone."""
+    import dataclasses
+
+    import torch
+
+    from castex.config import RenderConfig
+    from conftest import make_test_maps
+
+    rcfg = RenderConfig(device="cpu", supersample=1, stage_1_mode="direct", lod_bias=0.0)
+    light = EnvLight.default()
+    ref = make_test_maps(32)
+    g = torch.Generator().manual_seed(1)
+    maps = [dataclasses.replace(ref, kd=(ref.kd + 0.1 * torch.rand(ref.kd.shape, generator=g)).clamp(0, 1)),
+            dataclasses.replace(ref, kd=ref.kd * 0.7, roughness=ref.roughness * 0.5)]
+    together = score_recoveries(uv_sphere, light, rcfg, maps, ref, 64)
+    alone = [score_recovery(uv_sphere, light, rcfg, m, ref, 64) for m in maps]
+    assert together == alone
+    assert together[0].view_psnr > together[1].view_psnr  # two different maps, not one score twice (28.6 / 21.8 dB)
