@@ -11,6 +11,7 @@ import json
 import os
 import re
 import signal
+import shutil
 import subprocess
 import sys
 import time
@@ -164,8 +165,6 @@ def test_report_shows_stage_previews_in_step_order_and_loss_curves(smoke_run, no
 
 
 def test_a_run_whose_export_fails_still_has_a_manifest_and_a_report(smoke_run, spot_obj, node_js_dir, tmp_path):
-    import shutil
-
     out, _ = smoke_run
     failed = tmp_path / "failed"
     shutil.copytree(out, failed)
@@ -503,8 +502,6 @@ def few_run(spot_obj, tmp_path_factory) -> tuple[Path, Path]:
 
 def _copy_few_run(few_run: tuple[Path, Path], tmp_path: Path) -> tuple[Path, dict[str, str]]:
     """A copy of :func:`few_run`'s run and cache in ``tmp_path``: → (run folder, env naming the cache copy)."""
-    import shutil
-
     out, cache = tmp_path / "run", tmp_path / "cache"
     shutil.copytree(few_run[0], out, symlinks=True)
     shutil.copytree(few_run[1], cache, symlinks=True)
