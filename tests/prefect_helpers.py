@@ -5,11 +5,14 @@ Processes are started in their own session and stopped by process group (their P
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
+import tempfile
 import time
 from contextlib import closing
 from pathlib import Path
@@ -51,6 +54,35 @@ def healthy(url: str, proc: subprocess.Popen, timeout: float, interval: float) -
     return False
 
 
+# A new Prefect home's first server start runs every Alembic migration of Prefect's SQLite schema and registers
+# its block types: ≈ 8 of its ≈ 16 CPU-s (measured, loaded 2-core box: 16.3 fresh, 7.9 on the same home again).
+# A test server's home is new each session, but its empty database is the same file each time for one Prefect
+# version: the first server that migrates one leaves a copy here, later ones start from it (Prefect then finds the
+# schema at head and migrates nothing). Never used for homes whose database creation a test checks (the
+# session's PREFECT_HOME, castex's embedded homes in test_flows / test_prefect_dask).
+TEMPLATE_DB = Path(tempfile.gettempdir()) / f"castex-prefect-template-{importlib.metadata.version('prefect')}-uid{os.getuid()}.db"
+
+
+def seed_home(home: Path) -> Path:
+    """``home`` with a copy of the migrated, empty template database in it (if one was made); returns ``home``."""
+    home.mkdir(parents=True, exist_ok=True)
+    if TEMPLATE_DB.is_file() and not (home / "prefect.db").exists():
+        with sqlite3.connect(TEMPLATE_DB) as src, sqlite3.connect(home / "prefect.db") as dst:
+            src.backup(dst)
+    return home
+
+
+def save_template(home: Path) -> None:
+    """Keep ``home``'s database as the template, once per machine and Prefect version: call it when a server
+    that started on a new home answers its health check (migrated, block types registered, nothing run yet)."""
+    if TEMPLATE_DB.is_file() or not (home / "prefect.db").is_file():
+        return
+    part = TEMPLATE_DB.with_name(f"{TEMPLATE_DB.name}.{os.getpid()}.part")
+    with sqlite3.connect(home / "prefect.db") as src, sqlite3.connect(part) as dst:
+        src.backup(dst)  # a consistent copy of a live SQLite database (its WAL included)
+    os.replace(part, TEMPLATE_DB)  # atomic: another pytest process reads the whole file or none
+
+
 def start(cmd: list[str], env: dict[str, str], log: Path, cwd: Path = REPO) -> subprocess.Popen:
     handle = open(log, "wb")
     return subprocess.Popen(cmd, env=env, cwd=cwd, stdout=handle, stderr=subprocess.STDOUT, start_new_session=True)
@@ -74,7 +106,7 @@ class PrefectServer:
     """``prefect server start`` on a free localhost port with its home in ``home``."""
 
     def __init__(self, home: Path, log_dir: Path):
-        self.home = home
+        self.home = seed_home(home)  # its tests list the runs they made: an empty migrated database (TEMPLATE_DB)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}/api"
         self.env = base_env(PREFECT_HOME=str(home), PREFECT_SERVER_LOGGING_LEVEL="WARNING")
@@ -85,6 +117,7 @@ class PrefectServer:
 
     def _wait_healthy(self, timeout: float = 240) -> None:
         if healthy(self.url, self.proc, timeout, interval=0.5):
+            save_template(self.home)
             return
         if self.proc.poll() is not None:
             raise RuntimeError(f"prefect server exited: {self.log.read_text(errors='replace')[-3000:]}")
@@ -169,9 +202,8 @@ class CliServer:
 
     def __init__(self) -> None:
         import importlib.util
-        import tempfile
 
-        self.home = Path(tempfile.mkdtemp(prefix="castex-test-cli-server-"))
+        self.home = seed_home(Path(tempfile.mkdtemp(prefix="castex-test-cli-server-")))
         prefect_dir = Path(importlib.util.find_spec("prefect").origin).parent
         # the flags castex's embedded server runs with (castex_flows.server): the same server, minus the process
         env = base_env(PREFECT_HOME=str(self.home), PREFECT_UI_ENABLED="0", PREFECT__SERVER_EPHEMERAL="1",
@@ -187,6 +219,7 @@ class CliServer:
                      "--log-level", "error", "--lifespan", "on"], env=env, cwd=self.home, stdin=subprocess.DEVNULL,
                     stdout=handle, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
             if healthy(self.url, self.proc, 400, interval=0.2):
+                save_template(self.home)
                 return
             if self.proc.poll() != 3:
                 break

@@ -13,7 +13,7 @@ import os
 import subprocess
 import sys
 
-from prefect_helpers import REPO
+from prefect_helpers import REPO, seed_home
 
 
 def test_a_failed_batch_on_the_embedded_server_ends_without_log_errors(tmp_path):
@@ -21,7 +21,9 @@ def test_a_failed_batch_on_the_embedded_server_ends_without_log_errors(tmp_path)
     manifest = tmp_path / "assets.csv"
     manifest.write_text("id,mesh,prompt\nbroken,broken.obj,a broken thing\n")
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_PROFILE")}
-    env.update(CASTEX_PREFECT_HOME=str(tmp_path / "embedded"), PYTHONPATH=str(REPO))
+    # a user's embedded home after their first run: its database migrated (prefect_helpers.TEMPLATE_DB, ≈ 8 CPU-s
+    # less); a first run's migration on a new home is test_flows' and test_prefect_dask's (the session's home)
+    env.update(CASTEX_PREFECT_HOME=str(seed_home(tmp_path / "embedded")), PYTHONPATH=str(REPO))
     proc = subprocess.run([sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(tmp_path / "lib"),
                            "--preset", "smoke"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200)
     text = proc.stdout + proc.stderr
