@@ -172,7 +172,12 @@ def export_sources(maps: PBRMaps, images: dict, params: dict | None) -> dict[str
         return out
     have = {k: v for k, v in images.items() if k in ("base_color", "metallic_roughness", "normal")}
     if have:
-        ref, _ = maps_from_images(have.get("base_color"), have.get("metallic_roughness"), have.get("normal"),
+        # Only the encodings of ``ref`` are compared below, and maps_from_images keeps an image's encoding only
+        # when the image is at ``maps.size``; decoding and resizing the other images (≈ 0.5 CPU-s for a
+        # 1024² base colour at a 64² texture, twice per run: GLB and OBJ) made maps nobody reads. Leaving them
+        # out gives the same ``ref.encoded`` (apply_factors still sees ``have``), so the same answer.
+        same = {k: v for k, v in have.items() if tuple(np.asarray(v).shape[:2]) == tuple(maps.size)}
+        ref, _ = maps_from_images(same.get("base_color"), same.get("metallic_roughness"), same.get("normal"),
                                   size=maps.size)
     else:
         ref = PBRMaps.constant(maps.size)
