@@ -34,6 +34,7 @@ from .names import source_asset_id
 from .export.manifest import MANIFEST_NAME, mark_interrupted
 from .io import read_json
 from .interrupt import guarded_run
+from . import startup_gc
 from .validate import validate_batch_job, validate_refine_job, validate_texture_job
 from .review import apply_decisions, read_decisions
 
@@ -147,6 +148,7 @@ def _flows(out: str | Path, verbose: bool = False):
     importlib.import_module("castex_flows.texture_asset")  # lazy: Prefect is imported only after configure()
     importlib.import_module("castex_flows.library")  # lazy: Prefect is imported only after configure()
     quiet_prefect_user_errors()  # castex's errors are one line, not Prefect's tracebacks (docs/errors.md)
+    startup_gc.resume()  # the CLI's start (imports) is over: the collector back on before any stage runs
     return importlib.import_module("castex_flows")  # lazy: Prefect is imported only after configure()
 
 

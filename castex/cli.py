@@ -19,7 +19,7 @@ from typing import Callable, List, Optional
 
 import typer
 
-from . import __version__
+from . import __version__, startup_gc
 from .data import VIEW_LIGHT_SCALE, envmap_flag as _envmap_flag
 from .errors import DISK_FULL_ERRNOS, CastexError, _disk_error, one_line
 
@@ -387,6 +387,7 @@ def main() -> None:  # pragma: no cover - console entry (`castex` and `python -m
     import atexit
     import logging
 
+    startup_gc.pause_for(sys.argv[1:])  # until castex.api._flows has imported the run's libraries (castex.startup_gc)
     try:
         app()
         code = 0
