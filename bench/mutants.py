@@ -3,8 +3,9 @@ known-answer tests that cover its module fail (issues #14, #23; DESIGN §7). The
 mutants run against the fast SDS subset; the renderer, camera, unwrap, export, import and
 eval mutants each against their own small selection (``Mutant.tests``), so a run stays short.
 
-For every mutant: copy the working tree (``shutil.copytree``, without .git and node_modules)
-into a temporary folder, replace one exact snippet of one file (the snippet must occur
+The working tree is copied once (``shutil.copytree``, without .git and node_modules) into an
+unmutated copy; for every mutant, a tree of hard links to that copy gets one exact snippet of one
+file replaced (in a new file, never written through a link) (the snippet must occur
 exactly once, so a refactor that moves the code makes the mutant "not applicable" — reported
 as a failure of this script, never silently skipped), run the fast subset with ``pytest -x``
 against the copy and record whether it failed (killed), the first failing test and the time.
@@ -316,8 +317,39 @@ IGNORE = shutil.ignore_patterns(".git", "node_modules", "__pycache__", ".pytest_
 
 
 def copy_tree(dest: Path) -> Path:
+    """The unmutated copy: a real copy of the working tree (every mutant's copy links to it, never to REPO)."""
     shutil.copytree(REPO, dest, ignore=IGNORE, symlinks=True)
     return dest
+
+
+def link_tree(base: Path, dest: Path) -> Path:
+    """A mutant's copy of ``base``: the same folders, each file a hard link to base's (measured: copying the
+    ~9 MB tree with its bytecode per mutant cost ≈ 0.1 CPU-s more than linking it). Safe because nothing writes
+    into a copy's files: ``apply`` replaces the mutated file by a new one (a fresh inode), the pytest runs write no
+    bytecode (PYTHONDONTWRITEBYTECODE) and no cache (-p no:cacheprovider), and ``Snapshot`` checks at the end that
+    no file of base changed (a write through a link would show there)."""
+    shutil.copytree(base, dest, symlinks=True, copy_function=os.link)
+    return dest
+
+
+class Snapshot:
+    """(inode, size, mtime) of every file of a tree, to prove at the end that no run wrote into it."""
+
+    def __init__(self, root: Path):
+        self.root, self.files = root, self._take(root)
+
+    @staticmethod
+    def _take(root: Path) -> dict[str, tuple[int, int, int]]:
+        out = {}
+        for dirpath, _, names in os.walk(root):
+            for name in names:
+                st = os.lstat(os.path.join(dirpath, name))
+                out[os.path.relpath(os.path.join(dirpath, name), root)] = (st.st_ino, st.st_size, st.st_mtime_ns)
+        return out
+
+    def changed(self) -> list[str]:
+        now = self._take(self.root)
+        return sorted(k for k in self.files.keys() | now.keys() if self.files.get(k) != now.get(k))
 
 
 def apply(mutant: Mutant, root: Path) -> None:
@@ -326,7 +358,12 @@ def apply(mutant: Mutant, root: Path) -> None:
     count = text.count(mutant.old)
     if count != 1:
         raise RuntimeError(f"mutant {mutant.name}: snippet occurs {count}× in {mutant.path} (expected once)")
+    # the copy's file is a hard link to the unmutated copy's: unlink it and write a new file, never through it;
+    # and drop its bytecode so Python compiles the mutated source (it would anyway: the mtime differs)
+    path.unlink()
     path.write_text(text.replace(mutant.old, mutant.new))
+    for pyc in (path.parent / "__pycache__").glob(f"{path.stem}.*.pyc"):
+        pyc.unlink()
 
 
 # pytest plugins of the shared environment that no test here uses: loading them (hypothesis above all)
@@ -346,6 +383,27 @@ def pytest_collection_modifyitems(session, config, items):
     rank = {n: i for i, n in enumerate(first)}
     items[:] = sorted(items, key=lambda item: rank.get(item.nodeid, len(rank)))
 '''
+
+# Loaded first (-p) by every run: what exists by then (torch, numpy, scipy, pytest … ≈ 240k objects, most of them
+# preloaded by the fork server) goes to the garbage collector's permanent generation, so the collections of a
+# run only walk what the run made. pytest ends each run with 5 full collections (unraisableexception's
+# gc_collect_harder) that cost ≈ 0.9 CPU-s over those objects (measured, load ~10; 0.00002 s frozen), and a
+# castex import triggers more. Frozen objects are never freed, which a process about to exit does not mind;
+# what a test makes is collected as before.
+# It also lets the unmutated copy's first run write bytecode (the fork server's children inherit its
+# PYTHONDONTWRITEBYTECODE as sys.dont_write_bytecode): the compiled castex modules and pytest's rewritten test
+# modules then come with every mutant's linked copy instead of being compiled and rewritten in each run
+# (the mutated file's own bytecode is removed by ``apply``; Python would see its new mtime anyway).
+GC_PLUGIN = '''
+import gc
+import os
+import sys
+
+gc.freeze()
+if os.environ.get("CASTEX_MUTANT_WRITE_BYTECODE") == "1":
+    sys.dont_write_bytecode = False
+'''
+PLUGINS: list[Path] = []  # set by main: the folder holding castex_mutant_gc.py and castex_mutant_order.py
 
 
 # --- fork server -------------------------------------------------------------------------------------
@@ -475,21 +533,27 @@ class ForkServer:
 SERVER: list[ForkServer] = []  # set by main (empty: --subprocess, each run a fresh `python -m pytest`)
 
 
-def child_env(path: list[str], first: list[str] = ()) -> dict[str, str]:
+def child_env(path: list[str], first: list[str] = (), write_bytecode: bool = False) -> dict[str, str]:
     """The environment of a pytest run (with ``path`` as PYTHONPATH); the fork server gets the same one."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(path), "PYTHONDONTWRITEBYTECODE": "1",
            "CASTEX_MUTANT_FIRST": "\n".join(first)}
+    if write_bytecode:
+        del env["PYTHONDONTWRITEBYTECODE"]
+        env["CASTEX_MUTANT_WRITE_BYTECODE"] = "1"
     env.setdefault("OMP_NUM_THREADS", "1")  # --jobs pytest runs share the cores (tests/conftest.py says why)
     return env
 
 
 def run_subset(root: Path, subset: list[str], timeout: float, first: list[str] = (),
-               plugin_dir: Path | None = None) -> tuple[bool, str, float, float, str]:
+               plugin_dir: Path | None = None, write_bytecode: bool = False) -> tuple[bool, str, float, float, str]:
     """(passed, first failing test or '', seconds, CPU seconds, output tail) for ``pytest -x`` in ``root``;
     ``first``: node ids to run before the others (``plugin_dir`` holds ORDER_PLUGIN)."""
-    path = [str(root)] + ([str(plugin_dir)] if plugin_dir else [])
-    env = child_env(path, first)
+    plugins = plugin_dir or (PLUGINS[0] if PLUGINS else None)
+    path = [str(root)] + ([str(plugins)] if plugins else [])
+    env = child_env(path, first, write_bytecode)
     args = ["-x", "-q", "-p", "no:cacheprovider", "-rf"]
+    if plugins:
+        args += ["-p", "castex_mutant_gc"]
     for name in UNUSED_PLUGINS:
         args += ["-p", f"no:{name}"]
     if plugin_dir:
@@ -559,8 +623,7 @@ def run_mutant(m: Mutant, base: Path, tmp: Path, timeout: float, killers: list[s
     run (after that selection's unmutated baseline). The verdict is the one the whole selection gives: a failing
     killer is a failure of the selection (``pytest -x`` would stop at some failure either way), and a mutant
     that survives its killer is judged by the selection itself."""
-    root = tmp / m.name
-    shutil.copytree(base, root, symlinks=True)
+    root = link_tree(base, tmp / m.name)
     try:
         apply(m, root)
     except RuntimeError as exc:
@@ -613,20 +676,24 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with tempfile.TemporaryDirectory(prefix="castex-mutants-") as tmp:
             base = copy_tree(Path(tmp) / "base")
+            plugin_dir = Path(tmp) / "plugin"
+            plugin_dir.mkdir()
+            (plugin_dir / "castex_mutant_order.py").write_text(ORDER_PLUGIN)
+            (plugin_dir / "castex_mutant_gc.py").write_text(GC_PLUGIN)
+            PLUGINS[:] = [plugin_dir]
             # the unmutated copy first: every recorded killer must pass there (else its kill means nothing); a
-            # mutant whose killer does not kill it gets its whole selection's baseline before its own run (Baselines)
+            # mutant whose killer does not kill it gets its whole selection's baseline before its own run
+            # (Baselines). This one run writes the bytecode the mutants' linked copies share.
             union = list(dict.fromkeys(k for m in chosen if (k := recorded_killer(m))))
-            passed, first, base_secs, base_cpu, tail = (run_subset(base, union, args.timeout) if union
-                                                        else (True, "", 0.0, 0.0, ""))
+            passed, first, base_secs, base_cpu, tail = (run_subset(base, union, args.timeout, write_bytecode=True)
+                                                        if union else (True, "", 0.0, 0.0, ""))
+            snapshot = Snapshot(base)
             print(f"baseline of the {len(union)} recorded killers: {'pass' if passed else 'FAIL ' + first} "
                   f"({base_secs:.0f} s, {base_cpu:.1f} CPU-s)", flush=True)
             if not passed:
                 print(tail)
                 return 2
             baselines = Baselines(base, args.timeout)
-            plugin_dir = Path(tmp) / "plugin"
-            plugin_dir.mkdir()
-            (plugin_dir / "castex_mutant_order.py").write_text(ORDER_PLUGIN)
             killers: list[str] = []
             lock = threading.Lock()
             # the mutants are independent copies: run --jobs of them at once (their pytest runs wait on
@@ -646,6 +713,10 @@ def main(argv: list[str] | None = None) -> int:
                     else:
                         print(f"{m.name:<36} {status:<8} {secs:6.1f} s {cpu:5.1f} CPU-s  {first}", flush=True)
                 rows = [f.result() for f in futures]  # table in MUTANTS order
+            changed = snapshot.changed()
+            if changed:  # a run wrote into the unmutated copy (through a mutant's hard link, or a baseline run)
+                print(f"the unmutated copy changed during the runs: {', '.join(changed[:10])}", flush=True)
+                return 2
     finally:
         if SERVER:
             SERVER.pop().close()
