@@ -21,8 +21,12 @@ own copy); ``--subprocess`` runs each as a fresh ``python -m pytest`` instead, a
 (2-core box, heavily loaded by other jobs, load average 5-13; CPU seconds, OMP_NUM_THREADS=1,
 ``pytest -p cpuprof tests/test_mutants.py``): 379 CPU-s before (fresh processes, the four paper-metric
 mutants killed by the 160-render FID/KID test), 223 CPU-s after (fork server; their killer is the
-8-render KID test), 207 CPU-s / 213 s wall with every killer recorded (box nearly quiet by then, load 5 → 1). A killer run still costs ≈ 2.4 CPU-s: castex's own import (castex.config's
-pydantic models ≈ 1 s) and collection, in every copy.
+8-render KID test), 207 CPU-s / 213 s wall with every killer recorded (box nearly quiet by then, load 5 → 1). A killer run
+then still cost ≈ 2.4 CPU-s; ≈ 0.8 of it were pytest's closing full garbage collections over the preloaded heap and
+≈ 0.5 compiling castex and rewriting the test module in every copy: with ``GC_PLUGIN`` (gc.freeze) and the bytecode
+written once (2026-12-24, ``/usr/bin/time python bench/mutants.py --no-write``, load 10-14 both times):
+199 → 112.5 CPU-s (user + sys), the 46 mutants' own runs 169.7 → 86.5 CPU-s (0.7-1.0 for most killers). What is
+left per run is castex's own import (castex.config's pydantic models ≈ 1 s) and collection, in every copy.
 
     python bench/mutants.py                  # all mutants, appends the table to bench/RESULTS.md
     python bench/mutants.py --no-write --only cfg_sign_flipped,uvs_flipped
