@@ -23,12 +23,15 @@ from castex.textures import PBRMaps
 from cli_helpers import castex_cli
 
 # view PSNR in dB on the 20 protocol views, measured by this test on the 2-core AMD EPYC CPU dev machine
-# (deterministic): stage I 42.93 @64 / 30.62 @256 (train light), 30.37 @256 relit; stage II 37.22 @256 train
-# light, 36.80 @256 relit; asserted 3 dB under each (relit stage II also ≥ 30, the bar).
-MEASURED = {"stage_1@64": 42.9, "stage_2@256": 37.2, "stage_2@256 relit": 36.8}
+# (deterministic, 2026-12-24, stage II 20 steps): stage I 43.32 @64 / 30.41 @256 (train light), 30.16 @256 relit;
+# stage II 37.39 @256 train light, 36.97 @256 relit; asserted 3 dB under each (relit stage II also ≥ 30, the
+# issue's bar). Stage II's 256² steps (4 views each) are most of the run: 20 of them (30 before: stage II 37.96 /
+# 37.55; stage I's scores are the same). The contact sheet and the qa stage are not what this test checks (the
+# maps are, and the exported asset's presence): off, as the turntable.
+MEASURED = {"stage_1@64": 43.3, "stage_2@256": 37.4, "stage_2@256 relit": 37.0}
 SETTINGS = ["--preset", "bake", "--texture-size", "512", "--uv", "keep",
-            "--set", "stage_1.steps=80", "--set", "stage_2.steps=30",
-            "--set", "export.turntable=false"]
+            "--set", "stage_1.steps=80", "--set", "stage_2.steps=20",
+            "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "qa.enabled=false"]
 
 
 def test_bake_recovers_spots_texture_on_protocol_views_relit(spot_obj, sky_hdr, tmp_path):
@@ -60,7 +63,7 @@ def test_bake_recovers_spots_texture_on_protocol_views_relit(spot_obj, sky_hdr, 
     assert scores["stage_1@64"].view_psnr >= MEASURED["stage_1@64"] - 3.0, scores
     assert scores["stage_2@256"].view_psnr >= MEASURED["stage_2@256"] - 3.0, scores
     assert s2.view_psnr >= max(30.0, MEASURED["stage_2@256 relit"] - 3.0), scores
-    assert s2.view_psnr > s1.view_psnr + 3.4, scores  # stage II adds the detail 64² cannot hold (measured +6.4)
+    assert s2.view_psnr > s1.view_psnr + 3.8, scores  # stage II adds the detail 64² cannot hold (measured +6.81)
     assert s2.visible_texture_psnr > s1.visible_texture_psnr, scores
 
 
