@@ -327,8 +327,8 @@ def copy_tree(dest: Path) -> Path:
 
 
 def link_tree(base: Path, dest: Path) -> Path:
-    """A mutant's copy of ``base``: the same folders, each file a hard link to base's (measured: copying the
-    ~9 MB tree with its bytecode per mutant cost ≈ 0.1 CPU-s more than linking it). Safe because nothing writes
+    """A mutant's copy of ``base``: the same folders, each file a hard link to base's (measured, load ~13: copying a
+    13 MB, 493-file copy of the tree with its bytecode took 0.080 CPU-s, linking it 0.012). Safe because nothing writes
     into a copy's files: ``apply`` replaces the mutated file by a new one (a fresh inode), the pytest runs write no
     bytecode (PYTHONDONTWRITEBYTECODE) and no cache (-p no:cacheprovider), and ``Snapshot`` checks at the end that
     no file of base changed (a write through a link would show there)."""
