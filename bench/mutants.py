@@ -22,8 +22,9 @@ own copy); ``--subprocess`` runs each as a fresh ``python -m pytest`` instead, a
 ``pytest -p cpuprof tests/test_mutants.py``): 379 CPU-s before (fresh processes, the four paper-metric
 mutants killed by the 160-render FID/KID test), 223 CPU-s after (fork server; their killer is the
 8-render KID test), 207 CPU-s / 213 s wall with every killer recorded (box nearly quiet by then, load 5 → 1). A killer run
-then still cost ≈ 2.4 CPU-s; ≈ 0.8 of it were pytest's closing full garbage collections over the preloaded heap and
-≈ 0.5 compiling castex and rewriting the test module in every copy: with ``GC_PLUGIN`` (gc.freeze) and the bytecode
+then still cost ≈ 2.4 CPU-s; ≈ 0.9 of it were pytest's closing full garbage collections over the preloaded heap, and
+each copy compiled the castex modules it imports and rewrote its test module (compiling all of castex and tests/:
+0.55 CPU-s): with ``GC_PLUGIN`` (gc.freeze) and the bytecode
 written once (2026-12-24, ``/usr/bin/time python bench/mutants.py --no-write``, load 10-14 both times):
 199 → 112.5 CPU-s (user + sys), the 46 mutants' own runs 169.7 → 86.5 CPU-s (0.7-1.0 for most killers). What is
 left per run is castex's own import (castex.config's pydantic models ≈ 1 s) and collection, in every copy.
