@@ -220,6 +220,16 @@ def pytest_collection_modifyitems(config, items) -> None:
     items.sort(key=lambda item: order[id(item)])
 
 
+def pytest_collection_finish(session) -> None:
+    """Freeze what collection built (the test modules, torch, Prefect, ... : most of a worker's heap) out of the
+    cyclic collector's full passes, as castex's CLI does after its imports (castex/startup_gc.py): every later
+    full collection walked it again. CASTEX_TEST_GC_FREEZE=0 leaves the collector as it is, e.g. to compare."""
+    if os.environ.get("CASTEX_TEST_GC_FREEZE", "1") != "0":
+        import gc
+
+        gc.freeze()
+
+
 def _skip_reason(report) -> str:
     longrepr = report.longrepr
     reason = longrepr[2] if isinstance(longrepr, tuple) and len(longrepr) == 3 else str(longrepr)
