@@ -11,15 +11,38 @@ is exercised by the tests that ask for ``cli_env(embedded=True)`` or build their
   (Ctrl-C, no server left behind), test_embedded_exit.py, test_prefect_settings_cli.py, test_prefect_env.py,
   test_prefect_dask.py::test_dask_address_with_a_real_scheduler_and_two_workers (one embedded home, no
   database per run folder), test_doctor.py::test_cli_doctor_json (doctor's embedded-mode line).
+
+A run to completion (:func:`castex_cli`, :func:`run_cli`) is a child forked from ONE fork server per pytest
+process (bench/forkserver.py): the server imported torch, numpy, scipy, trimesh, pydantic, typer, ... once, so a
+child skips that fixed cost (several CPU-s) and imports only castex, Prefect and what they need, from its own
+sys.path; it gets the caller's environment (replaced wholesale), cwd, stdin/stdout/stderr and exit status as
+``python -m castex.cli ARGS`` would (tests/test_forkserver.py checks fork against exec). The server is started
+on first use, a direct child of this process (its CPU and its children's count in ours once it is reaped, at
+exit); :data:`FORK_CPU` sums the children's CPU seconds meanwhile (the cpuprof plugin adds it). A real exec is
+kept where the process itself is the point (refusal before torch and within 2 s, imports, signals, Popen) and
+for an environment whose interpreter-start variables differ from the server's (forkserver.STARTUP_PREFIXES).
+``CASTEX_TEST_FORK=0`` makes every run here a real exec (``python -m castex.cli``), e.g. to compare.
 """
 
 from __future__ import annotations
 
+import atexit
+import importlib.util
 import os
 import subprocess
 import sys
+import threading
+from pathlib import Path
 
 from prefect_helpers import cli_server
+
+_spec = importlib.util.spec_from_file_location("forkserver", Path(__file__).resolve().parents[1] / "bench" / "forkserver.py")
+forkserver = sys.modules.setdefault("forkserver", importlib.util.module_from_spec(_spec))
+if not hasattr(forkserver, "ForkServer"):
+    _spec.loader.exec_module(forkserver)
+_SERVER: list = []  # this process's fork server, started on first use
+_LOCK = threading.Lock()
+FORK_CPU = [0.0]  # CPU seconds of the forked runs so far (the server's children: not in our RUSAGE_CHILDREN yet)
 
 
 def cli_env(embedded: bool = False) -> dict[str, str]:
@@ -35,6 +58,36 @@ def cli_env(embedded: bool = False) -> dict[str, str]:
 
 
 def castex_cli(*args: str, timeout: float = 900, embedded: bool = False) -> subprocess.CompletedProcess:
-    """``castex ARGS...`` in a fresh process; returns the completed process (stdout/stderr captured)."""
-    return subprocess.run([sys.executable, "-m", "castex.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=cli_env(embedded))
+    """``castex ARGS...`` run to completion (forked, see the module docstring); returns the completed process
+    (stdout/stderr captured) as ``subprocess.run([sys.executable, "-m", "castex.cli", ...])`` would."""
+    return run_cli(list(args), env=cli_env(embedded), timeout=timeout)
+
+
+def fork_server():
+    """This process's fork server (bench/forkserver.py), started on first use (a dead one is replaced)."""
+    with _LOCK:
+        if not _SERVER or _SERVER[0].proc.poll() is not None:
+            _SERVER[:] = [forkserver.ForkServer()]
+            atexit.register(_SERVER[0].close)
+        return _SERVER[0]
+
+
+def run_cli(args: list[str], *, env: dict[str, str] | None = None, cwd: str | os.PathLike | None = None,
+            timeout: float | None = None, text: bool = True, input: str | bytes | None = None,
+            module: str = "castex.cli") -> subprocess.CompletedProcess:
+    """``subprocess.run([sys.executable, "-m", MODULE, *args], capture_output=True, text=text, env=env,
+    cwd=cwd, timeout=timeout, input=input)``: the same CompletedProcess / TimeoutExpired, from a forked child
+    unless ``CASTEX_TEST_FORK=0`` or ``env`` changes what only a fresh interpreter reads."""
+    env = dict(os.environ if env is None else env)
+    cwd = None if cwd is None else os.fspath(cwd)
+    if os.environ.get("CASTEX_TEST_FORK", "1") != "0" and sys.platform.startswith("linux"):
+        server = fork_server()
+        if server.can_run(env):
+            before = server.cpu_s
+            try:
+                return forkserver.run_completed(server, module, args, env=env, cwd=cwd, timeout=timeout, text=text,
+                                                input=input)
+            finally:
+                FORK_CPU[0] += server.cpu_s - before
+    return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=text, env=env, cwd=cwd,
+                          timeout=timeout, input=input)

@@ -1,0 +1,458 @@
+"""A fork server: one interpreter imports the heavy third-party libraries once, then forks a child per run,
+and the child becomes ``python -m MODULE ARGS`` with the caller's environment, cwd, stdin/stdout/stderr.
+
+Why: every ``python -m castex.cli ...`` the tests start pays interpreter start plus importing torch, numpy,
+scipy, trimesh, PIL, pydantic, typer, ... (several CPU-s) before any work; the suite starts well over 100.
+A forked child finds those modules already imported; everything else (castex, castex_flows, flows, Prefect,
+the tests) it imports itself, from its own sys.path, exactly as a fresh interpreter would.
+
+What a child gets, and how it matches ``python -m MODULE ARGS`` (tests/test_forkserver.py checks the ones a
+test can tell apart):
+- stdin/stdout/stderr: the caller's fds, passed over a unix socket (SCM_RIGHTS) and dup2'd onto 0/1/2;
+- cwd, umask, ``os.environ`` replaced wholesale (libc's environment too: ``os.environ`` calls putenv);
+- ``sys.path`` = [cwd, PYTHONPATH entries made absolute, the interpreter's own path], as ``python -m`` builds
+  it; ``sys.argv`` / ``sys.orig_argv``; the module run by ``runpy._run_module_as_main``, the function
+  ``python -m`` itself calls (so ``sys.modules["__main__"]`` is the module, and a traceback starts at
+  ``<frozen runpy>`` as it does with exec);
+- the exit status: SystemExit codes as the interpreter maps them, an uncaught exception's traceback on
+  stderr (through ``sys.excepthook``) and status 1, a signal's death as ``-N``; then the interpreter's normal
+  finalisation (atexit handlers, flushing), since the child returns to the top like a fresh one;
+- a state that import-time code captured from the server's cwd or environment is reset where it exists
+  (rich's ``_IMPORT_CWD``, multiprocessing's ``ORIGINAL_DIR``), numpy's legacy global RNG reseeded from the
+  OS as a fresh import would; the server's SIGCHLD/SIGTERM handlers and wakeup fd are undone;
+- a parent-death signal (SIGKILL) if the server dies, and a process group of its own, so that a timeout
+  (the caller's) kills the child's process group and every descendant (found through /proc; an embedded
+  Prefect server in its own session included), as ``subprocess.run``'s timeout kills the child.
+
+What is NOT per child, so the client runs a real exec instead (``ForkServer.can_run``): whatever the
+interpreter, the dynamic loader, libgomp/OpenBLAS or the preloaded modules read from the environment when
+they start or import (``STARTUP_PREFIXES``: PYTHON* but PYTHONPATH, OMP_*, LD_*, TORCH*, LANG/LC_*, TQDM_*,
+FSSPEC_*, ...; found by importing each PRELOAD module under a recording ``os.environ``): a child whose
+environment differs from the server's there would not see its own values. The hash seed is the server's.
+
+The server refuses to fork (each request, not only at start) while it has more than one thread (a child
+would inherit locks held by threads that do not exist in it) or once it has imported one of REFUSED
+(castex or the tests: a child would run the server's copies, not its own; Prefect: it reads its settings
+from the environment when imported, prefect.context's root settings context).
+
+    python bench/forkserver.py serve SOCKET PARENT_PID PRELOAD,...   # ForkServer starts it
+
+The server is a direct child of the client's process, dies with it (PR_SET_PDEATHSIG, and stdin's EOF when
+the client closes it), reaps its children (and, as a child subreaper, their orphans) and reports each run's
+rusage (os.wait4: the child and its waited-for descendants) so the client can count the CPU time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+# Third-party modules a `castex` CLI process imports that were checked to read nothing at import that a child
+# needs different (environment: only the STARTUP_PREFIXES names; cwd: rich and multiprocessing, reset in the
+# child) and to start no thread (one thread after importing each, /proc/self/task).
+CLI_PRELOAD = ("numpy", "numpy.random", "scipy.linalg", "scipy.ndimage", "scipy.spatial", "scipy.sparse",
+               "scipy.optimize", "torch", "PIL.Image", "trimesh", "embreex", "xatlas", "OpenImageIO", "imageio",
+               "pydantic", "pydantic_core", "pydantic_settings", "yaml", "click", "typer", "typer.main", "rich",
+               "rich.console", "httpx", "anyio", "certifi", "griffe", "jinja2", "fsspec", "pathspec", "jsonschema",
+               "referencing", "coolname", "pendulum", "websockets", "dotenv", "opentelemetry.trace", "h2",
+               "prometheus_client", "dateutil", "cloudpickle", "sqlalchemy", "fastapi", "starlette", "uvicorn",
+               "trio", "attr", "tqdm", "pygments")
+REFUSED = ("castex", "castex_flows", "flows", "tests", "conftest", "cli_helpers", "prefect_helpers", "prefect")
+# environment names read at interpreter start / by the loader / by libgomp, OpenBLAS, MKL / by a preloaded
+# module at import (tests/test_forkserver.py has the recording check): a child must have the server's values
+STARTUP_PREFIXES = ("PYTHON", "OMP_", "GOMP_", "KMP_", "MKL_", "OPENBLAS", "BLIS_", "NPY_", "NUMPY_", "SCIPY_",
+                    "PILLOW_", "TORCH", "PYTORCH", "FX_", "KINETO", "COMPILE_STROBELIGHT", "LD_", "MALLOC_",
+                    "GLIBC_TUNABLES", "LANG", "LC_", "TYPER_", "_TYPER", "NETWORKX", "_NETWORKX", "GRIFFE_",
+                    "COOLNAME_", "PENDULUM_", "PYDANTIC_", "OTEL_", "PROMETHEUS", "prometheus_multiproc_dir",
+                    "FSSPEC_", "IMAGEIO_", "OpenImageIO", "OPENIMAGEIO", "TQDM_", "SOURCE_DATE_EPOCH")
+PER_CHILD = ("PYTHONPATH",)  # rebuilt in each child (sys.path)
+PR_SET_PDEATHSIG, PR_SET_CHILD_SUBREAPER = 1, 36
+
+
+def startup_signature(env: dict[str, str]) -> tuple:
+    """The part of ``env`` that only a fresh interpreter would read (see the module docstring)."""
+    return tuple(sorted((k, v) for k, v in env.items() if k.startswith(STARTUP_PREFIXES) and k not in PER_CHILD))
+
+
+def _prctl(option: int, value: int) -> None:
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(option, value)
+
+
+# --- the server ------------------------------------------------------------------------------------------
+
+def _descendants(pid: int) -> list[int]:
+    """Every live descendant of ``pid`` (any session or process group), from /proc's parent links."""
+    children: dict[int, list[int]] = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat", "rb") as fh:
+                    ppid = int(fh.read().rsplit(b")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):  # it ended meanwhile
+                continue
+            children.setdefault(ppid, []).append(int(name))
+    found, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), ()):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def _kill_tree(pid: int) -> None:
+    """SIGKILL ``pid``'s descendants, its process group and ``pid`` (a timeout: nothing of the run survives)."""
+    for p in [*_descendants(pid), pid]:
+        try:
+            os.kill(p, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    try:
+        os.killpg(pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):  # the group is gone (or was never made)
+        pass
+
+
+def refusal() -> str | None:
+    """Why this process must not fork a child now (None: it may)."""
+    threads = len(os.listdir("/proc/self/task"))
+    if threads != 1:
+        return f"fork server: {threads} threads; a child would inherit locks held by threads it does not have"
+    leaked = sorted(m for m in sys.modules if m.split(".")[0] in REFUSED)
+    if leaked:
+        return f"fork server: it imported {', '.join(leaked[:5])}; a child would run these, not its own"
+    return None
+
+
+def _serve(path: str, parent: int, preload: list[str]):
+    """The server loop. Returns None when the client is gone, or, in a forked child, ``(request, fds)``."""
+    _prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != parent:  # the client died before the line above took effect
+        return None
+    _prctl(PR_SET_CHILD_SUBREAPER, 1)  # a child's orphans come back to us: reaped, killable, counted
+    loaded = []
+    for name in preload:
+        try:
+            __import__(name)
+            loaded.append(name)
+        except Exception as exc:  # noqa: BLE001 - a child that needs it imports it itself and reports the error
+            print(f"fork server: preloading {name} failed: {exc}", file=sys.stderr, flush=True)
+    base_path = sys.path[1:]  # without this script's folder; the server's PYTHONPATH entries taken out below
+    own = _pythonpath(os.environ.get("PYTHONPATH", ""), os.getcwd())
+    base_path = [p for p in base_path if p not in own]
+    wake_r, wake_w = os.pipe()
+    for fd in (wake_r, wake_w):
+        os.set_blocking(fd, False)
+    stopping = []
+    signal.set_wakeup_fd(wake_w)
+    signal.signal(signal.SIGCHLD, lambda *_: None)
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    listener.bind(path)
+    listener.listen(64)
+    sys.stdout.write(json.dumps({"ready": loaded, "pid": os.getpid()}) + "\n")
+    sys.stdout.flush()
+    conns: dict[int, list] = {}  # fd → [socket, child pid or None]
+    by_pid: dict[int, socket.socket] = {}
+    own_fds = [listener, wake_r, wake_w]
+    while True:
+        if stopping:
+            break
+        ready, _, _ = select.select([0, listener, wake_r, *conns], [], [])
+        if 0 in ready and not os.read(0, 4096):  # the client closed its end: it is stopping (or gone)
+            break
+        if wake_r in ready:
+            try:
+                while os.read(wake_r, 4096):
+                    pass
+            except BlockingIOError:
+                pass
+        if listener in ready:
+            conn, _ = listener.accept()
+            conns[conn.fileno()] = [conn, None]
+        for fd in [f for f in ready if f in conns]:
+            conn, pid = conns[fd]
+            try:
+                msg, fds, _, _ = socket.recv_fds(conn, 1 << 22, 3)
+            except OSError:
+                msg, fds = b"", []
+            if pid is not None:  # b"kill" (the caller's timeout) or b"" (the caller is gone)
+                _kill_tree(pid)
+                if not msg:
+                    del conns[fd]
+                    by_pid[pid] = None
+                    conn.close()
+                continue
+            if not msg:
+                del conns[fd]
+                conn.close()
+                continue
+            why = refusal()
+            if why is not None or len(fds) != 3:
+                for f in fds:
+                    os.close(f)
+                conn.send(json.dumps({"error": why or "fork server: a request needs 3 fds"}).encode())
+                del conns[fd]
+                conn.close()
+                continue
+            req = json.loads(msg)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            pid = os.fork()
+            if pid == 0:
+                signal.set_wakeup_fd(-1)
+                for s in (signal.SIGCHLD, signal.SIGTERM):
+                    signal.signal(s, signal.SIG_DFL)
+                for c, _ in conns.values():
+                    c.close()
+                for obj in own_fds:
+                    obj.close() if isinstance(obj, socket.socket) else os.close(obj)
+                req["base_path"] = base_path
+                return req, fds
+            for f in fds:
+                os.close(f)
+            conns[fd][1] = pid
+            by_pid[pid] = conn
+            conn.send(json.dumps({"pid": pid}).encode())
+        while True:  # reap every child that ended (and orphans of theirs: we are their subreaper)
+            try:
+                pid, status, usage = os.wait4(-1, os.WNOHANG)
+            except ChildProcessError:
+                break
+            if pid == 0:
+                break
+            conn = by_pid.pop(pid, None)
+            if conn is None:
+                continue
+            try:
+                conn.send(json.dumps({"rc": os.waitstatus_to_exitcode(status),
+                                      "cpu": usage.ru_utime + usage.ru_stime}).encode())
+            except OSError:
+                pass
+            conns.pop(conn.fileno(), None)
+            conn.close()
+    for pid in list(by_pid):  # stopping: nothing a run started outlives the server
+        _kill_tree(pid)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            if os.wait4(-1, os.WNOHANG)[0] == 0:
+                time.sleep(0.05)
+        except ChildProcessError:
+            break
+    return None
+
+
+def _pythonpath(value: str, cwd: str) -> list[str]:
+    """PYTHONPATH's entries as sys.path holds them (site makes them absolute: an empty one is the cwd)."""
+    return [os.path.abspath(os.path.join(cwd, p)) for p in value.split(os.pathsep)] if value else []
+
+
+def _child(req: dict, fds: list[int]) -> None:
+    """In the forked child: become ``python -m MODULE ARGS`` (see the module docstring); never returns."""
+    _prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    os.setpgid(0, 0)
+    for i, fd in enumerate(fds):
+        os.dup2(fd, i)  # dup2 clears close-on-exec: the run's own subprocesses inherit 0/1/2, as with exec
+    for fd in fds:
+        if fd > 2:
+            os.close(fd)
+    os.chdir(req["cwd"])
+    os.umask(req["umask"])
+    os.environ.clear()
+    os.environ.update(req["env"])
+    cwd = os.getcwd()
+    entries = []
+    for p in _pythonpath(req["env"].get("PYTHONPATH", ""), cwd) + req["base_path"]:
+        if p not in entries:
+            entries.append(p)
+    sys.path[:] = ([] if sys.flags.safe_path else [cwd]) + entries
+    module, args = req["module"], req["args"]
+    sys.argv = ["-m", *args]  # runpy puts the module's file in argv[0], as for `python -m`
+    sys.orig_argv = [sys.executable, "-m", module, *args]
+    if "rich" in sys.modules:
+        sys.modules["rich"]._IMPORT_CWD = os.path.abspath(cwd)
+    if "multiprocessing.process" in sys.modules:
+        sys.modules["multiprocessing.process"].ORIGINAL_DIR = os.path.abspath(cwd)
+    if "numpy.random" in sys.modules:
+        sys.modules["numpy.random"].seed()  # fresh OS entropy, as importing numpy in a new process gives
+    if sys.stdout is not None and os.isatty(1):  # the server's stdout is a pipe; a fresh one on a terminal
+        sys.stdout.reconfigure(line_buffering=True)  # is line-buffered
+    import runpy
+
+    try:
+        runpy._run_module_as_main(module)  # what `python -m` calls
+    except SystemExit:
+        raise
+    except KeyboardInterrupt:
+        raise  # the interpreter ends by SIGINT, as after an uncaught Ctrl-C
+    except BaseException as exc:  # noqa: BLE001 - the interpreter's own handling, without this frame
+        tb = exc.__traceback__.tb_next if exc.__traceback__ is not None else None
+        sys.last_type, sys.last_value, sys.last_traceback = type(exc), exc, tb
+        sys.excepthook(type(exc), exc, tb)
+        raise SystemExit(1) from None
+    raise SystemExit(0)
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) == 4 and argv[0] == "serve":
+        got = _serve(argv[1], int(argv[2]), [m for m in argv[3].split(",") if m])
+        if got is None:
+            return 0
+        _child(*got)
+    print("usage: forkserver.py serve SOCKET PARENT_PID PRELOAD,...", file=sys.stderr)
+    return 2
+
+
+# --- the client ------------------------------------------------------------------------------------------
+
+class ForkRefused(RuntimeError):
+    """The server would not fork (it has threads, or imported a module it must not have)."""
+
+
+class ForkServer:
+    """The client: starts the server (a direct child of this process), runs modules in forked children.
+
+    ``run`` is thread-safe (one connection per run). ``cpu_s`` sums the children's rusage (the server reports
+    it: they are its children, not ours, until it exits and we reap it)."""
+
+    def __init__(self, preload: tuple[str, ...] = CLI_PRELOAD, env: dict[str, str] | None = None,
+                 start_timeout: float = 600):
+        self.env = dict(os.environ if env is None else env)
+        self.signature = startup_signature(self.env)
+        self.dir = tempfile.mkdtemp(prefix="castex-forkserver-")
+        self.path = os.path.join(self.dir, "sock")
+        self.log = os.path.join(self.dir, "server.log")
+        self.cpu_s, self.runs = 0.0, 0
+        self.lock = threading.Lock()
+        with open(self.log, "ab") as log:
+            self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "serve", self.path,
+                                          str(os.getpid()), ",".join(preload)], env=self.env, cwd=self.dir,
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log)
+        ready, _, _ = select.select([self.proc.stdout], [], [], start_timeout)
+        line = self.proc.stdout.readline() if ready else b""
+        if not line:
+            self.close()
+            raise RuntimeError(f"the fork server did not start: {open(self.log, errors='replace').read()[-3000:]}")
+        self.preloaded = json.loads(line)["ready"]
+
+    def can_run(self, env: dict[str, str]) -> bool:
+        """Whether a child with ``env`` would be what a fresh interpreter is (same startup-read variables)."""
+        return self.proc.poll() is None and startup_signature(env) == self.signature
+
+    def run(self, module: str, args: list[str], *, env: dict[str, str], cwd: str | None = None,
+            fds: tuple[int, int, int] = (0, 1, 2), timeout: float | None = None) -> tuple[int, float, bool]:
+        """``python -m MODULE ARGS`` in a forked child with stdin/stdout/stderr = ``fds``; returns
+        ``(returncode, cpu_s, timed_out)``. Past ``timeout`` s the child and its descendants are killed
+        (``returncode`` then -9). Raises ForkRefused when the server will not fork."""
+        req = json.dumps({"module": module, "args": list(args), "env": dict(env), "cwd": cwd or os.getcwd(),
+                          "umask": _umask()}).encode()
+        with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as sock:
+            sock.connect(self.path)
+            socket.send_fds(sock, [req], list(fds))
+            first = sock.recv(1 << 16)
+            if not first:
+                raise RuntimeError(f"the fork server went away (log {self.log})")
+            msg = json.loads(first)
+            if "error" in msg:
+                raise ForkRefused(msg["error"])
+            timed_out = False
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while True:
+                wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+                ready, _, _ = select.select([sock], [], [], wait)
+                if ready:
+                    break
+                timed_out = True
+                deadline = None
+                sock.send(b"kill")
+            last = sock.recv(1 << 16)
+        if not last:
+            raise RuntimeError(f"the fork server went away during a run (log {self.log})")
+        done = json.loads(last)
+        with self.lock:
+            self.cpu_s += done["cpu"]
+            self.runs += 1
+        return done["rc"], done["cpu"], timed_out
+
+    def close(self) -> int:
+        """Stop the server (its stdin's EOF) and reap it: its CPU time (and its children's) becomes ours."""
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            self.proc.stdin.close()
+        try:
+            rc = self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait()
+        self.proc.stdout.close()
+        for name in (self.path, self.log):
+            try:
+                os.unlink(name)
+            except OSError:
+                pass
+        try:
+            os.rmdir(self.dir)
+        except OSError:
+            pass
+        return rc
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def run_completed(server: ForkServer, module: str, args: list[str], *, env: dict[str, str],
+                  cwd: str | None = None, timeout: float | None = None, text: bool = True,
+                  input: str | bytes | None = None) -> subprocess.CompletedProcess:
+    """``subprocess.run([sys.executable, "-m", MODULE, *ARGS], capture_output=True, text=text, env=env,
+    cwd=cwd, timeout=timeout, input=input)``, run in a forked child: the same CompletedProcess (args,
+    returncode, stdout, stderr), or the same TimeoutExpired (with what was captured) after killing it."""
+    import locale
+
+    cmd = [sys.executable, "-m", module, *args]
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err, tempfile.TemporaryFile() as inp:
+        if input is not None:
+            inp.write(input.encode(locale.getpreferredencoding(False)) if isinstance(input, str) else input)
+            inp.flush()
+            inp.seek(0)
+            stdin = inp.fileno()
+        else:
+            stdin = 0 if _valid_fd(0) else os.open(os.devnull, os.O_RDONLY)
+        try:
+            rc, _, timed_out = server.run(module, args, env=env, cwd=cwd, fds=(stdin, out.fileno(), err.fileno()),
+                                          timeout=timeout)
+        finally:
+            if stdin not in (0, inp.fileno()):
+                os.close(stdin)
+        out.seek(0)
+        err.seek(0)
+        stdout, stderr = out.read(), err.read()
+    if text:  # what Popen's text mode gives: the locale's encoding, universal newlines
+        enc = locale.getpreferredencoding(False)
+        stdout, stderr = (b.decode(enc).replace("\r\n", "\n").replace("\r", "\n") for b in (stdout, stderr))
+    if timed_out:
+        raise subprocess.TimeoutExpired(cmd, timeout, output=stdout, stderr=stderr)
+    return subprocess.CompletedProcess(cmd, rc, stdout, stderr)
+
+
+def _valid_fd(fd: int) -> bool:
+    try:
+        os.fstat(fd)
+        return True
+    except OSError:
+        return False
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
