@@ -67,7 +67,9 @@ CLI_PRELOAD = ("numpy", "numpy.random", "scipy.linalg", "scipy.ndimage", "scipy.
                "trio", "attr", "tqdm", "pygments")
 REFUSED = ("castex", "castex_flows", "flows", "tests", "conftest", "cli_helpers", "prefect_helpers", "prefect")
 # environment names read at interpreter start / by the loader / by libgomp, OpenBLAS, MKL / by a preloaded
-# module at import (tests/test_forkserver.py has the recording check): a child must have the server's values
+# module at import (checked 2026-12-24 by importing CLI_PRELOAD under a recording os.environ: every name read
+# matches one of these, except HOME/PYTHONUSERBASE/_PYTHON_* that sysconfig reads for the user site, which does
+# not exist here, and the whole environment that tqdm scans for TQDM_*): a child must have the server's values
 STARTUP_PREFIXES = ("PYTHON", "OMP_", "GOMP_", "KMP_", "MKL_", "OPENBLAS", "BLIS_", "NPY_", "NUMPY_", "SCIPY_",
                     "PILLOW_", "TORCH", "PYTORCH", "FX_", "KINETO", "COMPILE_STROBELIGHT", "LD_", "MALLOC_",
                     "GLIBC_TUNABLES", "LANG", "LC_", "TYPER_", "_TYPER", "NETWORKX", "_NETWORKX", "GRIFFE_",
@@ -297,6 +299,7 @@ def _child(req: dict, fds: list[int]) -> None:
         raise  # the interpreter ends by SIGINT, as after an uncaught Ctrl-C
     except BaseException as exc:  # noqa: BLE001 - the interpreter's own handling, without this frame
         tb = exc.__traceback__.tb_next if exc.__traceback__ is not None else None
+        exc.__traceback__ = tb  # the default hook prints the exception's own traceback, not its argument
         sys.last_type, sys.last_value, sys.last_traceback = type(exc), exc, tb
         sys.excepthook(type(exc), exc, tb)
         raise SystemExit(1) from None
