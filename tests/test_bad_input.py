@@ -38,7 +38,7 @@ import castex.validate  # noqa: F401
 import OpenImageIO  # noqa: F401
 from castex.cli import app
 from castex.device import no_gpu_device_node
-from cli_helpers import cli_env
+from cli_helpers import cli_env, run_cli
 
 runner = CliRunner()
 
@@ -902,7 +902,7 @@ def test_sigint_lock_resume_and_a_long_prompt(tmp_path, spot_obj, tiny_cache):
         time.sleep(0.2)
     # a second run into the same folder: refused at once, before Prefect starts
     started = time.perf_counter()
-    second = subprocess.run(args, env=env, capture_output=True, text=True, timeout=120)
+    second = run_cli(args[3:], env=env, timeout=120)
     assert second.returncode == 2 and f"another castex run (pid {first.pid}) is using" in second.stderr, second.stderr
     assert time.perf_counter() - started < 60  # interpreter + torch import + mesh check under load; no pipeline ran
     ckpts = out / "stage_1" / "checkpoints"
@@ -923,7 +923,7 @@ def test_sigint_lock_resume_and_a_long_prompt(tmp_path, spot_obj, tiny_cache):
     time.sleep(1.0)
     assert _alive(children) == [], "a server process outlived castex"
     done_before = max(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.json"))
-    rerun = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1500)
+    rerun = run_cli(args[3:], env=env, timeout=1500)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     report = json.loads((out / "stage_1" / "stage_1.json").read_text())
     assert report["resumed_from_step"] is not None and report["resumed_from_step"] >= done_before
@@ -996,7 +996,7 @@ def test_real_batch_fifo_row_and_ctrl_c(tmp_path, tiny_cache):
     assert all(i in index for i in rows)
     done_before = max(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.json"))
 
-    rerun = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1500)
+    rerun = run_cli(args[3:], env=env, timeout=1500)
     assert rerun.returncode == 1, rerun.stderr[-3000:]  # the FIFO row still fails: the library says so
     rows = {r["id"]: r for r in json.loads((out / "library.json").read_text())["assets"]}
     assert {i: r["status"] for i, r in rows.items()} == {"fifo": "failed", "done": "ok", "long": "ok", "later": "ok"}

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,8 +43,7 @@ def test_castex_accepts_the_overrides_the_addon_writes(runner, tmp_path):
     argv = [sys.executable, "-m", "castex.cli", "config", "show", "--preset", "smoke"]
     for v in s.set_overrides():
         argv += ["--set", v]
-    out = subprocess.run(argv, capture_output=True, text=True, cwd=REPO, timeout=120,
-                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    out = run_cli(argv[3:], cwd=REPO, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert out.returncode == 0, out.stderr
     import yaml
 
@@ -116,8 +115,7 @@ def test_find_castex(runner, tmp_path, monkeypatch):
 def test_config_presets_lists_the_registry():
     from castex.config import available_presets
 
-    out = subprocess.run([sys.executable, "-m", "castex.cli", "config", "presets"], capture_output=True, text=True,
-                         cwd=REPO, timeout=60, env={**os.environ, "PYTHONPATH": str(REPO)})
+    out = run_cli(["config", "presets"], cwd=REPO, timeout=60, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert out.returncode == 0 and out.stdout.split() == available_presets()
     assert "smoke" in out.stdout.split()
 

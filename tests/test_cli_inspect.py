@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 from typer.testing import CliRunner
 
 from castex.cli import app
+from cli_helpers import run_cli
 
 runner = CliRunner()
 
@@ -57,8 +56,7 @@ def test_inspect_bad_input_is_a_clean_error(tmp_path):
 
 
 def test_console_script(spot_obj):
-    proc = subprocess.run([sys.executable, "-m", "castex.cli", "inspect", str(spot_obj), "--json"],
-                          capture_output=True, text=True, timeout=300)
+    proc = run_cli(["inspect", str(spot_obj), "--json"], timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["faces"] == 5856
 
@@ -72,16 +70,12 @@ def test_warnings_are_empty_for_clean_assets(name, spot_obj, bob_obj):
 def test_entry_point_exits_without_nanobind_leak_lines():
     """`python -m castex.cli` (what `make demo` runs) leaves through castex.cli.main: after OpenImageIO has read
     spot's texture, stderr holds no `nanobind: leaked` report (43 lines before the fix), and exit codes survive."""
-    import subprocess
-    import sys
     from pathlib import Path
 
     repo = Path(__file__).resolve().parents[1]
-    ok = subprocess.run([sys.executable, "-m", "castex.cli", "inspect", "examples/spot/spot.obj"], cwd=repo,
-                        capture_output=True, text=True, timeout=120)
+    ok = run_cli(["inspect", "examples/spot/spot.obj"], cwd=repo, timeout=120)
     assert ok.returncode == 0, ok.stderr
     assert "spot_texture.png" in ok.stdout or "texture" in ok.stdout
     assert "nanobind" not in ok.stderr and "leaked" not in ok.stderr, ok.stderr[:500]
-    bad = subprocess.run([sys.executable, "-m", "castex.cli", "inspect", "no_such_mesh.obj"], cwd=repo,
-                         capture_output=True, text=True, timeout=120)
+    bad = run_cli(["inspect", "no_such_mesh.obj"], cwd=repo, timeout=120)
     assert bad.returncode == 2 and bad.stderr.startswith("error: no_such_mesh.obj"), (bad.returncode, bad.stderr)

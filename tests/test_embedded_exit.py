@@ -10,10 +10,9 @@ Prefect's queues drained (castex_flows.server).
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 
 from prefect_helpers import REPO
+from cli_helpers import run_cli
 
 
 def test_a_failed_batch_on_the_embedded_server_ends_without_log_errors(tmp_path):
@@ -22,8 +21,8 @@ def test_a_failed_batch_on_the_embedded_server_ends_without_log_errors(tmp_path)
     manifest.write_text("id,mesh,prompt\nbroken,broken.obj,a broken thing\n")
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_PROFILE")}
     env.update(CASTEX_PREFECT_HOME=str(tmp_path / "embedded"), PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(tmp_path / "lib"),
-                           "--preset", "smoke"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200)
+    proc = run_cli(["batch", str(manifest), "-o", str(tmp_path / "lib"), "--preset", "smoke"], cwd=tmp_path, env=env,
+                   timeout=1200)
     text = proc.stdout + proc.stderr
     assert proc.returncode == 1, text[-3000:]
     assert (tmp_path / "embedded" / "server.log").exists(), "the run did not use the embedded server"

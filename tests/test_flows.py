@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import castex_cli, cli_env
+from cli_helpers import castex_cli, cli_env, run_cli
 from prefect_helpers import MINI
 from report_checks import check_manifest_typed, open_in_chromium, page_images
 
@@ -357,8 +357,7 @@ MATERIAL = ["--preset", "smoke", "--set", "stage_1.impl=material", "--set", "sta
 
 def _cli(*args: str, extra_env: dict | None = None) -> subprocess.CompletedProcess:
     env = {**cli_env(), **(extra_env or {})}
-    return subprocess.run([sys.executable, "-m", "castex.cli", *args], capture_output=True, text=True,
-                          timeout=900, env=env)
+    return run_cli(list(args), timeout=900, env=env)
 
 
 def _random_png(path: Path, seed: int, size: int = 64) -> np.ndarray:

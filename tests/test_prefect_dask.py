@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from cli_helpers import cli_env
+from cli_helpers import cli_env, run_cli
 from prefect_helpers import MINI, free_port, start, stop
 
 
@@ -95,9 +95,8 @@ def test_resident_models_load_once_and_evict_least_recently_used():
 
 def _library(out: Path, manifest: Path, *extra: str, env: dict | None = None) -> subprocess.CompletedProcess:
     args = [a for v in MINI for a in ("--set", v)]
-    return subprocess.run([sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(out),
-                           "--preset", "smoke", *args, *extra], capture_output=True, text=True, timeout=1500,
-                          env=env or cli_env())
+    return run_cli(["batch", str(manifest), "-o", str(out), "--preset", "smoke", *args, *extra], timeout=1500,
+                   env=env or cli_env())
 
 
 @pytest.mark.slow

@@ -20,6 +20,7 @@ import httpx
 import pytest
 
 from prefect_helpers import MINI, REPO, PrefectServer, overlaps, start, stop, upstream_names
+from cli_helpers import run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -80,8 +81,8 @@ def test_texture_runs_on_the_server_named_in_the_users_profile(server, spot_obj,
     env, user_home = _profile_env(server, tiny_cache, tmp_path)
     out = tmp_path / "spot"
     steps = MINI + ["stage_1.steps=10"]
-    proc = subprocess.run([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
-                           "--preset", "smoke", *_sets(steps)], env=env, capture_output=True, text=True, timeout=900)
+    proc = run_cli(["texture", str(spot_obj), "a cow", "-o", str(out), "--preset", "smoke", *_sets(steps)], env=env,
+                   timeout=900)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "INFO" not in proc.stderr, f"terminal floods with INFO lines:\n{proc.stderr[-2000:]}"
     assert not (user_home / "prefect.db").exists() and not (out / ".prefect" / "prefect.db").exists(), \
@@ -362,10 +363,8 @@ def test_a_prefect_cancel_checkpoints_at_the_next_step_and_the_rerun_resumes(ser
     (user / "profiles.toml").write_text(f'active = "t"\n\n[profiles.t]\nPREFECT_API_URL = "{server.url}"\n')
     from prefect_helpers import base_env
 
-    again = subprocess.run([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
-                            "--preset", "smoke", *_sets(steps)], env=base_env(PREFECT_HOME=str(user),
-                                                                            CASTEX_CACHE=str(tiny_cache)),
-                           capture_output=True, text=True, timeout=900)
+    again = run_cli(["texture", str(spot_obj), "a cow", "-o", str(out), "--preset", "smoke", *_sets(steps)],
+                    env=base_env(PREFECT_HOME=str(user), CASTEX_CACHE=str(tiny_cache)), timeout=900)
     assert again.returncode == 0, again.stdout + again.stderr
     report = json.loads((out / "stage_1" / "stage_1.json").read_text())
     assert report.get("resumed_from_step") == ckpts[-1], report.get("resumed_from_step")

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from prefect_helpers import MINI, base_env
+from cli_helpers import run_cli
 
 SOURCES = {
     ".env": lambda url: f"PREFECT_API_URL={url}\n",
@@ -51,9 +52,8 @@ def test_settings_files_send_a_cli_run_to_their_server(prefect_server, spot_obj,
     overrides = [a for kv in MINI for a in ("--set", kv)]
     for n, source in enumerate(SOURCES, start=1):  # the 2nd and 3rd runs reuse the 1st's stages (Cached)
         project = project_with(tmp_path, source, prefect_server.url)
-        proc = subprocess.run([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
-                               "--preset", "smoke", *overrides], cwd=project, env=env, capture_output=True, text=True,
-                              timeout=1500)
+        proc = run_cli(["texture", str(spot_obj), "a cow", "-o", str(out), "--preset", "smoke", *overrides],
+                       cwd=project, env=env, timeout=1500)
         assert proc.returncode == 0, (source, proc.stdout[-2000:], proc.stderr[-8000:])
         got = runs_for(prefect_server, out)
         assert len(got) == n, (source, [r["name"] for r in got])

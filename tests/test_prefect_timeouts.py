@@ -10,21 +10,20 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from prefect_helpers import MINI
+from cli_helpers import run_cli
 
 pytestmark = pytest.mark.slow
 
 
 def texture(server, spot_obj: Path, out: Path, tiny_cache: Path, sets: list[str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
-                           "--preset", "smoke", *[a for kv in sets for a in ("--set", kv)]],
-                          env=server.client_env(CASTEX_CACHE=str(tiny_cache)), capture_output=True, text=True,
-                          timeout=1500)
+    return run_cli(["texture", str(spot_obj), "a cow", "-o", str(out), "--preset", "smoke",
+                    *[a for kv in sets for a in ("--set", kv)]], env=server.client_env(CASTEX_CACHE=str(tiny_cache)),
+                   timeout=1500)
 
 
 def test_a_stage_past_its_timeout_is_timed_out_and_a_bigger_timeout_resumes(prefect_server, spot_obj, tiny_cache,

@@ -15,7 +15,6 @@ import json
 import os
 import re
 import signal
-import subprocess
 import sys
 import time
 
@@ -23,6 +22,7 @@ import pytest
 
 from prefect_helpers import MINI, base_env, start, stop
 from test_prefect_server import _deploy_all, _deploy_env, _sets
+from cli_helpers import run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -89,10 +89,8 @@ def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resume
     user = tmp_path / "user-prefect"
     user.mkdir()
     (user / "profiles.toml").write_text(f'active = "t"\n\n[profiles.t]\nPREFECT_API_URL = "{server.url}"\n')
-    again = subprocess.run([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
-                            "--preset", "smoke", *_sets(steps)],
-                           env=base_env(PREFECT_HOME=str(user), CASTEX_CACHE=str(tiny_cache)),
-                           capture_output=True, text=True, timeout=900)
+    again = run_cli(["texture", str(spot_obj), "a cow", "-o", str(out), "--preset", "smoke", *_sets(steps)],
+                    env=base_env(PREFECT_HOME=str(user), CASTEX_CACHE=str(tiny_cache)), timeout=900)
     assert again.returncode == 0, again.stdout + again.stderr
     report = json.loads((out / "stage_1" / "stage_1.json").read_text())
     assert report.get("resumed_from_step") == ckpts[-1], report.get("resumed_from_step")

@@ -16,12 +16,12 @@ import io
 import json
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from prefect_helpers import REPO
+from cli_helpers import run_cli
 
 FAST = ["--preset", "smoke", "--set", "stage_1.steps=3", "--set", "stage_2.steps=2", "--set", "texture.size=64",
         "--set", "stage_2.resolution=64", "--set", "export.turntable=false", "--set", "export.contact_sheet=false",
@@ -29,8 +29,8 @@ FAST = ["--preset", "smoke", "--set", "stage_1.steps=3", "--set", "stage_2.steps
 
 
 def batch(prefect_server, manifest: Path, out: Path) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(out), *FAST],
-                          capture_output=True, text=True, timeout=1800, cwd=REPO, env=prefect_server.client_env())
+    proc = run_cli(["batch", str(manifest), "-o", str(out), *FAST], timeout=1800, cwd=REPO,
+                   env=prefect_server.client_env())
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
 
@@ -93,10 +93,9 @@ def test_cached_rerun_report_and_index_show_the_original_seconds(cached_rerun):
 def test_cached_rerun_eval_runtime_is_the_cost_of_the_result(cached_rerun, prefect_server, bpy_python, tmp_path):
     out, first, _, _, _ = cached_rerun
     total = sum(s["seconds"] for n, s in first["stages"].items() if n != "evaluate")
-    proc = subprocess.run([sys.executable, "-m", "castex.cli", "eval", str(out / "cow"), "-o", str(tmp_path / "ev"),
-                           "--samples", "1", "--resolution", "64", "--set", "eval.denoise=false",
-                           "--feature-extractor", "random"], capture_output=True, text=True, timeout=1800, cwd=REPO,
-                          env=prefect_server.client_env())
+    proc = run_cli(["eval", str(out / "cow"), "-o", str(tmp_path / "ev"), "--samples", "1", "--resolution", "64",
+                    "--set", "eval.denoise=false", "--feature-extractor", "random"], timeout=1800, cwd=REPO,
+                   env=prefect_server.client_env())
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     rows = list(csv.DictReader(io.StringIO((tmp_path / "ev" / "results.csv").read_text())))
     assert float(rows[0]["runtime_s"]) == pytest.approx(total, abs=2e-3), (rows[0], total)
