@@ -64,7 +64,10 @@ CLI_PRELOAD = ("numpy", "numpy.random", "scipy.linalg", "scipy.ndimage", "scipy.
                "rich.console", "httpx", "anyio", "certifi", "griffe", "jinja2", "fsspec", "pathspec", "jsonschema",
                "referencing", "coolname", "pendulum", "websockets", "dotenv", "opentelemetry.trace", "h2",
                "prometheus_client", "dateutil", "cloudpickle", "sqlalchemy", "fastapi", "starlette", "uvicorn",
-               "trio", "attr", "tqdm", "pygments")
+               "trio", "attr", "tqdm", "pygments", "networkx", "charset_normalizer", "pymeshlab", "annotated_types",
+               "h11", "httpcore", "slugify", "typing_extensions", "jsonschema_specifications", "colorama", "asyncio",
+               "email.message", "http.client", "unittest.mock", "zipfile", "sqlite3", "aiosqlite", "readchar", "toml",
+               "humanize", "exceptiongroup", "sniffio", "amplitude", "torchgen")
 REFUSED = ("castex", "castex_flows", "flows", "tests", "conftest", "cli_helpers", "prefect_helpers", "prefect")
 # environment names read at interpreter start / by the loader / by libgomp, OpenBLAS, MKL / by a preloaded
 # module at import (checked 2026-12-24 by importing CLI_PRELOAD under a recording os.environ: every name read
