@@ -205,7 +205,10 @@ def _serve(path: str, parent: int, preload: list[str]):
             if why is not None or len(fds) != 3:
                 for f in fds:
                     os.close(f)
-                conn.send(json.dumps({"error": why or "fork server: a request needs 3 fds"}).encode())
+                try:
+                    conn.send(json.dumps({"error": why or "fork server: a request needs 3 fds"}).encode())
+                except OSError:
+                    pass
                 del conns[fd]
                 conn.close()
                 continue
@@ -227,7 +230,10 @@ def _serve(path: str, parent: int, preload: list[str]):
                 os.close(f)
             conns[fd][1] = pid
             by_pid[pid] = conn
-            conn.send(json.dumps({"pid": pid}).encode())
+            try:
+                conn.send(json.dumps({"pid": pid}).encode())
+            except OSError:  # the caller is gone already: so is its run
+                _kill_tree(pid)
         while True:  # reap every child that ended (and orphans of theirs: we are their subreaper)
             try:
                 pid, status, usage = os.wait4(-1, os.WNOHANG)

@@ -36,7 +36,8 @@ from pathlib import Path
 
 from prefect_helpers import cli_server
 
-_spec = importlib.util.spec_from_file_location("forkserver", Path(__file__).resolve().parents[1] / "bench" / "forkserver.py")
+_spec = importlib.util.spec_from_file_location("forkserver",
+                                               Path(__file__).resolve().parents[1] / "bench" / "forkserver.py")
 forkserver = sys.modules.setdefault("forkserver", importlib.util.module_from_spec(_spec))
 if not hasattr(forkserver, "ForkServer"):
     _spec.loader.exec_module(forkserver)
@@ -57,10 +58,12 @@ def cli_env(embedded: bool = False) -> dict[str, str]:
     return env
 
 
-def castex_cli(*args: str, timeout: float = 900, embedded: bool = False) -> subprocess.CompletedProcess:
-    """``castex ARGS...`` run to completion (forked, see the module docstring); returns the completed process
+def castex_cli(*args: str, timeout: float = 900, embedded: bool = False,
+               fork: bool = True) -> subprocess.CompletedProcess:
+    """``castex ARGS...`` run to completion (forked, see the module docstring; ``fork=False``: a real exec, for
+    a run timed as a user's, whose fixed cost is part of what is measured); returns the completed process
     (stdout/stderr captured) as ``subprocess.run([sys.executable, "-m", "castex.cli", ...])`` would."""
-    return run_cli(list(args), env=cli_env(embedded), timeout=timeout)
+    return run_cli(list(args), env=cli_env(embedded), timeout=timeout, fork=fork)
 
 
 def fork_server():
@@ -74,13 +77,13 @@ def fork_server():
 
 def run_cli(args: list[str], *, env: dict[str, str] | None = None, cwd: str | os.PathLike | None = None,
             timeout: float | None = None, text: bool = True, input: str | bytes | None = None,
-            module: str = "castex.cli") -> subprocess.CompletedProcess:
+            module: str = "castex.cli", fork: bool = True) -> subprocess.CompletedProcess:
     """``subprocess.run([sys.executable, "-m", MODULE, *args], capture_output=True, text=text, env=env,
     cwd=cwd, timeout=timeout, input=input)``: the same CompletedProcess / TimeoutExpired, from a forked child
-    unless ``CASTEX_TEST_FORK=0`` or ``env`` changes what only a fresh interpreter reads."""
+    unless ``fork`` is false, ``CASTEX_TEST_FORK=0`` or ``env`` changes what only a fresh interpreter reads."""
     env = dict(os.environ if env is None else env)
     cwd = None if cwd is None else os.fspath(cwd)
-    if os.environ.get("CASTEX_TEST_FORK", "1") != "0" and sys.platform.startswith("linux"):
+    if fork and os.environ.get("CASTEX_TEST_FORK", "1") != "0" and sys.platform.startswith("linux"):
         server = fork_server()
         if server.can_run(env):
             before = server.cpu_s

@@ -39,7 +39,7 @@ def smoke_run(spot_obj, tmp_path_factory):
     out = tmp_path_factory.mktemp("smoke") / "spot"
     t0 = time.perf_counter()
     # embedded=True: a user's run as it comes (castex's own embedded Prefect server): issue #5's "< 3 min"
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True)
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True, fork=False)
     seconds = time.perf_counter() - t0
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return out, seconds
@@ -68,7 +68,8 @@ def test_second_identical_run_is_all_cached_and_fast(smoke_run, spot_obj):
     before = (out / "stage_2" / "maps.pt").read_bytes()
     first_stages = stage_seconds(out)
     t0 = time.perf_counter()
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True)  # as the first
+    # as the first: embedded, and a real exec (both runs' fixed cost the same, a user's)
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True, fork=False)
     second = time.perf_counter() - t0
     assert proc.returncode == 0, proc.stdout + proc.stderr
     statuses = stage_status(out)
