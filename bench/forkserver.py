@@ -1,5 +1,7 @@
 """A fork server: one interpreter imports the heavy third-party libraries once, then forks a child per run,
-and the child becomes ``python -m MODULE ARGS`` with the caller's environment, cwd, stdin/stdout/stderr.
+and the child becomes ``python -m MODULE ARGS`` (or ``python SCRIPT ARGS``) with the caller's environment, cwd,
+stdin/stdout/stderr. Used by the tests' CLI runs (tests/cli_helpers.py), bench/mutants.py's pytest runs and
+bench/gpu_check.sh's CPU dry run (bench/gpucheck_forkserver.py).
 
 Why: every ``python -m castex.cli ...`` the tests start pays interpreter start plus importing torch, numpy,
 scipy, trimesh, PIL, pydantic, typer, ... (several CPU-s) before any work; the suite starts well over 100.
@@ -20,6 +22,10 @@ test can tell apart):
 - a state that import-time code captured from the server's cwd or environment is reset where it exists
   (rich's ``_IMPORT_CWD``, multiprocessing's ``ORIGINAL_DIR``), numpy's legacy global RNG reseeded from the
   OS as a fresh import would; the server's SIGCHLD/SIGTERM handlers and wakeup fd are undone;
+- OpenBLAS's thread count as a fresh interpreter would start it (the server loads it with one thread: a pool
+  of threads would forbid the fork), numpy's and scipy's both;
+- the preloaded objects frozen (``gc.freeze``): a child's collections skip them instead of touching (and so
+  copying) their pages;
 - a parent-death signal (SIGKILL) if the server dies, and a process group of its own, so that a timeout
   (the caller's) kills the child's process group and every descendant (found through /proc; an embedded
   Prefect server in its own session included), as ``subprocess.run``'s timeout kills the child.
@@ -30,12 +36,13 @@ they start or import (``STARTUP_PREFIXES``: PYTHON* but PYTHONPATH, OMP_*, LD_*,
 FSSPEC_*, ...; found by importing each PRELOAD module under a recording ``os.environ``): a child whose
 environment differs from the server's there would not see its own values. The hash seed is the server's.
 
-The server refuses to fork (each request, not only at start) while it has more than one thread (a child
+The server refuses to fork (each request; its ready line says so at start, and the client then runs real
+execs) while it has more than one thread (a child
 would inherit locks held by threads that do not exist in it) or once it has imported one of REFUSED
 (castex or the tests: a child would run the server's copies, not its own; Prefect: it reads its settings
 from the environment when imported, prefect.context's root settings context).
 
-    python bench/forkserver.py serve SOCKET PARENT_PID PRELOAD,...   # ForkServer starts it
+    python bench/forkserver.py serve SOCKET PARENT_PID PRELOAD,... [REFUSED,...]   # ForkServer starts it
 
 The server is a direct child of the client's process, dies with it (PR_SET_PDEATHSIG, and stdin's EOF when
 the client closes it), reaps its children (and, as a child subreaper, their orphans) and reports each run's
@@ -44,6 +51,7 @@ rusage (os.wait4: the child and its waited-for descendants) so the client can co
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import select
@@ -127,23 +135,33 @@ def _kill_tree(pid: int) -> None:
         pass
 
 
-def refusal() -> str | None:
+def refusal(refused: tuple[str, ...] = REFUSED) -> str | None:
     """Why this process must not fork a child now (None: it may)."""
     threads = len(os.listdir("/proc/self/task"))
     if threads != 1:
         return f"fork server: {threads} threads; a child would inherit locks held by threads it does not have"
-    leaked = sorted(m for m in sys.modules if m.split(".")[0] in REFUSED)
+    leaked = sorted(m for m in sys.modules if m.split(".")[0] in refused)
     if leaked:
         return f"fork server: it imported {', '.join(leaked[:5])}; a child would run these, not its own"
     return None
 
 
-def _serve(path: str, parent: int, preload: list[str]):
-    """The server loop. Returns None when the client is gone, or, in a forked child, ``(request, fds)``."""
+def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] = REFUSED, watch_stdin: bool = True,
+           serve_only_if_clean: bool = False):
+    """The server loop. Returns None when the client is gone, or, in a forked child, ``(request, fds)``.
+    ``watch_stdin``: stop at stdin's EOF (the Python client's pipe; a shell's background job has /dev/null,
+    and stops the server with SIGTERM). ``serve_only_if_clean``: exit 3 without binding the socket when the
+    preloading left a refusal (a shell client then runs fresh interpreters), else refuse each request."""
     _prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     if os.getppid() != parent:  # the client died before the line above took effect
         return None
     _prctl(PR_SET_CHILD_SUBREAPER, 1)  # a child's orphans come back to us: reaped, killable, counted
+    # OpenBLAS (numpy's and scipy's) starts its thread pool when loaded, unless told to use one thread: a server
+    # with threads must not fork. So it loads with one, and each child sets the count a fresh interpreter would
+    # have started with (its environment's STARTUP_PREFIXES values are the server's, so the count is too).
+    blas_threads = _blas_threads(os.environ)
+    saved = os.environ.get("OPENBLAS_NUM_THREADS")
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
     loaded = []
     for name in preload:
         try:
@@ -151,9 +169,21 @@ def _serve(path: str, parent: int, preload: list[str]):
             loaded.append(name)
         except Exception as exc:  # noqa: BLE001 - a child that needs it imports it itself and reports the error
             print(f"fork server: preloading {name} failed: {exc}", file=sys.stderr, flush=True)
+    if saved is None:
+        del os.environ["OPENBLAS_NUM_THREADS"]
+    else:
+        os.environ["OPENBLAS_NUM_THREADS"] = saved
+    # the preloaded objects go to the GC's permanent generation: a child's collections never walk them, so they
+    # never touch (and copy-on-write) their pages; only garbage they could hold is never freed in a child
+    gc.collect()
+    gc.freeze()
+    if serve_only_if_clean and refusal(refused) is not None:
+        print(f"{refusal(refused)}: not serving", file=sys.stderr, flush=True)
+        raise SystemExit(3)
     base_path = sys.path[1:]  # without this script's folder; the server's PYTHONPATH entries taken out below
     own = _pythonpath(os.environ.get("PYTHONPATH", ""), os.getcwd())
     base_path = [p for p in base_path if p not in own]
+    signature = startup_signature(dict(os.environ))
     wake_r, wake_w = os.pipe()
     for fd in (wake_r, wake_w):
         os.set_blocking(fd, False)
@@ -164,7 +194,7 @@ def _serve(path: str, parent: int, preload: list[str]):
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     listener.bind(path)
     listener.listen(64)
-    sys.stdout.write(json.dumps({"ready": loaded, "pid": os.getpid()}) + "\n")
+    sys.stdout.write(json.dumps({"ready": loaded, "pid": os.getpid(), "refusal": refusal(refused)}) + "\n")
     sys.stdout.flush()
     conns: dict[int, list] = {}  # fd → [socket, child pid or None]
     by_pid: dict[int, socket.socket] = {}
@@ -172,7 +202,7 @@ def _serve(path: str, parent: int, preload: list[str]):
     while True:
         if stopping:
             break
-        ready, _, _ = select.select([0, listener, wake_r, *conns], [], [])
+        ready, _, _ = select.select([0, listener, wake_r, *conns] if watch_stdin else [listener, wake_r, *conns], [], [])
         if 0 in ready and not os.read(0, 4096):  # the client closed its end: it is stopping (or gone)
             break
         if wake_r in ready:
@@ -201,7 +231,11 @@ def _serve(path: str, parent: int, preload: list[str]):
                 del conns[fd]
                 conn.close()
                 continue
-            why = refusal()
+            req = json.loads(msg)
+            why = refusal(refused)
+            if why is None and startup_signature(req["env"]) != signature:
+                why = ("fork server: the run's environment differs from the server's in variables only a fresh "
+                       "interpreter reads (STARTUP_PREFIXES)")
             if why is not None or len(fds) != 3:
                 for f in fds:
                     os.close(f)
@@ -212,7 +246,6 @@ def _serve(path: str, parent: int, preload: list[str]):
                 del conns[fd]
                 conn.close()
                 continue
-            req = json.loads(msg)
             sys.stdout.flush()
             sys.stderr.flush()
             pid = os.fork()
@@ -224,7 +257,7 @@ def _serve(path: str, parent: int, preload: list[str]):
                     c.close()
                 for obj in own_fds:
                     obj.close() if isinstance(obj, socket.socket) else os.close(obj)
-                req["base_path"] = base_path
+                req["base_path"], req["blas_threads"] = base_path, blas_threads
                 return req, fds
             for f in fds:
                 os.close(f)
@@ -268,6 +301,34 @@ def _pythonpath(value: str, cwd: str) -> list[str]:
     return [os.path.abspath(os.path.join(cwd, p)) for p in value.split(os.pathsep)] if value else []
 
 
+def _blas_threads(env) -> int:
+    """The thread count OpenBLAS starts with in a fresh interpreter with ``env`` (its own rule)."""
+    cpus = len(os.sched_getaffinity(0))
+    for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS"):
+        if env.get(name, "").strip():
+            try:
+                value = int(env[name])
+            except ValueError:
+                value = 0
+            return min(value, cpus) if value > 0 else cpus
+    return cpus
+
+
+def _set_blas_threads(n: int) -> None:
+    """Set every loaded OpenBLAS's thread count (numpy and scipy each bundle one, with prefixed symbols)."""
+    import ctypes
+
+    with open("/proc/self/maps") as fh:
+        libs = sorted({line.split()[-1] for line in fh if "openblas" in line.lower() and "/" in line})
+    for path in libs:
+        lib = ctypes.CDLL(path)
+        for sym in ("openblas_set_num_threads", "openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                    "scipy_openblas_set_num_threads64_"):
+            if hasattr(lib, sym):
+                getattr(lib, sym)(n)
+                break
+
+
 def _child(req: dict, fds: list[int]) -> None:
     """In the forked child: become ``python -m MODULE ARGS`` (see the module docstring); never returns."""
     _prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
@@ -286,14 +347,22 @@ def _child(req: dict, fds: list[int]) -> None:
     for p in _pythonpath(req["env"].get("PYTHONPATH", ""), cwd) + req["base_path"]:
         if p not in entries:
             entries.append(p)
-    sys.path[:] = ([] if sys.flags.safe_path else [cwd]) + entries
-    module, args = req["module"], req["args"]
-    sys.argv = ["-m", *args]  # runpy puts the module's file in argv[0], as for `python -m`
-    sys.orig_argv = [sys.executable, "-m", module, *args]
+    module, script, args = req.get("module"), req.get("script"), req["args"]
+    if script is not None:  # `python SCRIPT ARGS`: the script's folder first on sys.path, then PYTHONPATH
+        first = [] if sys.flags.safe_path else [os.path.dirname(os.path.abspath(script))]
+        sys.argv = [script, *args]
+        sys.orig_argv = [sys.executable, script, *args]
+    else:  # `python -m MODULE ARGS`: the cwd first
+        first = [] if sys.flags.safe_path else [cwd]
+        sys.argv = ["-m", *args]  # runpy puts the module's file in argv[0], as for `python -m`
+        sys.orig_argv = [sys.executable, "-m", module, *args]
+    sys.path[:] = first + entries
     if "rich" in sys.modules:
         sys.modules["rich"]._IMPORT_CWD = os.path.abspath(cwd)
     if "multiprocessing.process" in sys.modules:
         sys.modules["multiprocessing.process"].ORIGINAL_DIR = os.path.abspath(cwd)
+    if req.get("blas_threads", 1) != 1:
+        _set_blas_threads(req["blas_threads"])
     if "numpy.random" in sys.modules:
         sys.modules["numpy.random"].seed()  # fresh OS entropy, as importing numpy in a new process gives
     if sys.stdout is not None and os.isatty(1):  # the server's stdout is a pipe; a fresh one on a terminal
@@ -301,7 +370,10 @@ def _child(req: dict, fds: list[int]) -> None:
     import runpy
 
     try:
-        runpy._run_module_as_main(module)  # what `python -m` calls
+        if script is not None:
+            runpy.run_path(script, run_name="__main__")
+        else:
+            runpy._run_module_as_main(module)  # what `python -m` calls
     except SystemExit:
         raise
     except KeyboardInterrupt:
@@ -315,13 +387,20 @@ def _child(req: dict, fds: list[int]) -> None:
     raise SystemExit(0)
 
 
+def serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] = REFUSED, **options) -> int:
+    """Run the server (see ``_serve``); in each forked child, become the run (never returns there)."""
+    got = _serve(path, parent, preload, refused, **options)
+    if got is None:
+        return 0
+    _child(*got)
+    raise AssertionError("unreachable: _child ends the interpreter")
+
+
 def main(argv: list[str]) -> int:
-    if len(argv) == 4 and argv[0] == "serve":
-        got = _serve(argv[1], int(argv[2]), [m for m in argv[3].split(",") if m])
-        if got is None:
-            return 0
-        _child(*got)
-    print("usage: forkserver.py serve SOCKET PARENT_PID PRELOAD,...", file=sys.stderr)
+    if len(argv) in (4, 5) and argv[0] == "serve":
+        refused = tuple(m for m in argv[4].split(",") if m) if len(argv) == 5 else REFUSED
+        return serve(argv[1], int(argv[2]), [m for m in argv[3].split(",") if m], refused)
+    print("usage: forkserver.py serve SOCKET PARENT_PID PRELOAD,... [REFUSED,...]", file=sys.stderr)
     return 2
 
 
@@ -338,7 +417,7 @@ class ForkServer:
     it: they are its children, not ours, until it exits and we reap it)."""
 
     def __init__(self, preload: tuple[str, ...] = CLI_PRELOAD, env: dict[str, str] | None = None,
-                 start_timeout: float = 600):
+                 start_timeout: float = 600, refused: tuple[str, ...] = REFUSED):
         self.env = dict(os.environ if env is None else env)
         self.signature = startup_signature(self.env)
         self.dir = tempfile.mkdtemp(prefix="castex-forkserver-")
@@ -348,49 +427,28 @@ class ForkServer:
         self.lock = threading.Lock()
         with open(self.log, "ab") as log:
             self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "serve", self.path,
-                                          str(os.getpid()), ",".join(preload)], env=self.env, cwd=self.dir,
+                                          str(os.getpid()), ",".join(preload), ",".join(refused)], env=self.env,
+                                         cwd=self.dir,
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log)
         ready, _, _ = select.select([self.proc.stdout], [], [], start_timeout)
         line = self.proc.stdout.readline() if ready else b""
         if not line:
             self.close()
             raise RuntimeError(f"the fork server did not start: {open(self.log, errors='replace').read()[-3000:]}")
-        self.preloaded = json.loads(line)["ready"]
+        ready = json.loads(line)
+        self.preloaded, self.refusal = ready["ready"], ready.get("refusal")
 
     def can_run(self, env: dict[str, str]) -> bool:
         """Whether a child with ``env`` would be what a fresh interpreter is (same startup-read variables)."""
-        return self.proc.poll() is None and startup_signature(env) == self.signature
+        return self.refusal is None and self.proc.poll() is None and startup_signature(env) == self.signature
 
     def run(self, module: str, args: list[str], *, env: dict[str, str], cwd: str | None = None,
             fds: tuple[int, int, int] = (0, 1, 2), timeout: float | None = None) -> tuple[int, float, bool]:
         """``python -m MODULE ARGS`` in a forked child with stdin/stdout/stderr = ``fds``; returns
         ``(returncode, cpu_s, timed_out)``. Past ``timeout`` s the child and its descendants are killed
         (``returncode`` then -9). Raises ForkRefused when the server will not fork."""
-        req = json.dumps({"module": module, "args": list(args), "env": dict(env), "cwd": cwd or os.getcwd(),
-                          "umask": _umask()}).encode()
-        with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as sock:
-            sock.connect(self.path)
-            socket.send_fds(sock, [req], list(fds))
-            first = sock.recv(1 << 16)
-            if not first:
-                raise RuntimeError(f"the fork server went away (log {self.log})")
-            msg = json.loads(first)
-            if "error" in msg:
-                raise ForkRefused(msg["error"])
-            timed_out = False
-            deadline = None if timeout is None else time.monotonic() + timeout
-            while True:
-                wait = None if deadline is None else max(0.0, deadline - time.monotonic())
-                ready, _, _ = select.select([sock], [], [], wait)
-                if ready:
-                    break
-                timed_out = True
-                deadline = None
-                sock.send(b"kill")
-            last = sock.recv(1 << 16)
-        if not last:
-            raise RuntimeError(f"the fork server went away during a run (log {self.log})")
-        done = json.loads(last)
+        done, timed_out = request(self.path, {"module": module, "args": list(args), "env": dict(env),
+                                              "cwd": cwd or os.getcwd()}, fds, timeout, f"log {self.log}")
         with self.lock:
             self.cpu_s += done["cpu"]
             self.runs += 1
@@ -416,6 +474,33 @@ class ForkServer:
         except OSError:
             pass
         return rc
+
+
+def request(path: str, req: dict, fds, timeout: float | None = None, where: str = "") -> tuple[dict, bool]:
+    """Send one run to the server at ``path`` and wait for it: ``({rc, cpu}, timed_out)``; past ``timeout``
+    s the server kills the run and its descendants. Raises ForkRefused when the server will not fork."""
+    msg = json.dumps({**req, "umask": _umask()}).encode()
+    with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as sock:
+        sock.connect(path)
+        socket.send_fds(sock, [msg], list(fds))
+        first = sock.recv(1 << 16)
+        if not first:
+            raise RuntimeError(f"the fork server went away ({where})")
+        if "error" in json.loads(first):
+            raise ForkRefused(json.loads(first)["error"])
+        timed_out = False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+            ready, _, _ = select.select([sock], [], [], wait)
+            if ready:
+                break
+            timed_out, deadline = True, None
+            sock.send(b"kill")
+        last = sock.recv(1 << 16)
+    if not last:
+        raise RuntimeError(f"the fork server went away during a run ({where})")
+    return json.loads(last), timed_out
 
 
 def _umask() -> int:

@@ -72,6 +72,8 @@ def fork_server():
         if not _SERVER or _SERVER[0].proc.poll() is not None:
             _SERVER[:] = [forkserver.ForkServer()]
             atexit.register(_SERVER[0].close)
+            if _SERVER[0].refusal:  # e.g. a preloaded library started a thread: every run here is a real exec
+                print(f"cli_helpers: {_SERVER[0].refusal}; castex runs are real execs", file=sys.stderr)
         return _SERVER[0]
 
 

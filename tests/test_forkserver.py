@@ -156,7 +156,7 @@ def test_the_server_refuses_to_fork_with_castex_imported_or_a_thread(probe_dir, 
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(probe_dir), os.environ.get("PYTHONPATH", "")])}
     server = forkserver.ForkServer(preload=(preload,), env=env)
     try:
-        assert server.preloaded == [preload]
+        assert server.preloaded == [preload] and why in server.refusal and not server.can_run(env)
         with pytest.raises(forkserver.ForkRefused, match=why):
             _run(server, probe_dir, env)
         assert server.runs == 0
