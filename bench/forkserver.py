@@ -25,7 +25,7 @@ test can tell apart):
 - OpenBLAS's thread count as a fresh interpreter would start it (the server loads it with one thread: a pool
   of threads would forbid the fork), numpy's and scipy's both;
 - the preloaded objects frozen (``gc.freeze``): a child's collections skip them instead of touching (and so
-  copying) their pages;
+  copying) their pages, until its last atexit handler unfreezes them for the final collection;
 - a parent-death signal (SIGKILL) if the server dies, and a process group of its own, so that a timeout
   (the caller's) kills the child's process group and every descendant (found through /proc; an embedded
   Prefect server in its own session included), as ``subprocess.run``'s timeout kills the child.
@@ -160,6 +160,7 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
     # with threads must not fork. So it loads with one, and each child sets the count a fresh interpreter would
     # have started with (its environment's STARTUP_PREFIXES values are the server's, so the count is too).
     blas_threads = _blas_threads(os.environ)
+    signature, before = startup_signature(dict(os.environ)), dict(os.environ)
     saved = os.environ.get("OPENBLAS_NUM_THREADS")
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     loaded = []
@@ -174,7 +175,7 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
     else:
         os.environ["OPENBLAS_NUM_THREADS"] = saved
     # the preloaded objects go to the GC's permanent generation: a child's collections never walk them, so they
-    # never touch (and copy-on-write) their pages; only garbage they could hold is never freed in a child
+    # never touch (and copy-on-write) their pages; the child unfreezes them at exit (see _child)
     gc.collect()
     gc.freeze()
     if serve_only_if_clean and refusal(refused) is not None:
@@ -183,7 +184,8 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
     base_path = sys.path[1:]  # without this script's folder; the server's PYTHONPATH entries taken out below
     own = _pythonpath(os.environ.get("PYTHONPATH", ""), os.getcwd())
     base_path = [p for p in base_path if p not in own]
-    signature = startup_signature(dict(os.environ))
+    # what importing set in os.environ (OpenImageIO: OpenImageIO_ROOT, if unset): a child's import would have
+    set_by_imports = {k: v for k, v in os.environ.items() if before.get(k) != v}
     wake_r, wake_w = os.pipe()
     for fd in (wake_r, wake_w):
         os.set_blocking(fd, False)
@@ -257,7 +259,7 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
                     c.close()
                 for obj in own_fds:
                     obj.close() if isinstance(obj, socket.socket) else os.close(obj)
-                req["base_path"], req["blas_threads"] = base_path, blas_threads
+                req.update(base_path=base_path, blas_threads=blas_threads, set_by_imports=set_by_imports)
                 return req, fds
             for f in fds:
                 os.close(f)
@@ -342,6 +344,9 @@ def _child(req: dict, fds: list[int]) -> None:
     os.umask(req["umask"])
     os.environ.clear()
     os.environ.update(req["env"])
+    for name, value in req.get("set_by_imports", {}).items():  # as the import would have: only where unset
+        if not os.environ.get(name):
+            os.environ[name] = value
     cwd = os.getcwd()
     entries = []
     for p in _pythonpath(req["env"].get("PYTHONPATH", ""), cwd) + req["base_path"]:
@@ -361,6 +366,11 @@ def _child(req: dict, fds: list[int]) -> None:
         sys.modules["rich"]._IMPORT_CWD = os.path.abspath(cwd)
     if "multiprocessing.process" in sys.modules:
         sys.modules["multiprocessing.process"].ORIGINAL_DIR = os.path.abspath(cwd)
+    # back into the collector at exit (the last atexit handler): the interpreter's final collection then frees
+    # the preloaded objects in reference cycles as a fresh one would (nanobind reports any still alive as leaked)
+    import atexit
+
+    atexit.register(gc.unfreeze)
     if req.get("blas_threads", 1) != 1:
         _set_blas_threads(req["blas_threads"])
     if "numpy.random" in sys.modules:
