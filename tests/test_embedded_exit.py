@@ -10,9 +10,8 @@ Prefect's queues drained (castex_flows.server).
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 
+from cli_helpers import run_cli
 from prefect_helpers import REPO, seed_home
 
 
@@ -24,8 +23,8 @@ def test_a_failed_batch_on_the_embedded_server_ends_without_log_errors(tmp_path)
     # a user's embedded home after their first run: its database migrated (prefect_helpers.TEMPLATE_DB, ≈ 8 CPU-s
     # less); a first run's migration on a new home is test_flows' and test_prefect_dask's (the session's home)
     env.update(CASTEX_PREFECT_HOME=str(seed_home(tmp_path / "embedded")), PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(tmp_path / "lib"),
-                           "--preset", "smoke"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200)
+    proc = run_cli(["batch", str(manifest), "-o", str(tmp_path / "lib"), "--preset", "smoke"], cwd=tmp_path, env=env,
+                   timeout=1200)
     text = proc.stdout + proc.stderr
     assert proc.returncode == 1, text[-3000:]
     assert (tmp_path / "embedded" / "server.log").exists(), "the run did not use the embedded server"

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from cli_helpers import castex_cli, cli_env
+from cli_helpers import castex_cli, cli_env, run_cli
 from prefect_helpers import MINI
 from report_checks import check_manifest_typed, open_in_chromium, page_images
 
@@ -39,7 +39,7 @@ def smoke_run(spot_obj, tmp_path_factory):
     out = tmp_path_factory.mktemp("smoke") / "spot"
     t0 = time.perf_counter()
     # embedded=True: a user's run as it comes (castex's own embedded Prefect server): issue #5's "< 3 min"
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True)
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True, fork=False)
     seconds = time.perf_counter() - t0
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return out, seconds
@@ -68,7 +68,8 @@ def test_second_identical_run_is_all_cached_and_fast(smoke_run, spot_obj):
     before = (out / "stage_2" / "maps.pt").read_bytes()
     first_stages = stage_seconds(out)
     t0 = time.perf_counter()
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True)  # as the first
+    # as the first: embedded, and a real exec (both runs' fixed cost the same, a user's)
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, embedded=True, fork=False)
     second = time.perf_counter() - t0
     assert proc.returncode == 0, proc.stdout + proc.stderr
     statuses = stage_status(out)
@@ -357,8 +358,7 @@ MATERIAL = ["--preset", "smoke", "--set", "stage_1.impl=material", "--set", "sta
 
 def _cli(*args: str, extra_env: dict | None = None) -> subprocess.CompletedProcess:
     env = {**cli_env(), **(extra_env or {})}
-    return subprocess.run([sys.executable, "-m", "castex.cli", *args], capture_output=True, text=True,
-                          timeout=900, env=env)
+    return run_cli(list(args), timeout=900, env=env)
 
 
 def _random_png(path: Path, seed: int, size: int = 64) -> np.ndarray:
