@@ -153,10 +153,16 @@ def pytest_runtest_setup(item) -> None:
     # The shared CLI Prefect server (tests/cli_helpers.py) starts here, in set-up, before a module that runs
     # `castex` asks for it: never inside a test's timed region (refusal timings), never as a fixture (the
     # xdist grouping would put every CLI test on one worker). One per pytest process; stopped at exit.
-    if getattr(item.module, "cli_env", None) is not None or getattr(item.module, "castex_cli", None) is not None:
+    # The same for this process's castex fork server (tests/cli_helpers.py: ≈ 5.6 CPU-s, 20-40 s wall loaded).
+    module = item.module
+    if any(getattr(module, name, None) is not None for name in ("cli_env", "castex_cli", "run_cli")):
         from prefect_helpers import cli_server
 
         cli_server()
+        if os.environ.get("CASTEX_TEST_FORK", "1") != "0":
+            from cli_helpers import fork_server
+
+            fork_server()
 
 
 # --- pytest-xdist: which tests must share a worker (`make test`: -n 2 --dist loadgroup) -------------
@@ -228,6 +234,14 @@ def pytest_collection_finish(session) -> None:
         import gc
 
         gc.freeze()
+
+
+def pytest_unconfigure(config) -> None:
+    """The frozen heap back to the collector before the interpreter's final collection, so exit frees what a
+    plain pytest's exit frees (nanobind reports what is still alive then as "leaked" lines)."""
+    import gc
+
+    gc.unfreeze()
 
 
 def _skip_reason(report) -> str:
