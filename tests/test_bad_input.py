@@ -890,8 +890,13 @@ def test_sigint_lock_resume_and_a_long_prompt(tmp_path, spot_obj, tiny_cache):
     leaves no server behind; the rerun resumes from the checkpoint and finishes."""
     out = tmp_path / "run"
     prompt = ("a cow " * 1667)[:10000]
+    # 20 stage-I steps, the signal at the first checkpoint: the stop lands with steps to go. The lock comes before
+    # the embedded server starts, so the refusal (interpreter + torch) is over before stage I begins; from the
+    # checkpoint to the signal is one 0.5 s poll: measured, the stop came in step 2 (load 12-14, ~0.5 s a step).
+    # 64² maps and one view a step: the size is not the point
     args = [sys.executable, "-m", "castex.cli", "texture", str(spot_obj), prompt, "-o", str(out), "--preset", "smoke",
-            "--set", "stage_1.steps=40", "--set", "stage_1.checkpoint_every=1", "--set", "stage_2.enabled=false",
+            "--set", "stage_1.steps=20", "--set", "stage_1.checkpoint_every=1", "--set", "stage_2.enabled=false",
+            "--set", "texture.size=64", "--set", "stage_1.views_per_step=1",
             "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
     env = {**cli_env(), "CASTEX_CACHE": str(tiny_cache)}
     env.pop("PREFECT_API_URL", None)
@@ -966,11 +971,14 @@ def test_real_batch_fifo_row_and_ctrl_c(tmp_path, tiny_cache):
     manifest = w(lib / "lib.csv", "id,mesh,prompt,overrides\n"
                                   "fifo,fifo/m.obj,a cow,\n"
                                   f"done,quad.obj,a cow,{short}\n"
-                                  "long,quad.obj,a cow,stage_1.steps=120; stage_1.checkpoint_every=1; "
+                                  "long,quad.obj,a cow,stage_1.steps=24; stage_1.checkpoint_every=1; "
                                   "stage_2.enabled=false\n"
                                   f"later,quad.obj,a cow,{short}\n")
     out = tmp_path / "out"
+    # "long": 24 steps, Ctrl-C at its first checkpoint (a 0.2 s poll): the stop lands with ~20 steps to go (measured:
+    # in step 2 at load 13, 22 to go). It was 120 steps, and the rerun redid 119 of them (~0.4 CPU-s each at 256², 2 views)
     args = [sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(out), "--preset", "smoke",
+            "--set", "texture.size=64", "--set", "stage_1.views_per_step=1",
             "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "qa.enabled=false"]
     env = {**cli_env(), "CASTEX_CACHE": str(tiny_cache)}
     env.pop("PREFECT_API_URL", None)
