@@ -976,7 +976,7 @@ def test_real_batch_fifo_row_and_ctrl_c(tmp_path, tiny_cache):
                                   f"later,quad.obj,a cow,{short}\n")
     out = tmp_path / "out"
     # "long": 24 steps, Ctrl-C at its first checkpoint (a 0.2 s poll): the stop lands with ~20 steps to go (measured:
-    # in step 2 at load 13, 22 to go). It was 120 steps, and the rerun redid 119 of them (~0.4 CPU-s each at 256², 2 views)
+    # in step 2 at load 13, 22 to go). It was 120 steps, and the rerun redid 119 of them (~0.2-0.4 CPU-s each)
     args = [sys.executable, "-m", "castex.cli", "batch", str(manifest), "-o", str(out), "--preset", "smoke",
             "--set", "texture.size=64", "--set", "stage_1.views_per_step=1",
             "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "qa.enabled=false"]

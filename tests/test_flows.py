@@ -199,40 +199,55 @@ SIGKILL_ARGS = [*SMOKE, "--set", f"stage_1.steps={SIGKILL_STEPS}", "--set", "sta
 
 @pytest.fixture(scope="module")
 def uninterrupted(spot_obj, tmp_path_factory) -> Path:
-    """The reference of both SIGKILL tests: the same command, never interrupted."""
+    """The reference of the SIGKILL test: the same command, never interrupted."""
     reference = tmp_path_factory.mktemp("sigkill") / "uninterrupted"
     proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(reference), *SIGKILL_ARGS)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return reference
 
 
-@pytest.mark.parametrize("stage", ["stage_1", "stage_2"])
-def test_sigkill_during_a_stage_resumes_from_its_safetensors_checkpoint(spot_obj, uninterrupted, tmp_path, stage):
-    steps, args, reference = SIGKILL_STEPS, SIGKILL_ARGS, uninterrupted
-    out = tmp_path / "killed"
-    child = subprocess.Popen([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
-                              *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=cli_env(),
-                             start_new_session=True)
-    ckpts = out / stage / "checkpoints"
-    deadline = time.time() + 600
-    while time.time() < deadline and not list(ckpts.glob("step_*.json")):  # the JSON commits a checkpoint
-        assert child.poll() is None, f"run ended before {stage} wrote a checkpoint"
-        time.sleep(0.05)
-    os.killpg(child.pid, signal.SIGKILL)
-    child.wait()
-    assert not (out / stage / f"{stage}.json").exists(), f"{stage} must not look finished after a kill"
-    assert not list(ckpts.glob("*.pt")), "checkpoints are safetensors + JSON, never pickles"
-    killed_at = max(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.json"))
-    assert 0 < killed_at < steps
+def _records(out: Path, stages: tuple[str, ...]) -> dict[str, tuple[int, int]]:
+    """(inode, mtime) of each stage's cache record ``.castex/stages/<stage>.json``: a stage that runs unlinks its
+    record first and writes a new one when it ends (flows/tasks.py run_stage), a cache hit leaves it as it was."""
+    return {s: ((st := (out / ".castex" / "stages" / f"{s}.json").stat()).st_ino, st.st_mtime_ns) for s in stages}
+
+
+def test_sigkill_during_a_stage_resumes_from_its_safetensors_checkpoint(spot_obj, uninterrupted, tmp_path):
+    """SIGKILL during stage I; the same command again, SIGKILLed during stage II; the same command to the end.
+    Each killed stage resumes from its last safetensors checkpoint (stage I in the second run, stage II in the
+    third), nothing upstream of the killed stage reruns, and both stages' maps equal the uninterrupted run's
+    bit for bit. (One chain of three runs for what were the tests [stage_1] and [stage_2], 2 runs each: the
+    stage-I kill's rerun is the stage-II kill's first run, the same command.)"""
+    args, reference, out = SIGKILL_ARGS, uninterrupted, tmp_path / "killed"
+    killed_at = {}
+    for stage in ("stage_1", "stage_2"):
+        if stage == "stage_2":
+            upstream = _records(out, ("load", "preprocess", "unwrap", "encode_prompt", "prepare_light"))
+        child = subprocess.Popen([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
+                                  *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=cli_env(),
+                                 start_new_session=True)
+        ckpts = out / stage / "checkpoints"
+        deadline = time.time() + 600
+        while time.time() < deadline and not list(ckpts.glob("step_*.json")):  # the JSON commits a checkpoint
+            assert child.poll() is None, f"run ended before {stage} wrote a checkpoint"
+            time.sleep(0.05)
+        os.killpg(child.pid, signal.SIGKILL)
+        child.wait()
+        assert not (out / stage / f"{stage}.json").exists(), f"{stage} must not look finished after a kill"
+        assert not list(ckpts.glob("*.pt")), "checkpoints are safetensors + JSON, never pickles"
+        killed_at[stage] = max(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.json"))
+        assert 0 < killed_at[stage] < SIGKILL_STEPS
+        if stage == "stage_2":  # the rerun after the stage-I kill: stage I resumed, nothing before it reran
+            report = json.loads((out / "stage_1" / "stage_1.json").read_text())
+            assert report["resumed_from_step"] is not None and report["resumed_from_step"] >= killed_at["stage_1"]
+            assert _records(out, tuple(upstream)) == upstream
 
     proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *args)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     statuses = stage_status(out)
-    assert statuses["unwrap"] == "cached", statuses
-    if stage == "stage_2":
-        assert statuses["stage_1"] == "cached", statuses
-    report = json.loads((out / stage / f"{stage}.json").read_text())
-    assert report["resumed_from_step"] is not None and report["resumed_from_step"] >= killed_at
+    assert statuses["unwrap"] == "cached" and statuses["stage_1"] == "cached", statuses
+    report = json.loads((out / "stage_2" / "stage_2.json").read_text())
+    assert report["resumed_from_step"] is not None and report["resumed_from_step"] >= killed_at["stage_2"]
     for s in ("stage_1", "stage_2"):
         resumed = torch.load(out / s / "maps.pt", weights_only=True)
         straight = torch.load(reference / s / "maps.pt", weights_only=True)

@@ -18,7 +18,9 @@ import pytest
 
 from cli_helpers import castex_cli
 
+# one view a step, stage II at 64 px: what the review checks is the qa/decision plumbing, not the maps
 FAST = ["--preset", "smoke", "--set", "stage_1.steps=2", "--set", "stage_2.steps=2", "--set", "texture.size=64",
+        "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1", "--set", "stage_2.resolution=64",
         "--set", "export.turntable=false", "--set", "export.contact_sheet=false", "--set", "qa.resolution=64"]
 QA_FLAGS = 8
 
