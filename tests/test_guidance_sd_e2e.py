@@ -19,10 +19,7 @@ def test_sd_x4_smoke_runs_the_dag_and_exports_a_valid_glb(spot_obj, tmp_path, ti
     monkeypatch.setenv("CASTEX_CACHE", str(tiny_cache))  # the tiny SD models are built there on first use
     out = tmp_path / "run"
     t0 = time.monotonic()
-    # one view a step and no turntable / contact sheet: the point is the cascade's models and the GLB, not the size
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), "--preset", "sd+x4-smoke",
-                      "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1",
-                      "--set", "export.turntable=false", "--set", "export.contact_sheet=false", timeout=1500)
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), "--preset", "sd+x4-smoke", timeout=1500)
     assert proc.returncode == 0, proc.stderr[-3000:]
     seconds = time.monotonic() - t0
     s1 = json.loads((out / "stage_1" / "stage_1.json").read_text())
