@@ -36,19 +36,17 @@ left per run is castex's own import (castex.config's pydantic models ≈ 1 s) an
 from __future__ import annotations
 
 import argparse
-import json
+import importlib.util
 import os
 import re
 import resource
-import select
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor, as_completed
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -413,126 +411,39 @@ PLUGINS: list[Path] = []  # set by main: the folder holding castex_mutant_gc.py 
 
 # --- fork server -------------------------------------------------------------------------------------
 # Each pytest run used to be a fresh `python -m pytest` process, and most of its ~4 CPU-s went to importing
-# torch, numpy, scipy, pytest (measured: `import torch` alone 2.3-2.8 CPU-s). The fork server is one process
-# that imports those third-party libraries once and then forks one child per run; the child sets up what a
-# fresh `python -m pytest` in the copy would have (cwd, environment, sys.path with the copy first, argv) and
-# runs pytest's own entry point, then exits like an interpreter does (atexit, flushing). castex, castex_flows
-# and the tests are never imported by the server (checked): every child imports them from its own copy.
-# torch and fork: the server runs no torch op, so no OpenMP/intra-op thread pool exists at the fork (checked:
-# the server has one thread), and its OMP_NUM_THREADS is the children's (libgomp reads it when loaded).
+# torch, numpy, scipy, pytest (measured: `import torch` alone 2.3-2.8 CPU-s). The fork server (bench/forkserver.py,
+# the one the tests' CLI runs use) is one process that imports those third-party libraries once and then forks
+# one child per run; the child becomes `python -m pytest ARGS` in the copy (cwd, environment, sys.path with the
+# copy first from its PYTHONPATH, argv, stdout/stderr into the run's log) and exits like an interpreter does.
+# castex, castex_flows and the tests are never imported by the server (it refuses to fork once they are): every
+# child imports them from its own copy. torch and fork: the server runs no torch op, so no OpenMP/intra-op thread
+# pool exists at the fork (it refuses to fork with a second thread), and its OMP_NUM_THREADS is the children's.
 PRELOAD = ("numpy", "scipy.linalg", "scipy.ndimage", "scipy.spatial", "torch", "PIL.Image", "trimesh", "embreex",
            "pydantic", "yaml", "typer", "rich", "pytest")
-REPO_MODULES = ("castex", "castex_flows", "conftest", "tests")
-
-
-def _serve() -> int:
-    """The fork server's loop (``mutants.py --fork-server``): JSON requests on stdin, one line each
-    (``id, cwd, path, env, args, log, timeout``), replies ``{id, rc, timeout, cpu}`` on stdout when that
-    run's child has exited. A child past its ``timeout`` is killed (its process group)."""
-    for name in PRELOAD:
-        __import__(name)
-    leaked = sorted(m for m in sys.modules if m.split(".")[0] in REPO_MODULES)
-    if leaked:  # a child would run these, not its copy's: the verdicts would mean nothing
-        raise SystemExit(f"fork server: preloading imported repository modules {leaked}")
-    if len(os.listdir("/proc/self/task")) != 1:
-        raise SystemExit("fork server: preloading started threads; forking would copy their locks, not them")
-    replies = os.fdopen(os.dup(1), "w", buffering=1)
-    os.dup2(2, 1)  # a stray print from a library goes to stderr, never into the replies
-    base_path = sys.path[1:]  # without the script's folder: a child's sys.path is `python -m pytest`'s
-    running: dict[int, list] = {}  # pid → [request id, deadline, killed]
-    buf, eof = b"", False
-    while not eof or running:
-        ready, _, _ = select.select([] if eof else [0], [], [], 0.05 if running else None)
-        if ready:
-            data = os.read(0, 1 << 16)
-            eof, buf = not data, buf + data
-            while b"\n" in buf:
-                line, buf = buf.split(b"\n", 1)
-                req = json.loads(line)
-                sys.stdout.flush()
-                sys.stderr.flush()
-                pid = os.fork()
-                if pid == 0:
-                    replies.close()
-                    return _child(req, base_path)
-                running[pid] = [req["id"], time.monotonic() + float(req["timeout"]), False]
-        while running:
-            pid, status, usage = os.wait4(-1, os.WNOHANG)
-            if pid == 0:
-                break
-            rid, _, killed = running.pop(pid)
-            replies.write(json.dumps({"id": rid, "rc": os.waitstatus_to_exitcode(status), "timeout": killed,
-                                      "cpu": usage.ru_utime + usage.ru_stime}) + "\n")
-        now = time.monotonic()
-        for pid, entry in running.items():
-            if not entry[2] and now > entry[1]:
-                entry[2] = True
-                try:
-                    os.killpg(pid, signal.SIGKILL)
-                except ProcessLookupError:  # not yet its own group leader
-                    os.kill(pid, signal.SIGKILL)
-    return 0
-
-
-def _child(req: dict, base_path: list[str]) -> int:
-    """In the forked child: become ``python -m pytest ARGS`` run in ``req["cwd"]`` with ``req["env"]``; the
-    return value goes up to ``sys.exit`` so the interpreter exits as pytest's own would."""
-    os.setpgid(0, 0)
-    null = os.open(os.devnull, os.O_RDONLY)
-    log = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    os.dup2(null, 0)
-    os.dup2(log, 1)
-    os.dup2(log, 2)
-    os.close(null)
-    os.close(log)
-    os.chdir(req["cwd"])
-    os.environ.clear()
-    os.environ.update(req["env"])
-    sys.path[:] = [req["cwd"], *req["path"], *base_path]  # `python -m` puts the cwd first, then PYTHONPATH
-    import pytest
-    import pytest.__main__ as entry
-
-    sys.argv = [entry.__file__, *req["args"]]
-    return pytest.console_main()
+_FORKSERVER = importlib.util.spec_from_file_location("forkserver", Path(__file__).resolve().with_name("forkserver.py"))
+forkserver = sys.modules.setdefault("forkserver", importlib.util.module_from_spec(_FORKSERVER))
+if not hasattr(forkserver, "ForkServer"):
+    _FORKSERVER.loader.exec_module(forkserver)
 
 
 class ForkServer:
-    """The client side: ``run`` (any thread) sends one request and waits for that run's exit status."""
+    """The client side: ``run`` (any thread) runs one pytest and waits for its exit status."""
 
     def __init__(self, env: dict[str, str]):
-        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--fork-server"], env=env,
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
-        self.lock, self.waiting, self.count = threading.Lock(), {}, 0
-        self.reader = threading.Thread(target=self._read, daemon=True)
-        self.reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            msg = json.loads(line)
-            with self.lock:
-                fut = self.waiting.pop(msg["id"])
-            fut.set_result(msg)
-        with self.lock:
-            for fut in self.waiting.values():
-                fut.set_exception(RuntimeError(f"the fork server exited (status {self.proc.wait()})"))
-            self.waiting.clear()
+        self.server = forkserver.ForkServer(preload=PRELOAD, env=env)
 
     def run(self, cwd: Path, path: list[str], env: dict[str, str], args: list[str], log: Path,
             timeout: float) -> dict:
-        fut: Future = Future()
-        with self.lock:
-            self.count += 1
-            self.waiting[self.count] = fut
-            self.proc.stdin.write(json.dumps({"id": self.count, "cwd": str(cwd), "path": path, "env": env,
-                                              "args": args, "log": str(log), "timeout": timeout}) + "\n")
-            self.proc.stdin.flush()
-        return fut.result()
+        """``python -m pytest ARGS`` in ``cwd`` with ``env`` (whose PYTHONPATH is ``path``), its output into
+        ``log``: ``{rc, timeout, cpu}`` (past ``timeout`` s the run and its descendants are killed)."""
+        assert env.get("PYTHONPATH", "") == os.pathsep.join(path)
+        with open(os.devnull, "rb") as null, open(log, "wb") as out:
+            rc, cpu, timed_out = self.server.run("pytest", args, env=env, cwd=str(cwd), timeout=timeout,
+                                                 fds=(null.fileno(), out.fileno(), out.fileno()))
+        return {"rc": rc, "timeout": timed_out, "cpu": cpu}
 
     def close(self) -> int:
-        self.proc.stdin.close()
-        rc = self.proc.wait()  # waited for: its children's CPU time counts in ours (RUSAGE_CHILDREN)
-        self.reader.join()
-        return rc
+        return self.server.close()  # waited for: its children's CPU time counts in ours (RUSAGE_CHILDREN)
 
 
 SERVER: list[ForkServer] = []  # set by main (empty: --subprocess, each run a fresh `python -m pytest`)
@@ -542,9 +453,8 @@ def child_env(path: list[str], first: list[str] = (), write_bytecode: bool = Fal
     """The environment of a pytest run (with ``path`` as PYTHONPATH); the fork server gets the same one."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(path), "PYTHONDONTWRITEBYTECODE": "1",
            "CASTEX_MUTANT_FIRST": "\n".join(first)}
-    if write_bytecode:
-        del env["PYTHONDONTWRITEBYTECODE"]
-        env["CASTEX_MUTANT_WRITE_BYTECODE"] = "1"
+    if write_bytecode:  # PYTHONDONTWRITEBYTECODE stays: the fork server runs only an environment like its own
+        env["CASTEX_MUTANT_WRITE_BYTECODE"] = "1"  # (forkserver.STARTUP_PREFIXES); GC_PLUGIN lifts the flag
     env.setdefault("OMP_NUM_THREADS", "1")  # --jobs pytest runs share the cores (tests/conftest.py says why)
     return env
 
@@ -666,8 +576,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--subprocess", action="store_true",
                     help="run each pytest as a fresh `python -m pytest` process instead of a fork-server child")
     argv = sys.argv[1:] if argv is None else argv
-    if argv == ["--fork-server"]:
-        return _serve()
     args = ap.parse_args(argv)
     chosen = [m for m in MUTANTS if not args.only or m.name in args.only.split(",")]
     t_start = time.perf_counter()
