@@ -1,7 +1,8 @@
 """A fork server: one interpreter imports the heavy third-party libraries once, then forks a child per run,
 and the child becomes ``python -m MODULE ARGS`` (or ``python SCRIPT ARGS``) with the caller's environment, cwd,
-stdin/stdout/stderr. Used by the tests' CLI runs (tests/cli_helpers.py), bench/mutants.py's pytest runs and
-bench/gpu_check.sh's CPU dry run (bench/gpucheck_forkserver.py).
+stdin/stdout/stderr. Used by the tests' CLI runs (tests/cli_helpers.py) and bench/mutants.py's pytest runs.
+bench/gpu_check.sh's CPU dry run keeps its own (bench/gpucheck_forkserver.py): its sections run this checkout,
+so it preloads castex too, which this server refuses (measured: the dry run on this one 79.7 -> 88.2 CPU-s).
 
 Why: every ``python -m castex.cli ...`` the tests start pays interpreter start plus importing torch, numpy,
 scipy, trimesh, PIL, pydantic, typer, ... (several CPU-s) before any work; the suite starts well over 100.
