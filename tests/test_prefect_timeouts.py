@@ -29,29 +29,39 @@ def texture(server, spot_obj: Path, out: Path, tiny_cache: Path, sets: list[str]
 def test_a_stage_past_its_timeout_is_timed_out_and_a_bigger_timeout_resumes(prefect_server, spot_obj, tiny_cache,
                                                                              tmp_path):
     out = tmp_path / "slow"
-    # the limit must fall after the first step and before the last on any machine: 300 steps take 24 s where
-    # CI measured 0.08 s a step (150 steps in 12 s; a 20 s limit let them all finish) and the setup before
-    # step 1 takes ~1 s there, ~3 s on the loaded 2-core box (~1.5 s a step)
     steps = MINI + ["stage_1.steps=300", "stage_1.checkpoint_every=1"]
-    first = texture(prefect_server, spot_obj, out, tiny_cache, steps + ["orchestration.stage_timeout_s.stage_1=6"])
-    assert first.returncode == 1, first.stdout[-2000:] + first.stderr[-3000:]
-    run = next(r for r in prefect_server.flow_runs() if (r.get("parameters") or {}).get("out") == str(out))
+    # The limit must fall after the first step and before the last. 300 steps take 24 s where CI measured 0.08 s
+    # a step. The stage's set-up before step 1 counts inside its limit (under 1 s on a quiet box, more than 6 s
+    # on a loaded one: CI at stop 31); a limit that falls inside it stops the stage "at step 0" with nothing to keep. Then the next try gives the stage the
+    # time that try's set-up took (the server's run time of the stopped task) plus 4 s of steps, resuming the
+    # same folder (load, unwrap cached).
+    limits = [6.0]
+    for _ in range(4):
+        limit = limits[-1]
+        first = texture(prefect_server, spot_obj, out, tiny_cache, steps + [f"orchestration.stage_timeout_s.stage_1={limit:g}"])
+        assert first.returncode == 1, first.stdout[-2000:] + first.stderr[-3000:]
+        run = max((r for r in prefect_server.flow_runs() if (r.get("parameters") or {}).get("out") == str(out)),
+                  key=lambda r: r["created"])  # this try's
+        stage_1 = [t for t in prefect_server.task_runs([run["id"]]) if t["task_key"].startswith("castex-stage_1-")]
+        manifest = json.loads((out / "manifest.json").read_text())
+        reason = manifest["stages"]["stage_1"]["error"]
+        if " at step 0 of " not in reason:
+            break
+        assert "(checkpoint kept)" in reason and not list((out / "stage_1" / "checkpoints").glob("step_*.json")), reason
+        limits.append(round(stage_1[0]["total_run_time"] + 4, 1))
     assert run["state_type"] == "FAILED", run["state"]
-    stage_1 = [t for t in prefect_server.task_runs([run["id"]]) if t["task_key"].startswith("castex-stage_1-")]
     assert [(t["state_type"], t["state_name"]) for t in stage_1] == [("FAILED", "TimedOut")], stage_1
-    manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "failed", manifest["status"]
     record = manifest["stages"]["stage_1"]
     assert record["status"] == "failed" and record["state"] == "TimedOut", record
-    reason = record["error"]
-    assert "\n" not in reason and "orchestration.stage_timeout_s.stage_1" in reason and "6 s" in reason and " at step " in reason, reason
+    assert "\n" not in reason and "orchestration.stage_timeout_s.stage_1" in reason and f"{limit:g} s" in reason and " at step " in reason, reason
     assert "stage_1" in first.stderr and "orchestration.stage_timeout_s.stage_1" in first.stderr, first.stderr[-2000:]
     # nothing of the stopped stage looks finished: no report, no maps, no stage record; nothing after it ran
     assert not (out / "stage_1" / "stage_1.json").exists() and not (out / "stage_1" / "maps.pt").exists()
     assert not (out / ".castex" / "stages" / "stage_1.json").exists()
     assert not any(n in manifest["stages"] for n in ("stage_2", "export")), list(manifest["stages"])
     ckpts = sorted(int(p.stem.split("_")[1]) for p in (out / "stage_1" / "checkpoints").glob("step_*.json"))
-    assert ckpts and 1 <= ckpts[-1] < 300, ckpts
+    assert ckpts and 1 <= ckpts[-1] < 300, (ckpts, limits, reason)
 
     again = texture(prefect_server, spot_obj, out, tiny_cache, steps + ["orchestration.stage_timeout_s.stage_1=3000"])
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
