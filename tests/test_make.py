@@ -18,9 +18,10 @@ def _dry_run(target: str, python: str | None = "python", **env_changes: str | No
 
         _missing_tool("make (Debian make)")
     # CI runs the suite under `make test`: a make inside it would inherit MAKELEVEL/MAKEFLAGS and print
-    # "Entering directory" lines, so the dry run gets a clean environment and no directory lines
+    # "Entering directory" lines, so the dry run gets a clean environment and no directory lines (nor a
+    # PYTEST_WORKERS override: the tests read the Makefile's own default)
     env = {k: v for k, v in os.environ.items()
-           if k not in ("MAKELEVEL", "MAKEFLAGS", "MFLAGS", "MAKEOVERRIDES", "VIRTUAL_ENV", "PYTHON")}
+           if k not in ("MAKELEVEL", "MAKEFLAGS", "MFLAGS", "MAKEOVERRIDES", "VIRTUAL_ENV", "PYTHON", "PYTEST_WORKERS")}
     for key, value in env_changes.items():
         if value is None:
             env.pop(key, None)
