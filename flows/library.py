@@ -208,6 +208,7 @@ def local_cluster(devices: list[str] | None = None, concurrency: int = 1, **sche
     NVML; distributed's own ``SpecCluster`` with a per-worker ``Nanny(env=...)``
     needs nothing more, and is the same code path on CPU.
     """
+    import dask.config
     from distributed import Nanny, Scheduler, SpecCluster
 
     devices = visible_gpus() if devices is None else list(devices)
@@ -220,7 +221,14 @@ def local_cluster(devices: list[str] | None = None, concurrency: int = 1, **sche
         for i, env in enumerate(worker_envs(devices, concurrency))
     }
     scheduler = {"cls": Scheduler, "options": {"dashboard": False, "host": "127.0.0.1", **scheduler_options}}
-    return SpecCluster(workers=workers, scheduler=scheduler, silence_logs=logging.WARNING, name="castex")
+    # Each Nanny spawns its worker with distributed's ``pre-spawn-environ``, whose MALLOC_TRIM_THRESHOLD_=65536
+    # fixes glibc's mmap threshold at 128 KiB: every tensor above that is a fresh mmap, page-faulted in and
+    # unmapped on free. It exists to hand memory back for distributed's memory limit, which is off here
+    # (memory_limit=0), so it only cost: MINI assets on a worker spent ~2/3 of their CPU in the kernel
+    # (the environment light's prefilter: 5.4 user + 10.8 sys s). Unset, workers allocate as the threads runner
+    # does. Nannies read it when made, inside SpecCluster(): the setting need not outlive this call.
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        return SpecCluster(workers=workers, scheduler=scheduler, silence_logs=logging.WARNING, name="castex")
 
 
 def make_task_runner(runner: str, concurrency: int, address: str | None = None, devices: list[str] | None = None):

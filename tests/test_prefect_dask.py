@@ -49,9 +49,12 @@ def test_four_fake_gpus_give_four_worker_processes_each_seeing_one():
 
     with local_cluster(devices=["0", "1", "2", "3"]) as cluster, Client(cluster) as client:
         client.wait_for_workers(4, timeout=180)
-        seen = client.run(lambda: (os.environ.get("CUDA_VISIBLE_DEVICES"), os.getpid()))
+        seen = client.run(lambda: (os.environ.get("CUDA_VISIBLE_DEVICES"), os.getpid(),
+                                   os.environ.get("MALLOC_TRIM_THRESHOLD_")))
         info = client.scheduler_info()["workers"]
     assert sorted(v[0] for v in seen.values()) == ["0", "1", "2", "3"]
+    # spawned without distributed's MALLOC_TRIM_THRESHOLD_ (flows/library.py: it only serves a memory limit)
+    assert [v[2] for v in seen.values()] == [os.environ.get("MALLOC_TRIM_THRESHOLD_")] * 4
     assert len({v[1] for v in seen.values()}) == 4, "each worker is its own process"
     assert all(w["nthreads"] == 1 for w in info.values()), "one asset at a time per GPU"
 
@@ -107,30 +110,43 @@ def test_dask_address_with_a_real_scheduler_and_two_workers(spot_obj, tiny_cache
     manifest.write_text("id,mesh,prompt,overrides\n" + "".join(
         f"a{i},{spot_obj},{p},seed={i}\n" for i, p in enumerate(["a cow", "a red cow", "a wooden cow", "a gold cow"])))
     env = {**cli_env(embedded=True), "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": os.environ.get("PYTHONPATH", "")}
+    # the reference (threads) run first, before any Dask process exists: it fills the castex cache (the
+    # prefiltered light, prompt embeddings) once in one process, where two workers starting together both
+    # missed it and built it at once (the old order: the reference read what the dask run had written). It
+    # reports to this process's CLI server (tests/cli_helpers.py): the embedded server is the dask run's
+    # point, not the reference's, and a second one cost ≈ 8 CPU-s more
+    reference = _library(tmp_path / "threads", manifest, "--concurrency", "2",
+                         env={**cli_env(), "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": env["PYTHONPATH"]})
+    assert reference.returncode == 0, reference.stdout + reference.stderr
+    # the workers' Dask config as docs/prefect.md advises a cluster without Dask's memory limit: the nanny
+    # spawns no worker with MALLOC_TRIM_THRESHOLD_ (it made every tensor above 128 KiB a fresh page-faulted
+    # mmap: ~17 of each worker's ~53 CPU-s were kernel time), as castex's own local cluster does
+    (tmp_path / "dask-config").mkdir()
+    (tmp_path / "dask-config" / "castex-test.yaml").write_text(
+        "distributed:\n  nanny:\n    pre-spawn-environ:\n      MALLOC_TRIM_THRESHOLD_: null\n")
+    dask_env = {**env, "DASK_CONFIG": str(tmp_path / "dask-config")}
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     procs = [start([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
-                    str(port), "--no-dashboard"], env, tmp_path / "scheduler.log")]
+                    str(port), "--no-dashboard"], dask_env, tmp_path / "scheduler.log")]
     try:
         for name in ("w1", "w2"):
             procs.append(start([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
-                                "--name", name, "--no-dashboard", "--memory-limit", "0"], env,
+                                "--name", name, "--no-dashboard", "--memory-limit", "0"], dask_env,
                                tmp_path / f"{name}.log"))
         from distributed import Client
 
         with Client(address, timeout=120) as client:
             client.wait_for_workers(2, timeout=180)
+            # the config above reached the worker processes (what a user's cluster would check)
+            trim = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+        assert list(trim.values()) == [env.get("MALLOC_TRIM_THRESHOLD_")] * 2, trim
         proc = _library(tmp_path / "dask", manifest, "--runner", "dask", "--dask-address", address, env=env)
     finally:
         for p in reversed(procs):
             stop(p)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "INFO" not in proc.stderr, f"Dask/Prefect INFO lines on the terminal:\n{proc.stderr[-2000:]}"
-    # the reference (threads) run reports to this process's CLI server (tests/cli_helpers.py): the embedded
-    # server is the dask run's point, not the reference's, and a second one cost ≈ 8 CPU-s more
-    reference = _library(tmp_path / "threads", manifest, "--concurrency", "2",
-                         env={**cli_env(), "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": env["PYTHONPATH"]})
-    assert reference.returncode == 0, reference.stdout + reference.stderr
     # embedded mode (the dask run): the one Prefect home (here the session's PREFECT_HOME), no database per run folder
     assert (Path(env["PREFECT_HOME"]) / "prefect.db").is_file()
     assert not list((tmp_path / "threads").rglob("prefect.db")) and not list((tmp_path / "dask").rglob("prefect.db"))
