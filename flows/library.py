@@ -224,10 +224,16 @@ def local_cluster(devices: list[str] | None = None, concurrency: int = 1, **sche
     # Each Nanny spawns its worker with distributed's ``pre-spawn-environ``, whose MALLOC_TRIM_THRESHOLD_=65536
     # fixes glibc's mmap threshold at 128 KiB: every tensor above that is a fresh mmap, page-faulted in and
     # unmapped on free. It exists to hand memory back for distributed's memory limit, which is off here
-    # (memory_limit=0), so it only cost: MINI assets on a worker spent ~2/3 of their CPU in the kernel
-    # (the environment light's prefilter: 5.4 user + 10.8 sys s). Unset, workers allocate as the threads runner
-    # does. Nannies read it when made, inside SpecCluster(): the setting need not outlive this call.
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+    # (memory_limit=0), so it only cost: a worker with two MINI assets spent 17 of its 53 CPU-s in the kernel
+    # (the environment light's prefilter alone 5.4 user + 10.8 sys s). Unset, workers allocate as the threads runner
+    # does. Two samplers feed only views this cluster has none of (dashboards off, no user client): the
+    # worker's statistical profiler (every 10 ms) and every server's event-loop tick (every 20 ms: a metric,
+    # and an INFO line that silence_logs hides). Idle, they cost a scheduler + nanny + worker 3.6 CPU-s a
+    # minute; with the profiler off and a 1 s tick, 0.44. The scheduler, the nannies and (through each nanny's
+    # copy of this config) the workers read these when made, inside SpecCluster(): the setting need not
+    # outlive this call.
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                          "distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "1s"}):
         return SpecCluster(workers=workers, scheduler=scheduler, silence_logs=logging.WARNING, name="castex")
 
 

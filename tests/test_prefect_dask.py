@@ -49,12 +49,14 @@ def test_four_fake_gpus_give_four_worker_processes_each_seeing_one():
 
     with local_cluster(devices=["0", "1", "2", "3"]) as cluster, Client(cluster) as client:
         client.wait_for_workers(4, timeout=180)
-        seen = client.run(lambda: (os.environ.get("CUDA_VISIBLE_DEVICES"), os.getpid(),
-                                   os.environ.get("MALLOC_TRIM_THRESHOLD_")))
+        seen = client.run(lambda dask_worker: (os.environ.get("CUDA_VISIBLE_DEVICES"), os.getpid(),
+                                               os.environ.get("MALLOC_TRIM_THRESHOLD_"),
+                                               "profile" in dask_worker.periodic_callbacks))
         info = client.scheduler_info()["workers"]
     assert sorted(v[0] for v in seen.values()) == ["0", "1", "2", "3"]
     # spawned without distributed's MALLOC_TRIM_THRESHOLD_ (flows/library.py: it only serves a memory limit)
     assert [v[2] for v in seen.values()] == [os.environ.get("MALLOC_TRIM_THRESHOLD_")] * 4
+    assert not any(v[3] for v in seen.values()), "no profiler sampling a worker's stack every 10 ms"
     assert len({v[1] for v in seen.values()}) == 4, "each worker is its own process"
     assert all(w["nthreads"] == 1 for w in info.values()), "one asset at a time per GPU"
 
@@ -120,10 +122,12 @@ def test_dask_address_with_a_real_scheduler_and_two_workers(spot_obj, tiny_cache
     assert reference.returncode == 0, reference.stdout + reference.stderr
     # the workers' Dask config as docs/prefect.md advises a cluster without Dask's memory limit: the nanny
     # spawns no worker with MALLOC_TRIM_THRESHOLD_ (it made every tensor above 128 KiB a fresh page-faulted
-    # mmap: ~17 of each worker's ~53 CPU-s were kernel time), as castex's own local cluster does
+    # mmap: ~17 of each worker's ~53 CPU-s were kernel time), as castex's own local cluster does; and, as it
+    # does too, no worker profiler and a 1 s event-loop tick (they feed only a dashboard, off here)
     (tmp_path / "dask-config").mkdir()
     (tmp_path / "dask-config" / "castex-test.yaml").write_text(
-        "distributed:\n  nanny:\n    pre-spawn-environ:\n      MALLOC_TRIM_THRESHOLD_: null\n")
+        "distributed:\n  nanny:\n    pre-spawn-environ:\n      MALLOC_TRIM_THRESHOLD_: null\n"
+        "  worker:\n    profile:\n      enabled: false\n  admin:\n    tick:\n      interval: 1s\n")
     dask_env = {**env, "DASK_CONFIG": str(tmp_path / "dask-config")}
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
@@ -139,8 +143,9 @@ def test_dask_address_with_a_real_scheduler_and_two_workers(spot_obj, tiny_cache
         with Client(address, timeout=120) as client:
             client.wait_for_workers(2, timeout=180)
             # the config above reached the worker processes (what a user's cluster would check)
-            trim = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
-        assert list(trim.values()) == [env.get("MALLOC_TRIM_THRESHOLD_")] * 2, trim
+            trim = client.run(lambda dask_worker: (os.environ.get("MALLOC_TRIM_THRESHOLD_"),
+                                                   "profile" in dask_worker.periodic_callbacks))
+        assert list(trim.values()) == [(env.get("MALLOC_TRIM_THRESHOLD_"), False)] * 2, trim
         proc = _library(tmp_path / "dask", manifest, "--runner", "dask", "--dask-address", address, env=env)
     finally:
         for p in reversed(procs):
