@@ -229,7 +229,8 @@ def local_cluster(devices: list[str] | None = None, concurrency: int = 1, **sche
     # does. Two samplers feed only views this cluster has none of (dashboards off, no user client): the
     # worker's statistical profiler (every 10 ms) and every server's event-loop tick (every 20 ms: a metric,
     # and an INFO line that silence_logs hides). Idle, they cost a scheduler + nanny + worker 3.6 CPU-s a
-    # minute; with the profiler off and a 1 s tick, 0.44. The scheduler, the nannies and (through each nanny's
+    # minute; with the profiler off and a 1 s tick, 0.44 (measured with a 2 s system monitor too, which alone
+    # changed nothing). The scheduler, the nannies and (through each nanny's
     # copy of this config) the workers read these when made, inside SpecCluster(): the setting need not
     # outlive this call.
     with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
