@@ -6,8 +6,8 @@ so it preloads castex too, which this server refuses (measured: the dry run on t
 
 Why: every ``python -m castex.cli ...`` the tests start pays interpreter start plus importing torch, numpy,
 scipy, trimesh, PIL, pydantic, typer, ... (several CPU-s) before any work; the suite starts well over 100.
-A forked child finds those modules already imported; everything else (castex, castex_flows, flows, Prefect,
-the tests) it imports itself, from its own sys.path, exactly as a fresh interpreter would.
+A forked child finds those modules already imported; everything else (castex, castex_flows, flows, the
+tests) it imports itself, from its own sys.path, exactly as a fresh interpreter would.
 
 What a child gets, and how it matches ``python -m MODULE ARGS`` (tests/test_forkserver.py checks the ones a
 test can tell apart):
@@ -37,11 +37,20 @@ they start or import (``STARTUP_PREFIXES``: PYTHON* but PYTHONPATH, OMP_*, LD_*,
 FSSPEC_*, ...; found by importing each PRELOAD module under a recording ``os.environ``): a child whose
 environment differs from the server's there would not see its own values. The hash seed is the server's.
 
+Prefect (PREFECT_PRELOAD) is preloaded although its import reads the environment, the cwd's .env /
+prefect.toml / pyproject.toml, the profiles file, HOME, argv and the terminal (prefect.context's root settings
+context, prefect.main's logging set-up, analytics, plugins): the server imports it in a neutral environment
+with its logging set-up skipped, and a child takes the prefect modules out of ``sys.modules`` until it imports
+one, then puts back what that import would load and re-runs the statements that read those (PREFECT_INIT, in
+their own module, file and line), so it sees what a fresh import in its own environment sees, when it imports
+(castex sets Prefect's defaults just before). Left different, by design: loggers that prefect modules the
+child has not imported yet created in the server exist (each as a new logger is: no level, no handler).
+
 The server refuses to fork (each request; its ready line says so at start, and the client then runs real
 execs) while it has more than one thread (a child
 would inherit locks held by threads that do not exist in it) or once it has imported one of REFUSED
-(castex or the tests: a child would run the server's copies, not its own; Prefect: it reads its settings
-from the environment when imported, prefect.context's root settings context).
+(castex or the tests: a child would run the server's copies, not its own), or Prefect when a PREFECT_INIT
+statement is not found (another Prefect version: its import-time reads must be checked again).
 
     python bench/forkserver.py serve SOCKET PARENT_PID PRELOAD,... [REFUSED,...]   # ForkServer starts it
 
@@ -77,7 +86,36 @@ CLI_PRELOAD = ("numpy", "numpy.random", "scipy.linalg", "scipy.ndimage", "scipy.
                "h11", "httpcore", "slugify", "typing_extensions", "jsonschema_specifications", "colorama", "asyncio",
                "email.message", "http.client", "unittest.mock", "zipfile", "sqlite3", "aiosqlite", "readchar", "toml",
                "humanize", "exceptiongroup", "sniffio", "amplitude", "torchgen")
-REFUSED = ("castex", "castex_flows", "flows", "tests", "conftest", "cli_helpers", "prefect_helpers", "prefect")
+# Prefect: the modules a castex run imports (these pull in the other ~240 prefect.* of a cached MINI run). Prefect
+# reads its settings and more when imported; what it captured is re-run in each child at its first `import prefect`
+# (see PREFECT_INIT), so the preloaded copy is the one a fresh import of the child's environment would give.
+PREFECT_PRELOAD = ("prefect.main", "prefect.artifacts", "prefect.flow_engine", "prefect.task_engine",
+                   "prefect.task_runners", "prefect.results", "prefect.runtime.flow_run", "prefect.runtime.task_run",
+                   "prefect.runtime.deployment", "prefect.logging.handlers", "prefect.events.worker",
+                   "prefect.futures", "prefect.cache_policies", "prefect.states", "prefect.utilities.visualization")
+CLI_PRELOAD = CLI_PRELOAD + PREFECT_PRELOAD
+REFUSED = ("castex", "castex_flows", "flows", "tests", "conftest", "cli_helpers", "prefect_helpers")
+# Every top-level statement of Prefect's modules that reads the environment, the cwd, files, argv or the terminal
+# when Prefect is imported (found 2026-12-24, prefect 3.9.8: importing the run's prefect modules under a
+# recording os.environ / open audit hook, and diffing every prefect module's globals and pydantic field defaults
+# between two imports with different environments, HOME, cwd files): (module, statement as ast.unparse writes
+# it, or its start), in the order a fresh import runs them. A child re-runs them, compiled at their own file and
+# line, in their module's namespace, when it first imports prefect. The server's own import runs them in a
+# neutral environment (no PREFECT_*, a throw-away PREFECT_HOME) and with setup_logging a no-op, so that no
+# logging configuration is left for a child to undo. A statement not found (another Prefect version): the
+# server does not preload Prefect (it refuses, and every run is a real exec).
+PREFECT_INIT = (
+    ("prefect.settings.constants", "DEFAULT_PREFECT_HOME = Path.home() / '.prefect'"),  # HOME
+    ("prefect.settings.models.plugins", "_warn_on_deprecated_env_prefix()"),  # PREFECT_EXPERIMENTS_PLUGINS_*
+    ("prefect.context", "GLOBAL_SETTINGS_CONTEXT: SettingsContext = root_settings_context()"),  # env, profiles,
+    # .env/prefect.toml/pyproject.toml in the cwd, argv `--profile`, mkdir PREFECT_HOME, missing-profile warning
+    ("prefect", "_initialize_sdk_analytics()"),  # DO_NOT_TRACK, CI detection, the terminal, the first-run notice
+    ("prefect", "_initialize_plugins()"),  # plugins.enabled and their start-up hooks
+    ("prefect.main", "prefect.logging.configuration.setup_logging()"),  # PREFECT_LOGGING_*, logging.yml
+    ("prefect.main", "prefect.logging.get_logger('profiles').debug("),  # "Using profile ..." at DEBUG
+)
+# what PREFECT_INIT resets first, as a fresh interpreter has it (flags the server's import set)
+PREFECT_FRESH = (("prefect._internal.analytics", "_telemetry_initialized", False),)
 # environment names read at interpreter start / by the loader / by libgomp, OpenBLAS, MKL / by a preloaded
 # module at import (checked 2026-12-24 by importing CLI_PRELOAD under a recording os.environ: every name read
 # matches one of these, except HOME/PYTHONUSERBASE/_PYTHON_* that sysconfig reads for the user site, which does
@@ -86,7 +124,10 @@ STARTUP_PREFIXES = ("PYTHON", "OMP_", "GOMP_", "KMP_", "MKL_", "OPENBLAS", "BLIS
                     "PILLOW_", "TORCH", "PYTORCH", "FX_", "KINETO", "COMPILE_STROBELIGHT", "LD_", "MALLOC_",
                     "GLIBC_TUNABLES", "LANG", "LC_", "TYPER_", "_TYPER", "NETWORKX", "_NETWORKX", "GRIFFE_",
                     "COOLNAME_", "PENDULUM_", "PYDANTIC_", "OTEL_", "PROMETHEUS", "prometheus_multiproc_dir",
-                    "FSSPEC_", "IMAGEIO_", "OpenImageIO", "OPENIMAGEIO", "TQDM_", "SOURCE_DATE_EPOCH")
+                    "FSSPEC_", "IMAGEIO_", "OpenImageIO", "OPENIMAGEIO", "TQDM_", "SOURCE_DATE_EPOCH",
+                    # read when Prefect's modules import: httpx's module-level SSL contexts (prefect.blocks.webhook),
+                    # APISettings.ssl_cert_file's default, websockets' limits (prefect.events.clients)
+                    "SSL_CERT", "SSLKEYLOGFILE", "WEBSOCKETS_")
 PER_CHILD = ("PYTHONPATH",)  # rebuilt in each child (sys.path)
 PR_SET_PDEATHSIG, PR_SET_CHILD_SUBREAPER = 1, 36
 
@@ -165,12 +206,19 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
     saved = os.environ.get("OPENBLAS_NUM_THREADS")
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     loaded = []
-    for name in preload:
+    prefect = [n for n in preload if n.split(".")[0] == "prefect"]
+    for name in [n for n in preload if n not in prefect]:
         try:
             __import__(name)
             loaded.append(name)
         except Exception as exc:  # noqa: BLE001 - a child that needs it imports it itself and reports the error
             print(f"fork server: preloading {name} failed: {exc}", file=sys.stderr, flush=True)
+    if prefect:
+        global _PREFECT_INIT_CODE
+        _PREFECT_INIT_CODE, why = _preload_prefect(prefect, loaded)
+        if _PREFECT_INIT_CODE is None:  # a child could not be made what a fresh import gives: never fork
+            print(f"fork server: {why}; Prefect is refused", file=sys.stderr, flush=True)
+            refused = (*refused, "prefect")
     if saved is None:
         del os.environ["OPENBLAS_NUM_THREADS"]
     else:
@@ -299,6 +347,149 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
     return None
 
 
+_PREFECT_INIT_CODE: tuple | None = None  # the server's compiled PREFECT_INIT and import edges, for its children
+
+
+def _preload_prefect(names: list[str], loaded: list[str]) -> tuple[list | None, str]:
+    """Import Prefect's ``names`` in a neutral environment (no PREFECT_* variable, a throw-away PREFECT_HOME,
+    logging left unconfigured), recording which module's import imports which, and compile PREFECT_INIT;
+    returns ``((code, edges), "")`` or ``(None, why)``."""
+    import ast
+    import builtins
+    import importlib.util
+    import shutil
+
+    saved = {k: v for k, v in os.environ.items() if k.startswith("PREFECT_")}
+    for k in saved:
+        del os.environ[k]
+    home = tempfile.mkdtemp(prefix="forkserver-prefect-home-")
+    os.environ["PREFECT_HOME"] = home
+    try:
+        edges: dict[str, set[str]] = {}
+        real_import = builtins.__import__
+
+        def recording_import(name, globals=None, locals=None, fromlist=(), level=0):
+            """__import__, noting which module's import (the innermost module body running) imports what."""
+            module = real_import(name, globals, locals, fromlist, level)
+            frame = sys._getframe(1)
+            while frame is not None and frame.f_code.co_name != "<module>":
+                frame = frame.f_back
+            if frame is not None:
+                target = importlib.util.resolve_name("." * level + name, (globals or {}).get("__package__")) \
+                    if level else name
+                got = edges.setdefault(frame.f_globals.get("__name__"), set())
+                got.add(target)
+                got.update(f"{target}.{x}" for x in fromlist or () if f"{target}.{x}" in sys.modules)
+            return module
+
+        builtins.__import__ = recording_import
+        try:
+            import prefect.logging.configuration as configuration
+
+            setup_logging = configuration.setup_logging
+            configuration.setup_logging = lambda incremental=None: {}  # each child runs the real one (PREFECT_INIT)
+            try:
+                for name in names:
+                    __import__(name)
+                    loaded.append(name)
+            finally:
+                configuration.setup_logging = setup_logging
+        finally:
+            builtins.__import__ = real_import
+        code = []
+        for module, statement in PREFECT_INIT:
+            path = getattr(sys.modules.get(module), "__file__", None)
+            with open(path, encoding="utf-8") as fh:
+                tree = ast.parse(fh.read(), path)
+            found = [node for node in tree.body if ast.unparse(node) == statement
+                     or (statement.endswith("(") and ast.unparse(node).startswith(statement))]
+            if len(found) != 1:
+                return None, f"{module}: {len(found)} top-level statements `{statement}` (1 expected)"
+            targets = [t.id for node in found for t in getattr(node, "targets", [getattr(node, "target", None)])
+                       if isinstance(t, ast.Name)]
+            code.append((module, compile(ast.Module(body=found, type_ignores=[]), path, "exec"), targets))
+        return (code, edges), ""
+    except Exception as exc:  # noqa: BLE001 - then Prefect is refused and each run is a real exec
+        return None, f"preloading Prefect failed: {exc!r}"
+    finally:
+        os.environ.pop("PREFECT_HOME", None)
+        os.environ.update(saved)
+        shutil.rmtree(home, ignore_errors=True)
+
+
+class _PrefectImport:
+    """In a child: the preloaded prefect modules are out of ``sys.modules`` (and their parents' attributes), as in a
+    fresh interpreter, until the run imports one; this meta-path finder then puts back that module and what its
+    import would have imported (the server recorded the import edges), and re-runs their PREFECT_INIT
+    statements, in a fresh import's order, with the environment, cwd and files the run has at that moment
+    (castex sets Prefect's defaults just before it imports Prefect; prefect.main's logging set-up comes after
+    castex's own, as in a fresh process)."""
+
+    def __init__(self, code: list, edges: dict[str, set[str]]):
+        self.code, self.edges, self.replaced = code, edges, {}
+        self.stash = {n: m for n, m in sys.modules.items() if n == "prefect" or n.startswith("prefect.")}
+        self.specs = {n: m.__spec__ for n, m in self.stash.items()}
+        for name, module in self.stash.items():
+            del sys.modules[name]
+            parent, _, child = name.rpartition(".")
+            if parent in self.stash and vars(self.stash[parent]).get(child) is module:  # (not getattr: a module
+                delattr(self.stash[parent], child)  # __getattr__ would import) the import system sets it again
+        for name, attr, value in PREFECT_FRESH:
+            setattr(self.stash[name], attr, value)
+        sys.meta_path.insert(0, self)
+
+    def find_spec(self, name, path=None, target=None):
+        if name not in self.stash or name in sys.modules:
+            return None
+        import importlib.machinery
+
+        spec = self.specs[name]
+        return importlib.machinery.ModuleSpec(name, self, origin=spec.origin,
+                                              is_package=spec.submodule_search_locations is not None)
+
+    def create_module(self, spec):
+        return self.stash[spec.name]
+
+    def exec_module(self, module) -> None:
+        name = module.__name__
+        module.__spec__ = self.specs[name]  # the import system set ours
+        todo, want = [name], set()
+        while todo:  # what importing `name` imports: parents, then the recorded edges
+            n = todo.pop()
+            parts = n.split(".")
+            for m in [".".join(parts[:i]) for i in range(1, len(parts) + 1)] + sorted(self.edges.get(n, ())):
+                if m in self.stash and m not in want and (m == name or m not in sys.modules):
+                    want.add(m)
+                    todo.append(m)
+        restored = [n for n in self.stash if n in want]  # the server's (a module follows its submodules)
+        for n in restored:
+            sys.modules[n] = self.stash.pop(n)
+        for n in restored:
+            parent, _, child = n.rpartition(".")
+            if parent in sys.modules:
+                setattr(sys.modules[parent], child, sys.modules[n])
+            namespace = vars(sys.modules[n])
+            for k, v in list(namespace.items()):  # objects an earlier statement replaced (`from X import Y`)
+                if id(v) in self.replaced and self.replaced[id(v)][0] is v:
+                    namespace[k] = self.replaced[id(v)][1]
+        for module_name, code, targets in self.code:
+            if module_name in want:
+                namespace = vars(sys.modules[module_name])
+                before = {t: namespace.pop(t) for t in targets if t in namespace}  # unset before it runs, as fresh
+                exec(code, namespace)  # noqa: S102 - Prefect's own statement, at its own file and line
+                for t, old in before.items():
+                    self.replaced[id(old)] = (old, namespace.get(t))
+                    if isinstance(old, (bool, int, float, str, bytes, tuple, type(None))):
+                        continue  # only an object of its own is replaced by identity
+                    for n in restored:
+                        other = vars(sys.modules[n])
+                        for k, v in list(other.items()):
+                            if v is old:
+                                other[k] = namespace.get(t)
+        if not self.stash:
+            sys.meta_path.remove(self)
+
+
 def _pythonpath(value: str, cwd: str) -> list[str]:
     """PYTHONPATH's entries as sys.path holds them (site makes them absolute: an empty one is the cwd)."""
     return [os.path.abspath(os.path.join(cwd, p)) for p in value.split(os.pathsep)] if value else []
@@ -374,6 +565,8 @@ def _child(req: dict, fds: list[int]) -> None:
     atexit.register(gc.unfreeze)
     if req.get("blas_threads", 1) != 1:
         _set_blas_threads(req["blas_threads"])
+    if _PREFECT_INIT_CODE is not None and "prefect" in sys.modules:
+        _PrefectImport(*_PREFECT_INIT_CODE)
     if "numpy.random" in sys.modules:
         sys.modules["numpy.random"].seed()  # fresh OS entropy, as importing numpy in a new process gives
     if sys.stdout is not None and os.isatty(1):  # the server's stdout is a pipe; a fresh one on a terminal

@@ -13,9 +13,10 @@ is exercised by the tests that ask for ``cli_env(embedded=True)`` or build their
   database per run folder), test_doctor.py::test_cli_doctor_json (doctor's embedded-mode line).
 
 A run to completion (:func:`castex_cli`, :func:`run_cli`) is a child forked from ONE fork server per pytest
-process (bench/forkserver.py): the server imported torch, numpy, scipy, trimesh, pydantic, typer, ... once, so a
-child skips that fixed cost (several CPU-s) and imports only castex, Prefect and what they need, from its own
-sys.path; it gets the caller's environment (replaced wholesale), cwd, stdin/stdout/stderr and exit status as
+process (bench/forkserver.py): the server imported torch, numpy, scipy, trimesh, pydantic, typer, Prefect, ...
+once, so a child skips that fixed cost (several CPU-s) and imports only castex and what it needs, from its own
+sys.path (Prefect's import-time reads of the environment, cwd and files are re-run in the child when it imports
+Prefect: it sees its own PREFECT_API_URL, PREFECT_HOME, profile, logging settings); it gets the caller's environment (replaced wholesale), cwd, stdin/stdout/stderr and exit status as
 ``python -m castex.cli ARGS`` would (tests/test_forkserver.py checks fork against exec). The server is started
 on first use, a direct child of this process (its CPU and its children's count in ours once it is reaped, at
 exit); :data:`FORK_CPU` sums the children's CPU seconds meanwhile (the cpuprof plugin adds it). A real exec is

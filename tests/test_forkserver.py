@@ -3,7 +3,9 @@
 real exec) gives the same exit status, stdout, stderr and files; the child sees the caller's environment and
 cwd, not the server's; a timeout leaves nothing of the run alive; the server refuses to fork with a thread
 running or castex imported. Cheap: small probe modules, the servers here preload (almost) nothing, and the
-castex commands are ones that never import torch."""
+castex commands are ones that never import torch. Prefect, which the CLI server preloads: a child sees what a
+fresh import of Prefect gives in the child's own environment, cwd and files (settings, profile, home, logging, a
+flow run's API), not the server's."""
 
 from __future__ import annotations
 
@@ -13,9 +15,11 @@ import sys
 import textwrap
 import time
 
+import httpx
 import pytest
 
 from cli_helpers import forkserver, run_cli
+from prefect_helpers import cli_server
 
 PROBE = textwrap.dedent('''
     import atexit, ctypes, json, os, sys
@@ -170,3 +174,139 @@ def test_an_interpreter_start_variable_makes_it_a_real_exec(bare_server):
     assert bare_server.can_run(dict(bare_server.env, FK_SET="anything", PYTHONPATH="/elsewhere"))
     assert not bare_server.can_run(dict(bare_server.env, OMP_NUM_THREADS="7"))
     assert not bare_server.can_run(dict(bare_server.env, PYTHONHASHSEED="1"))
+
+
+# What Prefect sees, printed twice: after `import prefect` (settings, profile, home; castex's own first Prefect
+# import is `import prefect.context`, in embedded mode) and after `from prefect import flow` (prefect.main: logging
+# configured from the PREFECT_LOGGING_* settings), plus log lines in a format set only in the child's environment.
+PREFECT_PROBE = textwrap.dedent('''
+    import json, logging, os, sys
+    os.environ.setdefault("PREFECT_LOGGING_EXTRA_LOGGERS", "fkextra")  # castex too sets defaults, then imports
+    before = sorted(m for m in sys.modules if m.split(".")[0] == "prefect")
+    import prefect
+    import prefect.context
+    import prefect.logging.configuration
+    import prefect.settings.constants
+    import prefect.settings.sources
+    from prefect.settings import get_current_settings
+
+    def state():
+        s = get_current_settings()
+        loggers = {n: [lg.level, lg.propagate, lg.disabled, sorted(f"{type(h).__name__}:{h.level}" for h in lg.handlers),
+                       sorted(type(f).__name__ for f in lg.filters)]
+                   for n, lg in [("", logging.getLogger()), *logging.root.manager.loggerDict.items()]
+                   if isinstance(lg, logging.Logger) and n.split(".")[0] in ("", "prefect", "fkextra")}
+        return {"api_url": s.api.url, "home": str(s.home), "home_is_dir": s.home.is_dir(), "retries": s.tasks.default_retries,
+                "profile": prefect.context.get_settings_context().profile.name, "logging_level": s.logging.level,
+                "extra_loggers": s.logging.extra_loggers, "persist": s.results.persist_by_default,
+                "profiles_path": str(s.profiles_path), "telemetry_checked": prefect._internal.analytics._telemetry_initialized,
+                "default_home": [str(prefect.settings.constants.DEFAULT_PREFECT_HOME),
+                                 str(prefect.settings.sources.DEFAULT_PREFECT_HOME)],
+                "logging_configured": sorted(prefect.logging.configuration.PROCESS_LOGGING_CONFIG), "loggers": loggers}
+
+    print(json.dumps({"prefect_modules_before_import": before, **state()}, sort_keys=True, default=str))
+    from prefect import flow
+    print(json.dumps(state(), sort_keys=True, default=str))
+    prefect.logging.get_logger("fkprobe").warning("a prefect warning")
+    logging.getLogger("fkextra").warning("an extra logger's warning")
+    if sys.argv[1:] == ["flow"]:
+        @flow(name="fkprefect-flow", persist_result=False)
+        def probe_flow():
+            return 42
+        done = probe_flow(return_state=True)
+        print(json.dumps({"flow_run": str(done.state_details.flow_run_id), "result": done.result()}))
+''')
+
+
+@pytest.fixture(scope="module")
+def prefect_server(tmp_path_factory):
+    """A server that preloaded Prefect (only it: cheap) in an environment with Prefect settings of its own, which
+    no child here has: an API on a dead port, its own PREFECT_HOME and profiles file, logging at ERROR."""
+    folder = tmp_path_factory.mktemp("fkserver")
+    (folder / "profiles.toml").write_text('active = "server"\n[profiles.server]\nPREFECT_TASKS_DEFAULT_RETRIES = "9"\n')
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env.update(PREFECT_API_URL="http://127.0.0.1:9/api", PREFECT_HOME=str(folder / "home"), PREFECT_LOGGING_LEVEL="ERROR",
+               PREFECT_PROFILES_PATH=str(folder / "profiles.toml"), PREFECT_RESULTS_PERSIST_BY_DEFAULT="false")
+    server = forkserver.ForkServer(preload=forkserver.PREFECT_PRELOAD, env=env)
+    assert server.refusal is None and server.preloaded == list(forkserver.PREFECT_PRELOAD)
+    yield server
+    assert server.close() == 0
+
+
+def _prefect_env(server, folder, **extra):
+    """The child's Prefect environment, only in the child: settings, a profile file, a home, HOME, and a
+    ``.env`` plus ``pyproject.toml [tool.prefect]`` in its cwd (Prefect reads both from the cwd)."""
+    (folder / "fkprefect.py").write_text(PREFECT_PROBE)
+    (folder / ".env").write_text("PREFECT_RESULTS_PERSIST_BY_DEFAULT=true\n")
+    (folder / "pyproject.toml").write_text("[tool.prefect]\n")
+    (folder / "profiles.toml").write_text('active = "fkprof"\n[profiles.fkprof]\nPREFECT_TASKS_DEFAULT_RETRIES = "4"\n')
+    env = {k: v for k, v in server.env.items() if not k.startswith("PREFECT_")}
+    env.update(PYTHONPATH=str(folder), PREFECT_API_URL="http://127.0.0.1:8/api", PREFECT_HOME=str(folder / "home"),
+               PREFECT_PROFILES_PATH=str(folder / "profiles.toml"), PREFECT_LOGGING_LEVEL="DEBUG",
+               HOME=str(folder / "user"), PREFECT_LOGGING_FORMATTERS_STANDARD_FORMAT="%(levelname)s|%(name)s|%(message)s")
+    env.update(extra)
+    return env
+
+
+def _prefect_both(server, folder, env, args=()):
+    """The probe forked from ``server`` and exec'd, each with a PREFECT_HOME that does not exist yet."""
+    import json
+    import shutil
+
+    got = []
+    for how in ("fork", "exec"):
+        shutil.rmtree(folder / "home", ignore_errors=True)
+        if how == "fork":
+            proc = forkserver.run_completed(server, "fkprefect", list(args), env=env, cwd=str(folder), timeout=600)
+        else:
+            proc = subprocess.run([sys.executable, "-m", "fkprefect", *args], env=env, cwd=folder, capture_output=True,
+                                  text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        got.append((proc, [json.loads(line) for line in proc.stdout.splitlines()]))
+    return got
+
+
+def _same_loggers(fork: dict, exe: dict) -> None:
+    """Every logger the exec'd probe has, configured alike; the fork has, in addition, only loggers that modules
+    it has not imported yet created in the server (their import creates them in a fresh process), each in a new
+    logger's state (no level or handler, propagating, enabled): the one difference left, by design."""
+    assert {n: fork[n] for n in exe} == exe
+    for name in set(fork) - set(exe):
+        assert fork[name][:4] == [0, True, False, []], (name, fork[name])
+
+
+@pytest.mark.parametrize("extra,warning", [({}, None), ({"PREFECT_PROFILE": "nope"}, "WARNING: Active profile 'nope'")])
+def test_prefect_in_a_forked_child_reads_the_childs_environment(prefect_server, tmp_path, extra, warning):
+    """Known answer: what the child's environment, cwd and files say (the API URL, PREFECT_HOME — created by the
+    import —, the active profile of PREFECT_PROFILES_PATH and its setting, ``.env``'s setting, DEBUG logging and
+    its console format, HOME's default home, a missing profile's warning), seen identically by an exec'd
+    ``python -m`` and by the forked child, whose server imported Prefect with different values of each.
+    Fails with a naive preload (the server's root settings context, profile, logging configuration)."""
+    env = _prefect_env(prefect_server, tmp_path, **extra)
+    (fork, (f1, f2)), (exe, (e1, e2)) = _prefect_both(prefect_server, tmp_path, env)
+    profile, retries = ("fkprof", 4) if not extra else ("ephemeral", 0)
+    assert (e1["api_url"], e1["home"], e1["home_is_dir"], e1["profile"], e1["retries"], e1["persist"]) == \
+        ("http://127.0.0.1:8/api", str(tmp_path / "home"), True, profile, retries, True)
+    assert e1["default_home"] == [str(tmp_path / "user" / ".prefect")] * 2 and e1["prefect_modules_before_import"] == []
+    assert e1["logging_configured"] == [] and e2["logging_configured"] and e2["logging_level"] == "DEBUG"
+    assert "fkextra" in e2["loggers"] and e2["extra_loggers"] == ["fkextra"]
+    for f, e in ((f1, e1), (f2, e2)):
+        _same_loggers(f.pop("loggers"), e.pop("loggers"))
+        assert f == e
+    assert "WARNING|prefect.fkprobe|a prefect warning" in exe.stderr
+    assert f"DEBUG|prefect.profiles|Using profile {profile!r}" in exe.stderr
+    assert (warning in exe.stderr) if warning else "WARNING: Active" not in exe.stderr
+    assert fork.stderr == exe.stderr and fork.stdout.splitlines()[2:] == exe.stdout.splitlines()[2:]
+
+
+def test_a_forked_flow_run_lands_on_the_childs_api(prefect_server, tmp_path):
+    """A flow run by a child whose PREFECT_API_URL (only in its environment) names this process's CLI Prefect
+    server is on that server (GET /flow_runs/ID), forked as exec'd; the server's own URL is a dead port."""
+    env = _prefect_env(prefect_server, tmp_path, PREFECT_API_URL=cli_server().url,
+                       PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW="ignore")
+    for proc, lines in _prefect_both(prefect_server, tmp_path, env, ["flow"]):
+        assert lines[-1]["result"] == 42, proc.stderr
+        run = httpx.get(f"{cli_server().url}/flow_runs/{lines[-1]['flow_run']}", timeout=30)
+        assert run.status_code == 200 and run.json()["state_type"] == "COMPLETED"
+        flow = httpx.get(f"{cli_server().url}/flows/{run.json()['flow_id']}", timeout=30)
+        assert flow.json()["name"] == "fkprefect-flow"
