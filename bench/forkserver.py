@@ -213,12 +213,13 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
             loaded.append(name)
         except Exception as exc:  # noqa: BLE001 - a child that needs it imports it itself and reports the error
             print(f"fork server: preloading {name} failed: {exc}", file=sys.stderr, flush=True)
+    global _PREFECT_INIT_CODE
     if prefect:
-        global _PREFECT_INIT_CODE
         _PREFECT_INIT_CODE, why = _preload_prefect(prefect, loaded)
-        if _PREFECT_INIT_CODE is None:  # a child could not be made what a fresh import gives: never fork
+        if _PREFECT_INIT_CODE is None:
             print(f"fork server: {why}; Prefect is refused", file=sys.stderr, flush=True)
-            refused = (*refused, "prefect")
+    if _PREFECT_INIT_CODE is None:  # Prefect imported otherwise (or failed): a child would see the server's
+        refused = (*refused, "prefect")
     if saved is None:
         del os.environ["OPENBLAS_NUM_THREADS"]
     else:

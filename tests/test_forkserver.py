@@ -151,12 +151,15 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("preload,why", [("castex", "imported castex"), ("fkthread", "2 threads")])
+@pytest.mark.parametrize("preload,why", [("castex", "imported castex"), ("fkthread", "2 threads"),
+                                         ("fkviaprefect", "imported prefect")])
 def test_the_server_refuses_to_fork_with_castex_imported_or_a_thread(probe_dir, preload, why):
-    """A server that imported castex (a child would run the server's copy) or runs a second thread (a child
-    would inherit its locks) answers every request with a refusal instead of forking."""
+    """A server that imported castex (a child would run the server's copy), runs a second thread (a child
+    would inherit its locks) or imported Prefect other than through its PREFECT_PRELOAD handling (a child would
+    see the server's settings) answers every request with a refusal instead of forking."""
     (probe_dir / "fkthread.py").write_text("import threading, time\n"
                                            "threading.Thread(target=time.sleep, args=(600,), daemon=True).start()\n")
+    (probe_dir / "fkviaprefect.py").write_text("import prefect.context\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(probe_dir), os.environ.get("PYTHONPATH", "")])}
     server = forkserver.ForkServer(preload=(preload,), env=env)
     try:
