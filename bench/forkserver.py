@@ -479,9 +479,9 @@ class _PrefectImport:
                 before = {t: namespace.pop(t) for t in targets if t in namespace}  # unset before it runs, as fresh
                 exec(code, namespace)  # noqa: S102 - Prefect's own statement, at its own file and line
                 for t, old in before.items():
-                    self.replaced[id(old)] = (old, namespace.get(t))
                     if isinstance(old, (bool, int, float, str, bytes, tuple, type(None))):
                         continue  # only an object of its own is replaced by identity
+                    self.replaced[id(old)] = (old, namespace.get(t))
                     for n in restored:
                         other = vars(sys.modules[n])
                         for k, v in list(other.items()):
