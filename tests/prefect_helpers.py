@@ -60,7 +60,18 @@ def healthy(url: str, proc: subprocess.Popen, timeout: float, interval: float) -
 # version: the first server that migrates one leaves a copy here, later ones start from it (Prefect then finds the
 # schema at head and migrates nothing). Never used for homes whose database creation a test checks (the
 # session's PREFECT_HOME, castex's embedded homes in test_flows / test_prefect_dask).
-TEMPLATE_DB = Path(tempfile.gettempdir()) / f"castex-prefect-template-{importlib.metadata.version('prefect')}-uid{os.getuid()}.db"
+# The block types in it come from Prefect and its installed collections (prefect.collections entry points:
+# prefect-dask): their versions are in the name too, so an upgrade of either makes a new template.
+_COLLECTIONS = "-".join(sorted(f"{ep.dist.name}{ep.dist.version}" for ep in
+                               importlib.metadata.entry_points(group="prefect.collections") if ep.dist))
+TEMPLATE_DB = Path(tempfile.gettempdir()) / (f"castex-prefect-template-{importlib.metadata.version('prefect')}"
+                                             f"{'-' + _COLLECTIONS if _COLLECTIONS else ''}-uid{os.getuid()}.db")
+# A server on a home seeded from the template skips the block registration (its block types are in the template,
+# registered by the server that made it): with the memo off, Prefect neither imports the collections to hash
+# the block registry nor upserts every block type and schema. ≈ 1.4 CPU-s of a `prefect server start`'s
+# ≈ 6.7, ≈ 0.8 of a CliServer's ≈ 6.5 (measured, NOTE-services.md).
+SKIP_BLOCK_REGISTRATION = {"PREFECT_MEMOIZE_BLOCK_AUTO_REGISTRATION": "false",
+                           "PREFECT_API_BLOCKS_REGISTER_ON_START": "false"}
 
 
 def seed_home(home: Path) -> Path:
@@ -69,7 +80,13 @@ def seed_home(home: Path) -> Path:
     if TEMPLATE_DB.is_file() and not (home / "prefect.db").exists():
         with sqlite3.connect(TEMPLATE_DB) as src, sqlite3.connect(home / "prefect.db") as dst:
             src.backup(dst)
+        (home / ".castex-seeded").touch()  # seeded(): its block types are registered
     return home
+
+
+def seeded(home: Path) -> dict[str, str]:
+    """The block-registration settings for a server on ``home``: skipped where seed_home copied the template in."""
+    return SKIP_BLOCK_REGISTRATION if (home / ".castex-seeded").is_file() else {}
 
 
 def save_template(home: Path) -> None:
@@ -81,6 +98,31 @@ def save_template(home: Path) -> None:
     with sqlite3.connect(home / "prefect.db") as src, sqlite3.connect(part) as dst:
         src.backup(dst)  # a consistent copy of a live SQLite database (its WAL included)
     os.replace(part, TEMPLATE_DB)  # atomic: another pytest process reads the whole file or none
+
+
+# Prefect server loop services that no test on a test server relies on, off there (castex's own embedded server,
+# castex_flows.server, keeps Prefect's defaults: a user's automations and schedules are theirs). Idle, a test
+# `prefect server start` burns ≈ 2.0 CPU-s a minute with every service on and ≈ 1.4 with these off (measured,
+# NOTE-services.md); the rest is Prefect's docket worker polling (250 ms, not a setting). Kept on because a test
+# relies on it: cancellation_cleanup and cleanup_reconciler (a cancel from the API reaches the worker:
+# test_prefect_server's cancel test, the SIGTERM tests), repossessor (the leases of the castex-gpu tag concurrency
+# limit, test_prefect_server's library test), task_run_recorder (every test that reads /task_runs), the event
+# persister (cheap idle; the events feed the UI shows). A test about one of these services turns it back on.
+SERVICES_OFF = {
+    # creates runs from deployment schedules: prefect.yaml's nightly cron (02:00 UTC). Every test run is created
+    # through the API (create_flow_run / a CLI run); no test waits for or counts a scheduled run
+    "PREFECT_SERVER_SERVICES_SCHEDULER_ENABLED": "false",
+    # renames a Scheduled run that has not started 15 s after its time "Late": still a SCHEDULED state, which a
+    # worker picks up the same; no test reads the name
+    "PREFECT_SERVER_SERVICES_LATE_RUNS_ENABLED": "false",
+    # fails a paused run past its timeout: castex never pauses or suspends a run
+    "PREFECT_SERVER_SERVICES_PAUSE_EXPIRATIONS_ENABLED": "false",
+    # marks silent workers offline and their pools / deployments not ready: no test reads those statuses, and a
+    # deployment run is created and picked up whatever they say
+    "PREFECT_SERVER_SERVICES_FOREMAN_ENABLED": "false",
+    # automations (proactive every 5 s, reactive, their actions): no test creates one
+    "PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED": "false",
+}
 
 
 def start(cmd: list[str], env: dict[str, str], log: Path, cwd: Path = REPO) -> subprocess.Popen:
@@ -109,7 +151,8 @@ class PrefectServer:
         self.home = seed_home(home)  # its tests list the runs they made: an empty migrated database (TEMPLATE_DB)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}/api"
-        self.env = base_env(PREFECT_HOME=str(home), PREFECT_SERVER_LOGGING_LEVEL="WARNING")
+        self.env = base_env(PREFECT_HOME=str(home), PREFECT_SERVER_LOGGING_LEVEL="WARNING", **SERVICES_OFF,
+                            **seeded(self.home))
         self.proc = start([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1",
                            "--port", str(self.port)], self.env, log_dir / "server.log")
         self.log = log_dir / "server.log"
@@ -207,7 +250,8 @@ class CliServer:
         prefect_dir = Path(importlib.util.find_spec("prefect").origin).parent
         # the flags castex's embedded server runs with (castex_flows.server): the same server, minus the process
         env = base_env(PREFECT_HOME=str(self.home), PREFECT_UI_ENABLED="0", PREFECT__SERVER_EPHEMERAL="1",
-                       PREFECT__SERVER_FINAL="1", PREFECT_SERVER_LOGGING_LEVEL="WARNING")
+                       PREFECT__SERVER_FINAL="1", PREFECT_SERVER_LOGGING_LEVEL="WARNING", **SERVICES_OFF,
+                       **seeded(self.home))
         self.log = self.home / "server.log"
         for _ in range(3):  # the port can be taken between choosing and binding it (uvicorn exits 3)
             self.port = free_port()
