@@ -19,10 +19,11 @@ demo:
 	$(PYTHON) -m castex.cli texture examples/spot/spot.obj "a cow" -o runs/spot-smoke --preset smoke
 	@echo "open runs/spot-smoke/report.html"
 
-# Two pytest-xdist workers (tests/conftest.py keeps the tests that share a module's or the session's
-# fixture on one worker): much of the suite waits on castex subprocesses, Prefect servers and Blender.
+# Three pytest-xdist workers, on the 2-core machine too (tests/conftest.py keeps the tests that share a
+# module's or the session's fixture on one worker): much of the suite waits on castex subprocesses, Prefect
+# servers and Blender, so a third worker fills the cores (measured at 8733fb7: 1350 s with 3, 1483 s with 2).
 # PYTEST_WORKERS=0 runs it in one process.
-PYTEST_WORKERS ?= 2
+PYTEST_WORKERS ?= 3
 test: setup
 	$(PYTHON) -m pytest -q --require-tools -n $(PYTEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 

@@ -17,7 +17,7 @@ import pytest
 # Prefect reads its settings when first imported: give the whole test session one
 # private, throw-away Prefect home (ephemeral API + SQLite) before anything imports it.
 os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="castex-test-prefect-"))
-# Under pytest-xdist (`make test` runs 2 workers) each worker is a session of its own and inherits the
+# Under pytest-xdist (`make test` runs 3 workers) each worker is a session of its own and inherits the
 # controller's environment: it gets a Prefect home of its own too (its own SQLite database, which two
 # sessions' servers would otherwise write at once), unless the user exported PREFECT_HOME.
 _XDIST_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
@@ -165,7 +165,7 @@ def pytest_runtest_setup(item) -> None:
             fork_server()
 
 
-# --- pytest-xdist: which tests must share a worker (`make test`: -n 2 --dist loadgroup) -------------
+# --- pytest-xdist: which tests must share a worker (`make test`: -n 3 --dist loadgroup) -------------
 # A fixture wider than a function is computed once per worker, so the tests using one (a module's smoke
 # run, export_runs, the session's Prefect server) go to one worker, in their file order. A file's tests
 # stay together on one worker, except in XDIST_SPLIT_FILES (long end-to-end tests, each on its own

@@ -45,7 +45,7 @@ def test_make_demo_is_pip_only_and_textures_spot_with_smoke():
 def test_make_test_sets_up_then_requires_every_tool():
     lines = _dry_run("test")
     assert lines == ["PYTHON=python bash scripts/setup.sh",
-                     "python -m pytest -q --require-tools -n 2 --dist loadgroup --no-loadscope-reorder"]
+                     "python -m pytest -q --require-tools -n 3 --dist loadgroup --no-loadscope-reorder"]
 
 
 def test_make_picks_the_venv_python_then_python_then_python3(tmp_path):
