@@ -928,9 +928,9 @@ def test_sigint_lock_resume_and_a_long_prompt(tmp_path, spot_obj, tiny_cache):
     time.sleep(1.0)
     assert _alive(children) == [], "a server process outlived castex"
     done_before = max(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.json"))
-    # the rerun is about the run folder (its checkpoint, its lock gone), not the server: it reports to this
-    # process's CLI server (tests/cli_helpers.py) instead of starting a second embedded one (≈ 8 CPU-s)
-    rerun = run_cli(args[3:], env={**env, "PREFECT_API_URL": cli_env()["PREFECT_API_URL"]}, timeout=1500)
+    # the same command, as a user types it again: a second embedded server on the home the stopped one used (the
+    # batch test below reruns on this process's CLI server instead: one such check is enough)
+    rerun = run_cli(args[3:], env=env, timeout=1500)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     report = json.loads((out / "stage_1" / "stage_1.json").read_text())
     assert report["resumed_from_step"] is not None and report["resumed_from_step"] >= done_before
@@ -1007,7 +1007,7 @@ def test_real_batch_fifo_row_and_ctrl_c(tmp_path, tiny_cache):
     done_before = max(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.json"))
 
     # the rerun is about the run folder (resume, cached rows), not the server: this process's CLI server, not a
-    # second embedded start (≈ 8 CPU-s)
+    # second embedded start (≈ 8 CPU-s; the single-run SIGINT test above reruns on its embedded home)
     rerun = run_cli(args[3:], env={**env, "PREFECT_API_URL": cli_env()["PREFECT_API_URL"]}, timeout=1500)
     assert rerun.returncode == 1, rerun.stderr[-3000:]  # the FIFO row still fails: the library says so
     rows = {r["id"]: r for r in json.loads((out / "library.json").read_text())["assets"]}
