@@ -32,9 +32,9 @@ def test_a_stage_past_its_timeout_is_timed_out_and_a_bigger_timeout_resumes(pref
     steps = MINI + ["stage_1.steps=300", "stage_1.checkpoint_every=1"]
     # The limit must fall after the first step and before the last. 300 steps take 24 s where CI measured 0.08 s
     # a step. The stage's set-up before step 1 counts inside its limit (under 1 s on a quiet box, more than 6 s
-    # on a loaded one: CI at stop 31); a limit that falls inside it stops the stage "at step 0" with nothing to keep. Then the next try gives the stage the
-    # time that try's set-up took (the server's run time of the stopped task) plus 4 s of steps, resuming the
-    # same folder (load, unwrap cached).
+    # on a loaded one: CI at stop 31); a limit that falls inside it stops the stage "at step 0" with nothing to
+    # keep. Then the next try gives the stage the time that try's set-up took (the server's run time of the
+    # stopped task) plus 4 s of steps, resuming the same folder (load, unwrap cached).
     limits = [6.0]
     for _ in range(4):
         limit = limits[-1]
