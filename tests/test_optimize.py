@@ -27,7 +27,10 @@ from castex.textures import PBRMaps
 
 from conftest import make_test_maps
 
-RENDER = RenderConfig(device="cpu", supersample=1)
+# Direct 32² stage-I renders (what the reference targets are): the loop, its checkpoints and its maps are what
+# these tests check, not the public code's 512² render resized to the model's size (test_fidelity checks that
+# path), which made each step ≈ 1.3 CPU-s instead of ≈ 0.05.
+RENDER = RenderConfig(device="cpu", supersample=1, stage_1_mode="direct", lod_bias=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -60,12 +63,12 @@ def _run(setup, tmp_path, cfg, guidance=None, **kw):
 
 
 def test_loss_falls_and_frozen_maps_stay_bit_identical(setup, tmp_path):
-    """Measured (2-core AMD EPYC CPU, seed 7): mean loss of the last 5 steps / the first 5 = 0.345 after
-    20 steps (0.320 after 30); asserted < 0.5."""
+    """Measured (2-core AMD EPYC CPU, seed 7, direct 32² renders): mean loss of the last 5 steps / the first
+    5 = 0.328 after 20 steps (0.345 with the 512² downsample renders); asserted < 0.4."""
     cfg = _cfg(steps=20, train_maps=["kd"])
     result = _run(setup, tmp_path, cfg)
     losses = [h["loss"] for h in result.history]
-    assert sum(losses[-5:]) < 0.5 * sum(losses[:5]), losses
+    assert sum(losses[-5:]) < 0.4 * sum(losses[:5]), losses
     init = PBRMaps.constant(32)
     for name in ("roughness", "metallic", "normal"):
         assert torch.equal(getattr(result.maps, name), getattr(init, name)), name
