@@ -109,29 +109,58 @@ def score_recoveries(mesh: MeshData, light, render_cfg: RenderConfig, maps: list
     """:func:`score_recovery` of each of ``maps`` against one ``reference``: the reference's renders, its
     islands and the visible texels (a 2·resolution render with its backward of every view: the costly part)
     depend only on the mesh, light, views, resolution and map size, so they are computed once for all."""
+    return score_recovery_grid(mesh, [light], render_cfg, [(m, reference) for m in maps], resolution, views,
+                               device)[0]
+
+
+@torch.no_grad()
+def score_recovery_grid(mesh: MeshData, lights: list, render_cfg: RenderConfig,
+                        pairs: list[tuple[PBRMaps, PBRMaps]], resolution: int, views: ViewBatch | None = None,
+                        device: str | torch.device = "cpu") -> list[list[RecoveryScore]]:
+    """``scores[i][j]`` = :func:`score_recovery` ``(mesh, lights[i], render_cfg, *pairs[j], resolution, views)``
+    (``pairs[j]`` = (maps, reference)), with every render shared that can be: each distinct maps or reference
+    object (by identity) is rendered once per light, and the visible texels are found once per map size.
+
+    The visible texels are found under ``lights[0]`` and used for every light: a texel is marked where a
+    view's mip-0 taps give its kd a non-zero gradient, and that gradient is (1 − metallic)·irradiance plus
+    the specular term's, zero only where a light is black over a whole hemisphere, so any other light marks
+    the same texels (tests/test_recovery.py checks the grid against :func:`score_recovery` one by one under
+    two lights). With one light this is exactly :func:`score_recovery` of each pair."""
     views = (views or protocol_views()).to(torch.device(device))
-    renderer = Renderer(mesh, light, render_cfg, device)
-
-    def render(m: PBRMaps):
-        return renderer.render(m.to(device), views.cameras, resolution, light_rotation_deg=views.light_rotation_deg,
-                               background=views.background)
-
-    ref_out = render(reference)
-    target = linear_to_srgb(ref_out.rgb.clamp(0, 1))
-    mask = ref_out.alpha[..., 0] > 0.999
-    size = reference.size[0]
-    for m in maps:
+    for m, reference in pairs:
         if m.size != reference.size:
             raise ValueError(f"maps {m.size} and reference {reference.size} differ in size")
-    islands = torch.from_numpy(rasterize_uv(mesh.uvs, mesh.faces, size) >= 0)
-    ref_kd = linear_to_srgb(reference.kd.cpu())
-    with torch.enable_grad():
-        seen = visible_texels(renderer, views, resolution, size) & islands
+    renderers = [Renderer(mesh, light, render_cfg, device) for light in lights]
+    islands: dict[tuple[int, int], torch.Tensor] = {}
+    seen: dict[tuple[int, int], torch.Tensor] = {}
+    for _, reference in pairs:
+        size = reference.size
+        if size not in islands:
+            islands[size] = torch.from_numpy(rasterize_uv(mesh.uvs, mesh.faces, size[0]) >= 0)
+            with torch.enable_grad():
+                seen[size] = visible_texels(renderers[0], views, resolution, size[0]) & islands[size]
+    srgb_kd: dict[int, torch.Tensor] = {}
+    for m in {id(x): x for pair in pairs for x in pair}.values():
+        srgb_kd[id(m)] = linear_to_srgb(m.kd.cpu())
+
     scores = []
-    for m in maps:
-        pred = linear_to_srgb(render(m).rgb.clamp(0, 1))
-        pred_kd = linear_to_srgb(m.kd.cpu())
-        scores.append(RecoveryScore(masked_psnr(pred, target, mask), ssim(pred, target),
-                                    masked_psnr(pred_kd, ref_kd, islands), resolution,
-                                    masked_psnr(pred_kd, ref_kd, seen)))
+    for renderer in renderers:
+        renders: dict[int, torch.Tensor] = {}  # id(maps) → linear render [B, H, W, 3] (clamped) and alpha
+
+        def render(m: PBRMaps):
+            if id(m) not in renders:
+                out = renderer.render(m.to(device), views.cameras, resolution,
+                                      light_rotation_deg=views.light_rotation_deg, background=views.background)
+                renders[id(m)] = (linear_to_srgb(out.rgb.clamp(0, 1)), out.alpha[..., 0] > 0.999)
+            return renders[id(m)]
+
+        row = []
+        for m, reference in pairs:
+            target, mask = render(reference)
+            pred, _ = render(m)
+            pred_kd, ref_kd, size = srgb_kd[id(m)], srgb_kd[id(reference)], reference.size
+            row.append(RecoveryScore(masked_psnr(pred, target, mask), ssim(pred, target),
+                                     masked_psnr(pred_kd, ref_kd, islands[size]), resolution,
+                                     masked_psnr(pred_kd, ref_kd, seen[size])))
+        scores.append(row)
     return scores

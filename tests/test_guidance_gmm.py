@@ -177,7 +177,7 @@ def mesh_recovery_scores(uv_sphere, tmp_path, optimizer=None) -> list[float]:
     ``optimizer``: an OptimizerConfig (None: castex's default); bench/optimizer_quality.py compares them."""
     from castex.config import OptimConfig, OptimizerConfig, RenderConfig
     from castex.optimize import _render_for_guidance, optimize_textures
-    from castex.recovery import score_recovery
+    from castex.recovery import score_recovery_grid
     from castex.render import Renderer
     from castex.render.light import EnvLight
     from castex.textures import PBRMaps
@@ -206,7 +206,9 @@ def mesh_recovery_scores(uv_sphere, tmp_path, optimizer=None) -> list[float]:
     result = optimize_textures(renderer=renderer, guidance=guidance, embeddings=_embeddings(PROMPTS[1]),
                                init_maps=init, cfg=cfg, render_cfg=rcfg, stage_dir=tmp_path, seed=5, run_key="k",
                                progress=False)
-    return [score_recovery(uv_sphere, light, rcfg, result.maps, t, 128).view_psnr for t in textures]
+    # one render of the result and one visible-texel pass for the three references (each score as score_recovery's)
+    return [s.view_psnr for s in score_recovery_grid(uv_sphere, [light], rcfg, [(result.maps, t) for t in textures],
+                                                     128)[0]]
 
 
 @pytest.mark.slow

@@ -15,7 +15,7 @@ import json
 
 from castex.config import config_from_yaml
 from castex.mesh import MeshData
-from castex.recovery import score_recoveries, score_recovery
+from castex.recovery import score_recoveries, score_recovery, score_recovery_grid
 from castex.render.light import EnvLight
 from castex.stages.texturing import reference_maps
 from castex.textures import PBRMaps
@@ -51,9 +51,9 @@ def test_bake_recovers_spots_texture_on_protocol_views_relit(spot_obj, sky_hdr, 
     reference = reference_maps(mesh, 512, g.reference_roughness, g.reference_metallic, spot_obj)
     stage_1 = PBRMaps.load(out / "stage_1" / "maps.pt")
     stage_2 = PBRMaps.load(out / "stage_2" / "maps.pt")
-    # stage I and II share each light's reference renders and visible texels (score_recoveries)
-    lit = score_recoveries(mesh, light, cfg.render, [stage_1, stage_2], reference, 256)
-    relit = score_recoveries(mesh, relight, cfg.render, [stage_1, stage_2], reference, 256)
+    # stage I and II share each light's reference renders, both lights the visible texels (score_recovery_grid)
+    lit, relit = score_recovery_grid(mesh, [light, relight], cfg.render, [(stage_1, reference), (stage_2, reference)],
+                                     256)
     scores = {
         "stage_1@64": score_recovery(mesh, light, cfg.render, stage_1, reference, 64),
         "stage_1@256": lit[0], "stage_2@256": lit[1], "stage_1@256 relit": relit[0], "stage_2@256 relit": relit[1],
@@ -84,8 +84,9 @@ def test_protocol_views_and_visible_texels(uv_sphere):
 
 
 def test_scoring_several_maps_at_once_equals_scoring_each(uv_sphere):
-    """score_recoveries shares the reference's renders and the visible texels: each score must be exactly
-    what score_recovery gives for those maps alone."""
+    """score_recoveries shares the reference's renders and the visible texels, score_recovery_grid also the
+    renders of a maps object scored against several references and the visible texels under several lights:
+    each score must be exactly what score_recovery gives for that light, maps and reference alone."""
     import dataclasses
 
     import torch
@@ -103,3 +104,11 @@ def test_scoring_several_maps_at_once_equals_scoring_each(uv_sphere):
     alone = [score_recovery(uv_sphere, light, rcfg, m, ref, 64) for m in maps]
     assert together == alone
     assert together[0].view_psnr > together[1].view_psnr  # two different maps, not one score twice (28.6 / 21.8 dB)
+
+    # a white uniform light (no studio lobes) and one maps scored against two references: one grid, each cell
+    # exactly as if alone (32²: what is shared, not the size, is checked; 28.7 / 29.4 dB under the two lights)
+    lights = [light, EnvLight.uniform(0.8)]
+    pairs = [(maps[0], ref), (maps[0], maps[1])]
+    grid = score_recovery_grid(uv_sphere, lights, rcfg, pairs, 32)
+    assert grid == [[score_recovery(uv_sphere, lt, rcfg, m, r, 32) for m, r in pairs] for lt in lights]
+    assert grid[0][0].view_psnr != grid[1][0].view_psnr  # the lights differ
