@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from gpucheck_lib import ENVMAP, REPO, SPOT, log, parse_args, rasterizer_for, section, work_dir
+from gpucheck_lib import ENVMAP, REPO, SPOT, log, parse_args, rasterizer_for, run_module, section, work_dir
 
 
 def t5_encoder(vocab_size: int, width: int):
@@ -99,7 +98,7 @@ def main() -> int:
     env.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "300")
     t1 = time.perf_counter()
     log("running " + " ".join(cmd[3:8]) + " ...")
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(REPO))
+    proc = run_module("castex.cli", cmd[3:], env=env, cwd=str(REPO), dry=args.dry)  # dry run: forked (gpucheck_lib)
     t_run = time.perf_counter() - t1
     expected = ["asset.glb", "stage_1/maps.pt", "stage_2/maps.pt"]
     present = {p: (out / p).is_file() for p in expected}

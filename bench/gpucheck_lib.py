@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -266,3 +267,67 @@ def nvidia_smi_used_mib() -> float | None:
 
 def fmt(x: float | None, digits: int = 3) -> str:
     return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def run_module(module: str, args: list[str], *, env: dict[str, str], cwd: str, dry: bool) -> subprocess.CompletedProcess:
+    """``python -m MODULE ARGS`` → its exit code, stdout, stderr (text).
+
+    A dry run forks it from this section's interpreter, which already imported torch, diffusers, transformers
+    and castex (the fork server's and the section's own imports: in the e2e section's `castex texture` they were
+    about 40 % of the CLI's samples, py-spy, 2-core box); the child becomes ``python -m MODULE`` (cwd first on
+    sys.path, argv, the environment replaced, stdin empty, exit status as the interpreter maps SystemExit, atexit
+    handlers run) as bench/gpucheck_forkserver.py's children do. Only while this process has a single thread (no
+    intra-op pool: a child would inherit locks of threads it does not have) and has not imported Prefect (it reads
+    its settings, PREFECT_API_URL among them, when imported: the child must do that in its own environment);
+    otherwise, and on a GPU run, a fresh interpreter, as a user runs it."""
+    if not dry or len(os.listdir("/proc/self/task")) != 1 or "prefect" in sys.modules:
+        return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, env=env, cwd=cwd,
+                              check=False)
+    tmp = tempfile.mkdtemp(prefix="gpucheck-run-")  # not a TemporaryDirectory: the child's exit would remove it
+    try:
+        out_path, err_path = Path(tmp, "stdout"), Path(tmp, "stderr")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:  # the child: never returns into the section
+            code = 1
+            try:
+                import atexit
+                import runpy
+                import traceback
+                import weakref
+
+                for fin in list(weakref.finalize._registry):  # the section's objects: its own exit cleans them up
+                    fin.atexit = False
+                for fd, path, flags in ((0, os.devnull, os.O_RDONLY), (1, out_path, os.O_WRONLY | os.O_CREAT),
+                                        (2, err_path, os.O_WRONLY | os.O_CREAT)):
+                    new = os.open(path, flags, 0o600)
+                    os.dup2(new, fd)
+                    os.close(new)
+                os.chdir(cwd)
+                os.environ.clear()
+                os.environ.update(env)
+                sys.argv = [module, *args]
+                sys.path[0] = cwd
+                try:
+                    runpy.run_module(module, run_name="__main__", alter_sys=True)
+                    code = 0
+                except SystemExit as exc:
+                    if exc.code is None or isinstance(exc.code, int):
+                        code = exc.code or 0
+                    else:
+                        print(exc.code, file=sys.stderr)
+                except BaseException:  # noqa: BLE001 - as the interpreter: the traceback on stderr, status 1
+                    traceback.print_exc()
+                atexit._run_exitfuncs()
+            finally:
+                try:
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                finally:
+                    os._exit(code)
+        _, status = os.waitpid(pid, 0)
+        return subprocess.CompletedProcess([sys.executable, "-m", module, *args], os.waitstatus_to_exitcode(status),
+                                           out_path.read_text(errors="replace"), err_path.read_text(errors="replace"))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -143,21 +143,21 @@ def score_recovery_grid(mesh: MeshData, lights: list, render_cfg: RenderConfig,
     for m in {id(x): x for pair in pairs for x in pair}.values():
         srgb_kd[id(m)] = linear_to_srgb(m.kd.cpu())
 
+    def render(renderer: Renderer, renders: dict, m: PBRMaps) -> tuple[torch.Tensor, torch.Tensor]:
+        """sRGB render [B, H, W, 3] (clamped) and object mask [B, H, W] of ``m``, once per renderer."""
+        if id(m) not in renders:
+            out = renderer.render(m.to(device), views.cameras, resolution, light_rotation_deg=views.light_rotation_deg,
+                                  background=views.background)
+            renders[id(m)] = (linear_to_srgb(out.rgb.clamp(0, 1)), out.alpha[..., 0] > 0.999)
+        return renders[id(m)]
+
     scores = []
     for renderer in renderers:
-        renders: dict[int, torch.Tensor] = {}  # id(maps) → linear render [B, H, W, 3] (clamped) and alpha
-
-        def render(m: PBRMaps):
-            if id(m) not in renders:
-                out = renderer.render(m.to(device), views.cameras, resolution,
-                                      light_rotation_deg=views.light_rotation_deg, background=views.background)
-                renders[id(m)] = (linear_to_srgb(out.rgb.clamp(0, 1)), out.alpha[..., 0] > 0.999)
-            return renders[id(m)]
-
+        renders: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # id(maps) → its render under this light
         row = []
         for m, reference in pairs:
-            target, mask = render(reference)
-            pred, _ = render(m)
+            target, mask = render(renderer, renders, reference)
+            pred, _ = render(renderer, renders, m)
             pred_kd, ref_kd, size = srgb_kd[id(m)], srgb_kd[id(reference)], reference.size
             row.append(RecoveryScore(masked_psnr(pred, target, mask), ssim(pred, target),
                                      masked_psnr(pred_kd, ref_kd, islands[size]), resolution,
