@@ -279,8 +279,10 @@ def run_module(module: str, args: list[str], *, env: dict[str, str], cwd: str, d
     handlers run) as bench/gpucheck_forkserver.py's children do. Only while this process has a single thread (no
     intra-op pool: a child would inherit locks of threads it does not have) and has not imported Prefect (it reads
     its settings, PREFECT_API_URL among them, when imported: the child must do that in its own environment);
-    otherwise, and on a GPU run, a fresh interpreter, as a user runs it."""
-    if not dry or len(os.listdir("/proc/self/task")) != 1 or "prefect" in sys.modules:
+    otherwise, with GPU_CHECK_FORK_SERVER=0, and on a GPU run, a fresh interpreter, as a user runs it."""
+    fork = (dry and os.environ.get("GPU_CHECK_FORK_SERVER", "1") != "0" and len(os.listdir("/proc/self/task")) == 1
+            and "prefect" not in sys.modules)
+    if not fork:
         return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, env=env, cwd=cwd,
                               check=False)
     tmp = tempfile.mkdtemp(prefix="gpucheck-run-")  # not a TemporaryDirectory: the child's exit would remove it
