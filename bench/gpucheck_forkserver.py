@@ -27,7 +27,12 @@ import sys
 
 # what the sections import (bench/gpucheck_lib.py and the gpu_check_*.py); castex_flows (Prefect) is not here:
 # Prefect reads its settings when imported, and only the oom section needs it
-PRELOAD = ("numpy", "torch", "trimesh", "diffusers", "transformers", "castex.config", "castex.mesh",
+PRELOAD = ("numpy", "torch", "trimesh", "diffusers", "transformers",
+           # diffusers and transformers load their model classes lazily, on first use: in each section again (1-2
+           # CPU-s each, 2-core box) unless loaded here
+           "diffusers.models.unets.unet_2d_condition", "diffusers.models.autoencoders.autoencoder_kl",
+           "transformers.models.t5.modeling_t5", "transformers.models.clip.modeling_clip",
+           "castex.config", "castex.mesh",
            "castex.stages.load", "castex.stages.preprocess", "castex.stages.unwrap", "castex.render",
            "castex.render.light", "castex.render.encoding", "castex.render.backend_embree",
            "castex.render.backend_torch", "castex.optimize", "castex.texture_adam", "castex.textures",
