@@ -85,7 +85,12 @@ CLI_PRELOAD = ("numpy", "numpy.random", "scipy.linalg", "scipy.ndimage", "scipy.
                "trio", "attr", "tqdm", "pygments", "networkx", "charset_normalizer", "pymeshlab", "annotated_types",
                "h11", "httpcore", "slugify", "typing_extensions", "jsonschema_specifications", "colorama", "asyncio",
                "email.message", "http.client", "unittest.mock", "zipfile", "sqlite3", "aiosqlite", "readchar", "toml",
-               "humanize", "exceptiongroup", "sniffio", "amplitude", "torchgen")
+               "humanize", "exceptiongroup", "sniffio", "amplitude", "torchgen",
+               # imported by diffusers.utils (a fresh run's guidance: castex.guidance.deepfloyd/tiny): ≈ 1.5 CPU-s a
+               # child otherwise pays (measured, NOTE-e2e.md). diffusers and transformers themselves are not
+               # preloaded: huggingface_hub, accelerate and botocore read HOME at import, which a child may change
+               # (test_forkserver's Prefect probe does)
+               "torch._dynamo")
 # Prefect: the modules a castex run imports (these pull in the other ~240 prefect.* of a cached MINI run). Prefect
 # reads its settings and more when imported; what it captured is re-run in each child at its first `import prefect`
 # (see PREFECT_INIT), so the preloaded copy is the one a fresh import of the child's environment would give.
@@ -127,7 +132,12 @@ STARTUP_PREFIXES = ("PYTHON", "OMP_", "GOMP_", "KMP_", "MKL_", "OPENBLAS", "BLIS
                     "FSSPEC_", "IMAGEIO_", "OpenImageIO", "OPENIMAGEIO", "TQDM_", "SOURCE_DATE_EPOCH",
                     # read when Prefect's modules import: httpx's module-level SSL contexts (prefect.blocks.webhook),
                     # APISettings.ssl_cert_file's default, websockets' limits (prefect.events.clients)
-                    "SSL_CERT", "SSLKEYLOGFILE", "WEBSOCKETS_")
+                    "SSL_CERT", "SSLKEYLOGFILE", "WEBSOCKETS_",
+                    # read when torch._dynamo imports (inductor's user and temp dir, CI, compiler and its config,
+                    # sympy's): checked the same way on 2026-12-24
+                    "USER", "LOGNAME", "LNAME", "TMP", "TEMP", "CI", "CXX", "SYMPY_", "MPMATH_", "SAGE_", "INDUCTOR",
+                    "AOT", "PT2_", "FAKE_", "LOG_", "PARTITIONER_", "CUTLASS_", "CUTEDSL_", "ENABLE_", "DUMP_AOTI",
+                    "UNSAFE_")
 PER_CHILD = ("PYTHONPATH",)  # rebuilt in each child (sys.path)
 PR_SET_PDEATHSIG, PR_SET_CHILD_SUBREAPER = 1, 36
 
