@@ -201,10 +201,11 @@ def test_refine_castex_glb_training_roughness_metallic_keeps_albedo_and_normal(s
     from castex.images import read_image
 
     quick = ["--preset", "smoke", "--set", "export.turntable=false", "--set", "export.contact_sheet=false",
-             "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1", "--set", "stage_2.resolution=64"]
+             "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1", "--set", "stage_2.resolution=64",
+             "--set", "qa.resolution=64"]
     first = tmp_path / "textured"
     proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(first), *quick, "--set", "stage_1.steps=4",
-                      "--set", "stage_2.steps=2")
+                      "--set", "stage_2.steps=2", "--set", "texture.size=64")  # 64²: the refine keeps its size
     assert proc.returncode == 0, proc.stdout + proc.stderr
     second = tmp_path / "refined"
     proc = castex_cli("refine", str(first / "asset.glb"), "a cow", "-o", str(second), "--train", "roughness,metallic",
