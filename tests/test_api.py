@@ -108,7 +108,9 @@ def test_python_api_textures_spot(tmp_path):
     """The README's example in a fresh process (smoke preset, shortened by keyword overrides)."""
     out = tmp_path / "api"
     code = ("import castex; r = castex.texture('examples/spot/spot.obj', 'a cow', %r, preset='smoke', "
-            "texture_size=64, **{'stage_1.steps': 3, 'stage_2.steps': 2, 'export.turntable': False}); "
+            "texture_size=64, **{'stage_1.steps': 3, 'stage_2.steps': 2, 'export.turntable': False, "
+            "'export.contact_sheet': False, 'stage_1.views_per_step': 1, 'stage_2.views_per_step': 1, "
+            "'stage_2.resolution': 64, 'qa.resolution': 64}); "
             "import json; print(json.dumps({'glb': str(r.glb), 'report': str(r.report), 'ok': r.ok, "
             "'maps': {k: str(v) for k, v in r.maps.items()}, 'status': {k: s['status'] for k, s in r.stages.items()}, "
             "'timings': r.timings, 'manifest': str(r.manifest)}))") % str(out)
