@@ -396,7 +396,7 @@ def test_blender_sees_the_same_objects_hierarchy_and_slots(corpus, blender, case
 # ----------------------------------------------------------------- item 6: refine trains only what it is asked
 QUICK = ["--preset", "smoke", "--set", "export.turntable=false", "--set", "export.contact_sheet=false",
          "--set", "mesh.merge_close_vertices=false", "--set", "eval.enabled=false",
-         "--set", "stage_2.views_per_step=1", "--set", "stage_2.resolution=64"]
+         "--set", "stage_2.views_per_step=1", "--set", "stage_2.resolution=64", "--set", "qa.resolution=64"]
 
 
 @pytest.mark.slow
