@@ -90,7 +90,14 @@ CLI_PRELOAD = ("numpy", "numpy.random", "scipy.linalg", "scipy.ndimage", "scipy.
                # child otherwise pays (measured, NOTE-e2e.md). diffusers and transformers themselves are not
                # preloaded: huggingface_hub, accelerate and botocore read HOME at import, which a child may change
                # (test_forkserver's Prefect probe does)
-               "torch._dynamo")
+               "torch._dynamo",
+               # a fresh run's guidance (castex.guidance.tiny / deepfloyd / tiny_sd): ≈ 2.5 CPU-s a child otherwise
+               # pays. They read HOME, HF_* and more at import: HF_STARTUP_PREFIXES, which a server that preloaded
+               # them counts as startup variables (startup_signature)
+               "diffusers", "transformers", "diffusers.models.unets.unet_2d_condition",
+               "diffusers.models.autoencoders.autoencoder_kl", "diffusers.schedulers",
+               "transformers.models.t5.modeling_t5", "transformers.models.clip.modeling_clip",
+               "transformers.tokenization_utils_fast")
 # Prefect: the modules a castex run imports (these pull in the other ~240 prefect.* of a cached MINI run). Prefect
 # reads its settings and more when imported; what it captured is re-run in each child at its first `import prefect`
 # (see PREFECT_INIT), so the preloaded copy is the one a fresh import of the child's environment would give.
@@ -138,13 +145,24 @@ STARTUP_PREFIXES = ("PYTHON", "OMP_", "GOMP_", "KMP_", "MKL_", "OPENBLAS", "BLIS
                     "USER", "LOGNAME", "LNAME", "TMP", "TEMP", "CI", "CXX", "SYMPY_", "MPMATH_", "SAGE_", "INDUCTOR",
                     "AOT", "PT2_", "FAKE_", "LOG_", "PARTITIONER_", "CUTLASS_", "CUTEDSL_", "ENABLE_", "DUMP_AOTI",
                     "UNSAFE_")
+# read when diffusers / transformers (huggingface_hub, accelerate, botocore, psutil, kernels) import, checked the same
+# way on 2026-12-24 (diffusers' import_utils also scans the environment for COLAB_*): startup variables only of a
+# server that preloaded one of HF_LIBS (test_forkserver's Prefect-only server forks a child with its own HOME)
+HF_LIBS = ("diffusers", "transformers", "huggingface_hub", "accelerate")
+HF_STARTUP_PREFIXES = ("HOME", "XDG_CACHE_HOME", "HF_", "HUGGINGFACE_", "DIFFUSERS_", "TRANSFORMERS_", "ACCELERATE_",
+                       "AWS_", "BOTO", "USE_TF", "USE_TORCH", "USE_SAFETENSORS", "XLA_", "NPU_", "SM_HP_", "COLAB_",
+                       "COLUMNS", "LINES", "CLAUDE_CONFIG_DIR", "DISABLE_TELEMETRY", "DO_NOT_TRACK",
+                       "DISABLE_KERNEL_MAPPING", "EAGER_IMPORT", "OAUTH_", "OPENID_PROVIDER_URL", "PSUTIL_",
+                       "SPACE_SIGNING_SECRET")
 PER_CHILD = ("PYTHONPATH",)  # rebuilt in each child (sys.path)
 PR_SET_PDEATHSIG, PR_SET_CHILD_SUBREAPER = 1, 36
 
 
-def startup_signature(env: dict[str, str]) -> tuple:
-    """The part of ``env`` that only a fresh interpreter would read (see the module docstring)."""
-    return tuple(sorted((k, v) for k, v in env.items() if k.startswith(STARTUP_PREFIXES) and k not in PER_CHILD))
+def startup_signature(env: dict[str, str], preload=()) -> tuple:
+    """The part of ``env`` that only a fresh interpreter would read (see the module docstring), for a server that
+    preloaded ``preload``."""
+    prefixes = STARTUP_PREFIXES + (HF_STARTUP_PREFIXES if any(n.split(".")[0] in HF_LIBS for n in preload) else ())
+    return tuple(sorted((k, v) for k, v in env.items() if k.startswith(prefixes) and k not in PER_CHILD))
 
 
 def _prctl(option: int, value: int) -> None:
@@ -212,7 +230,7 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
     # with threads must not fork. So it loads with one, and each child sets the count a fresh interpreter would
     # have started with (its environment's STARTUP_PREFIXES values are the server's, so the count is too).
     blas_threads = _blas_threads(os.environ)
-    signature, before = startup_signature(dict(os.environ)), dict(os.environ)
+    signature, before = startup_signature(dict(os.environ), preload), dict(os.environ)
     saved = os.environ.get("OPENBLAS_NUM_THREADS")
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     loaded = []
@@ -295,7 +313,7 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
                 continue
             req = json.loads(msg)
             why = refusal(refused)
-            if why is None and startup_signature(req["env"]) != signature:
+            if why is None and startup_signature(req["env"], preload) != signature:
                 why = ("fork server: the run's environment differs from the server's in variables only a fresh "
                        "interpreter reads (STARTUP_PREFIXES)")
             if why is not None or len(fds) != 3:
@@ -634,7 +652,8 @@ class ForkServer:
     def __init__(self, preload: tuple[str, ...] = CLI_PRELOAD, env: dict[str, str] | None = None,
                  start_timeout: float = 600, refused: tuple[str, ...] = REFUSED):
         self.env = dict(os.environ if env is None else env)
-        self.signature = startup_signature(self.env)
+        self.preload = tuple(preload)
+        self.signature = startup_signature(self.env, self.preload)
         self.dir = tempfile.mkdtemp(prefix="castex-forkserver-")
         self.path = os.path.join(self.dir, "sock")
         self.log = os.path.join(self.dir, "server.log")
@@ -655,7 +674,7 @@ class ForkServer:
 
     def can_run(self, env: dict[str, str]) -> bool:
         """Whether a child with ``env`` would be what a fresh interpreter is (same startup-read variables)."""
-        return self.refusal is None and self.proc.poll() is None and startup_signature(env) == self.signature
+        return self.refusal is None and self.proc.poll() is None and startup_signature(env, self.preload) == self.signature
 
     def run(self, module: str, args: list[str], *, env: dict[str, str], cwd: str | None = None,
             fds: tuple[int, int, int] = (0, 1, 2), timeout: float | None = None) -> tuple[int, float, bool]:

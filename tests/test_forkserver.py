@@ -179,6 +179,22 @@ def test_an_interpreter_start_variable_makes_it_a_real_exec(bare_server):
     assert not bare_server.can_run(dict(bare_server.env, PYTHONHASHSEED="1"))
 
 
+def test_a_server_that_preloaded_huggingface_counts_home_and_hf_variables(bare_server):
+    """huggingface_hub, diffusers and transformers derive constants from HOME, HF_HOME, XDG_CACHE_HOME ... when
+    they import (e.g. huggingface_hub.constants.HF_HUB_CACHE): a server that preloaded one must not fork a child
+    whose values differ (its copy would keep the server's cache folder). A server that did not (the bare one
+    here, the Prefect-only one below, which forks a child with its own HOME) still forks it."""
+    changed = [{"HOME": "/elsewhere"}, {"HF_HOME": "/hf"}, {"XDG_CACHE_HOME": "/xdg"}, {"TRANSFORMERS_VERBOSITY": "info"}]
+    hf = forkserver.ForkServer(preload=("huggingface_hub.constants",), env=bare_server.env)
+    try:
+        assert hf.refusal is None and hf.can_run(dict(hf.env, FK_SET="anything"))
+        for extra in changed:
+            assert not hf.can_run(dict(hf.env, **extra)), extra
+            assert bare_server.can_run(dict(bare_server.env, **extra)), extra
+    finally:
+        assert hf.close() == 0
+
+
 # What Prefect sees, printed twice: after `import prefect` (settings, profile, home; castex's own first Prefect
 # import is `import prefect.context`, in embedded mode) and after `from prefect import flow` (prefect.main: logging
 # configured from the PREFECT_LOGGING_* settings), plus log lines in a format set only in the child's environment.
