@@ -896,7 +896,7 @@ def test_sigint_lock_resume_and_a_long_prompt(tmp_path, spot_obj, tiny_cache):
     # 64² maps and one view a step: the size is not the point
     args = [sys.executable, "-m", "castex.cli", "texture", str(spot_obj), prompt, "-o", str(out), "--preset", "smoke",
             "--set", "stage_1.steps=20", "--set", "stage_1.checkpoint_every=1", "--set", "stage_2.enabled=false",
-            "--set", "texture.size=64", "--set", "stage_1.views_per_step=1",
+            "--set", "texture.size=64", "--set", "stage_1.views_per_step=1", "--set", "qa.enabled=false",
             "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
     env = {**cli_env(), "CASTEX_CACHE": str(tiny_cache)}
     env.pop("PREFECT_API_URL", None)

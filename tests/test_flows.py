@@ -10,8 +10,10 @@ from __future__ import annotations
 import json
 import os
 import re
+import select
 import signal
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -21,6 +23,7 @@ import numpy as np
 import pytest
 import torch
 
+import cli_helpers
 from cli_helpers import castex_cli, cli_env, run_cli
 from prefect_helpers import MINI
 from report_checks import check_manifest_typed, open_in_chromium, page_images
@@ -191,10 +194,13 @@ def test_a_run_whose_export_fails_still_has_a_manifest_and_a_report(smoke_run, s
 
 # One config for both kills, so one uninterrupted run is the reference of both. 16 steps a stage with a
 # checkpoint every 2: the kill comes at the first checkpoint (step 2), 14 steps before the stage ends.
+# 64² maps, stage II at 64², no qa: the resume is the point, not the sizes (the smoke preset's 256² maps and
+# 128² stage II made each of the four runs dearer; the kill still has 14 steps to land in).
 SIGKILL_STEPS = 16
 SIGKILL_ARGS = [*SMOKE, "--set", f"stage_1.steps={SIGKILL_STEPS}", "--set", "stage_1.checkpoint_every=2",
                 "--set", f"stage_2.steps={SIGKILL_STEPS}", "--set", "stage_2.checkpoint_every=2",
                 "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1",
+                "--set", "texture.size=64", "--set", "stage_2.resolution=64", "--set", "qa.enabled=false",
                 "--set", "export.turntable=false", "--set", "export.contact_sheet=false"]
 
 
@@ -213,6 +219,46 @@ def _records(out: Path, stages: tuple[str, ...]) -> dict[str, tuple[int, int]]:
     return {s: ((st := (out / ".castex" / "stages" / f"{s}.json").stat()).st_ino, st.st_mtime_ns) for s in stages}
 
 
+def _sigkill_when(args: list[str], ready, what: str) -> None:
+    """``castex ARGS`` SIGKILLed (the process, its group and every descendant) as soon as ``ready()`` is true.
+
+    Forked from this process's fork server (cli_helpers; a real exec costs the imports a fork skips, twice per
+    test) and killed by the server's own SIGKILL of the run's tree (forkserver._kill_tree: what ``kill -9`` of
+    a terminal job's group does); a real exec + ``killpg`` where the server cannot fork this environment."""
+    env = cli_env()
+    server = cli_helpers.fork_server() if os.environ.get("CASTEX_TEST_FORK", "1") != "0" else None
+    if server is None or not server.can_run(env):
+        child = subprocess.Popen([sys.executable, "-m", "castex.cli", *args], stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.DEVNULL, env=env, start_new_session=True)
+        deadline = time.time() + 600
+        while time.time() < deadline and not ready():
+            assert child.poll() is None, f"run ended before {what}"
+            time.sleep(0.05)
+        os.killpg(child.pid, signal.SIGKILL)
+        child.wait()
+        return
+    mask = os.umask(0)
+    os.umask(mask)
+    msg = json.dumps({"module": "castex.cli", "args": args, "env": env, "cwd": os.getcwd(), "umask": mask}).encode()
+    null = os.open(os.devnull, os.O_RDWR)
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as sock:
+            sock.connect(server.path)
+            socket.send_fds(sock, [msg], [null, null, null])
+            started = json.loads(sock.recv(1 << 16))
+            assert "pid" in started, started
+            deadline = time.time() + 600
+            while time.time() < deadline and not ready():
+                ended, _, _ = select.select([sock], [], [], 0.05)  # the server's last message: the run ended
+                assert not ended, f"run ended before {what}: {sock.recv(1 << 16)!r}"
+            sock.send(b"kill")
+            done = json.loads(sock.recv(1 << 16))
+    finally:
+        os.close(null)
+    cli_helpers.FORK_CPU[0] += done["cpu"]  # the server's child, not ours: counted as run_cli counts it
+    assert done["rc"] == -9, done
+
+
 def test_sigkill_during_a_stage_resumes_from_its_safetensors_checkpoint(spot_obj, uninterrupted, tmp_path):
     """SIGKILL during stage I; the same command again, SIGKILLed during stage II; the same command to the end.
     Each killed stage resumes from its last safetensors checkpoint (stage I in the second run, stage II in the
@@ -224,16 +270,10 @@ def test_sigkill_during_a_stage_resumes_from_its_safetensors_checkpoint(spot_obj
     for stage in ("stage_1", "stage_2"):
         if stage == "stage_2":
             upstream = _records(out, ("load", "preprocess", "unwrap", "encode_prompt", "prepare_light"))
-        child = subprocess.Popen([sys.executable, "-m", "castex.cli", "texture", str(spot_obj), "a cow", "-o", str(out),
-                                  *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=cli_env(),
-                                 start_new_session=True)
         ckpts = out / stage / "checkpoints"
-        deadline = time.time() + 600
-        while time.time() < deadline and not list(ckpts.glob("step_*.json")):  # the JSON commits a checkpoint
-            assert child.poll() is None, f"run ended before {stage} wrote a checkpoint"
-            time.sleep(0.05)
-        os.killpg(child.pid, signal.SIGKILL)
-        child.wait()
+        _sigkill_when(["texture", str(spot_obj), "a cow", "-o", str(out), *args],
+                      lambda: bool(list(ckpts.glob("step_*.json"))),  # the JSON commits a checkpoint
+                      f"{stage} wrote a checkpoint")
         assert not (out / stage / f"{stage}.json").exists(), f"{stage} must not look finished after a kill"
         assert not list(ckpts.glob("*.pt")), "checkpoints are safetensors + JSON, never pickles"
         killed_at[stage] = max(int(p.stem.split("_")[1]) for p in ckpts.glob("step_*.json"))

@@ -336,6 +336,7 @@ def test_a_prefect_cancel_checkpoints_at_the_next_step_and_the_rerun_resumes(ser
     _deploy_all(server, env)
     out = tmp_path / "cancelled"
     steps = MINI + ["stage_1.steps=150", "stage_1.checkpoint_every=50"]  # the smoke preset says 4: a cancel at step 21 must still keep step 21
+    steps += ["stage_2.enabled=false", "qa.enabled=false"]  # the resume of stage I is the point: the rerun ends with its export
     params = {"mesh": str(spot_obj), "prompt": "a cow", "out": str(out), "preset": "smoke", "overrides": steps}
     worker, log_at = shared_worker(env)
     dep = server.get("/deployments/name/texture_asset/texture-asset")

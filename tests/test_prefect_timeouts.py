@@ -29,7 +29,7 @@ def texture(server, spot_obj: Path, out: Path, tiny_cache: Path, sets: list[str]
 def test_a_stage_past_its_timeout_is_timed_out_and_a_bigger_timeout_resumes(prefect_server, spot_obj, tiny_cache,
                                                                              tmp_path):
     out = tmp_path / "slow"
-    steps = MINI + ["stage_1.steps=300", "stage_1.checkpoint_every=1"]
+    steps = MINI + ["stage_1.steps=300", "stage_1.checkpoint_every=1", "qa.enabled=false"]  # qa: not the point
     # The limit must fall after the first step and before the last. 300 steps take 24 s where CI measured 0.08 s
     # a step. The stage's set-up before step 1 counts inside its limit (under 1 s on a quiet box, more than 6 s
     # on a loaded one: CI at stop 31); a limit that falls inside it stops the stage "at step 0" with nothing to

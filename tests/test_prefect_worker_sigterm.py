@@ -43,6 +43,7 @@ def test_sigterm_to_the_worker_checkpoints_at_the_next_step_and_the_rerun_resume
     prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
     out = tmp_path / "terminated"
     steps = MINI + ["stage_1.steps=150", "stage_1.checkpoint_every=50"]  # the smoke preset says 4: a stop at step 21 must still keep step 21
+    steps += ["stage_2.enabled=false", "qa.enabled=false"]  # the resume of stage I is the point: the rerun ends with its export
     params = {"mesh": str(spot_obj), "prompt": "a cow", "out": str(out), "preset": "smoke", "overrides": steps}
     # A worker that ignores SIGINT (inherited: pytest run with `&` from a non-interactive shell) would turn the
     # SIGTERM into an ignored SIGINT and neither stop nor kill the guard; start it with SIGINT at its default
