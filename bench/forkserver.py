@@ -129,12 +129,17 @@ STARTUP_PREFIXES = ("PYTHON", "OMP_", "GOMP_", "KMP_", "MKL_", "OPENBLAS", "BLIS
                     # APISettings.ssl_cert_file's default, websockets' limits (prefect.events.clients)
                     "SSL_CERT", "SSLKEYLOGFILE", "WEBSOCKETS_")
 PER_CHILD = ("PYTHONPATH",)  # rebuilt in each child (sys.path)
+# Read when used, not at start: torch._inductor's cache_dir() writes its default into the caller's os.environ the
+# first time anything calls it (a test process that imported diffusers), so a signature with it made every later
+# run in that process a real exec (checked: no PRELOAD import reads it); the child sees its own value anyway.
+READ_WHEN_USED = ("TORCHINDUCTOR_CACHE_DIR",)
 PR_SET_PDEATHSIG, PR_SET_CHILD_SUBREAPER = 1, 36
 
 
 def startup_signature(env: dict[str, str]) -> tuple:
     """The part of ``env`` that only a fresh interpreter would read (see the module docstring)."""
-    return tuple(sorted((k, v) for k, v in env.items() if k.startswith(STARTUP_PREFIXES) and k not in PER_CHILD))
+    return tuple(sorted((k, v) for k, v in env.items() if k.startswith(STARTUP_PREFIXES)
+                        and k not in PER_CHILD + READ_WHEN_USED))
 
 
 def _prctl(option: int, value: int) -> None:
