@@ -155,14 +155,21 @@ HF_STARTUP_PREFIXES = ("HOME", "XDG_CACHE_HOME", "HF_", "HUGGINGFACE_", "DIFFUSE
                        "DISABLE_KERNEL_MAPPING", "EAGER_IMPORT", "OAUTH_", "OPENID_PROVIDER_URL", "PSUTIL_",
                        "SPACE_SIGNING_SECRET")
 PER_CHILD = ("PYTHONPATH",)  # rebuilt in each child (sys.path)
+# Not in the signature: torch._inductor's cache_dir() writes its default into os.environ the first time it is
+# called, and importing torch._dynamo (preloaded) calls it, so a test process that imported diffusers has it and
+# its server's environment had not: every later run in that process was a real exec. The server instead refuses a
+# run whose value differs from the one its imports used (a child without it gets that value, as its import would
+# have set it: set_by_imports).
+READ_WHEN_USED = ("TORCHINDUCTOR_CACHE_DIR",)
 PR_SET_PDEATHSIG, PR_SET_CHILD_SUBREAPER = 1, 36
 
 
 def startup_signature(env: dict[str, str], preload=()) -> tuple:
     """The part of ``env`` that only a fresh interpreter would read (see the module docstring), for a server that
-    preloaded ``preload``."""
+    preloaded ``preload`` (READ_WHEN_USED: see there)."""
     prefixes = STARTUP_PREFIXES + (HF_STARTUP_PREFIXES if any(n.split(".")[0] in HF_LIBS for n in preload) else ())
-    return tuple(sorted((k, v) for k, v in env.items() if k.startswith(prefixes) and k not in PER_CHILD))
+    return tuple(sorted((k, v) for k, v in env.items() if k.startswith(prefixes)
+                        and k not in PER_CHILD + READ_WHEN_USED))
 
 
 def _prctl(option: int, value: int) -> None:
@@ -264,6 +271,7 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
     base_path = [p for p in base_path if p not in own]
     # what importing set in os.environ (OpenImageIO: OpenImageIO_ROOT, if unset): a child's import would have
     set_by_imports = {k: v for k, v in os.environ.items() if before.get(k) != v}
+    used_by_imports = {k: os.environ[k] for k in READ_WHEN_USED if k in os.environ}
     wake_r, wake_w = os.pipe()
     for fd in (wake_r, wake_w):
         os.set_blocking(fd, False)
@@ -316,6 +324,8 @@ def _serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] 
             if why is None and startup_signature(req["env"], preload) != signature:
                 why = ("fork server: the run's environment differs from the server's in variables only a fresh "
                        "interpreter reads (STARTUP_PREFIXES)")
+            if why is None and any(req["env"].get(k, v) != v for k, v in used_by_imports.items()):
+                why = "fork server: the run's environment differs from the server's in a variable its imports used"
             if why is not None or len(fds) != 3:
                 for f in fds:
                     os.close(f)

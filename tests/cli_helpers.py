@@ -93,6 +93,8 @@ def run_cli(args: list[str], *, env: dict[str, str] | None = None, cwd: str | os
             try:
                 return forkserver.run_completed(server, module, args, env=env, cwd=cwd, timeout=timeout, text=text,
                                                 input=input)
+            except forkserver.ForkRefused:  # nothing ran (e.g. a variable the server's imports used differs)
+                pass
             finally:
                 FORK_CPU[0] += server.cpu_s - before
     return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=text, env=env, cwd=cwd,

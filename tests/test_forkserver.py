@@ -179,6 +179,30 @@ def test_an_interpreter_start_variable_makes_it_a_real_exec(bare_server):
     assert not bare_server.can_run(dict(bare_server.env, PYTHONHASHSEED="1"))
 
 
+def test_the_inductor_cache_dir_an_import_set_is_the_childs_unless_it_has_another(probe_dir):
+    """torch._dynamo's import writes TORCHINDUCTOR_CACHE_DIR into os.environ (READ_WHEN_USED; here a probe module
+    does the same): a run without it or with that value forks, and the child has it as its own import would have
+    set it; a run with another value is refused (its import would have used that one)."""
+    import json
+
+    (probe_dir / "fkcache.py").write_text("import os\nos.environ.setdefault('TORCHINDUCTOR_CACHE_DIR', '/tmp/fk-a')\n")
+    (probe_dir / "fkshow.py").write_text("import json, os\nprint(json.dumps(os.environ.get('TORCHINDUCTOR_CACHE_DIR')))\n")
+    env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_CACHE_DIR"}
+    env["PYTHONPATH"] = str(probe_dir)
+    server = forkserver.ForkServer(preload=("fkcache",), env=env)
+    try:
+        for value in (None, "/tmp/fk-a"):
+            run_env = env if value is None else dict(env, TORCHINDUCTOR_CACHE_DIR=value)
+            proc = forkserver.run_completed(server, "fkshow", [], env=run_env, cwd=str(probe_dir), timeout=60)
+            assert proc.returncode == 0 and json.loads(proc.stdout) == "/tmp/fk-a", proc.stderr
+        with pytest.raises(forkserver.ForkRefused, match="a variable its imports used"):
+            forkserver.run_completed(server, "fkshow", [], env=dict(env, TORCHINDUCTOR_CACHE_DIR="/tmp/fk-b"),
+                                     cwd=str(probe_dir), timeout=60)
+        assert server.runs == 2
+    finally:
+        assert server.close() == 0
+
+
 def test_a_server_that_preloaded_huggingface_counts_home_and_hf_variables(bare_server):
     """huggingface_hub, diffusers and transformers derive constants from HOME, HF_HOME, XDG_CACHE_HOME ... when
     they import (e.g. huggingface_hub.constants.HF_HUB_CACHE): a server that preloaded one must not fork a child
