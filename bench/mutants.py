@@ -451,8 +451,10 @@ SERVER: list[ForkServer] = []  # set by main (empty: --subprocess, each run a fr
 
 def child_env(path: list[str], first: list[str] = (), write_bytecode: bool = False) -> dict[str, str]:
     """The environment of a pytest run (with ``path`` as PYTHONPATH); the fork server gets the same one."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path), "PYTHONDONTWRITEBYTECODE": "1",
-           "CASTEX_MUTANT_FIRST": "\n".join(first)}
+    # without the caller's PYTEST_ADDOPTS / PYTEST_PLUGINS: options or plugins of the outer pytest (e.g. a profiling
+    # plugin on its PYTHONPATH) are not the mutant runs' and could change what `pytest -x` reports
+    env = {**{k: v for k, v in os.environ.items() if k not in ("PYTEST_ADDOPTS", "PYTEST_PLUGINS")},
+           "PYTHONPATH": os.pathsep.join(path), "PYTHONDONTWRITEBYTECODE": "1", "CASTEX_MUTANT_FIRST": "\n".join(first)}
     if write_bytecode:  # PYTHONDONTWRITEBYTECODE stays: the fork server runs only an environment like its own
         env["CASTEX_MUTANT_WRITE_BYTECODE"] = "1"  # (forkserver.STARTUP_PREFIXES); GC_PLUGIN lifts the flag
     env.setdefault("OMP_NUM_THREADS", "1")  # --jobs pytest runs share the cores (tests/conftest.py says why)
