@@ -20,8 +20,10 @@ Prefect: it sees its own PREFECT_API_URL, PREFECT_HOME, profile, logging setting
 ``python -m castex.cli ARGS`` would (tests/test_forkserver.py checks fork against exec). The server is started
 on first use, a direct child of this process (its CPU and its children's count in ours once it is reaped, at
 exit); :data:`FORK_CPU` sums the children's CPU seconds meanwhile (the cpuprof plugin adds it). A real exec is
-kept where the process itself is the point (refusal before torch and within 2 s, imports, signals, Popen) and
-for an environment whose interpreter-start variables differ from the server's (forkserver.STARTUP_PREFIXES).
+kept where the process itself is the point (refusal before torch and within 2 s, imports, signals that a
+process handles, Popen; test_flows' SIGKILL test forks: SIGKILL is not handled, the server kills the tree) and
+for an environment whose interpreter-start variables differ from the server's (forkserver.STARTUP_PREFIXES,
+HF_STARTUP_PREFIXES when it preloaded diffusers/transformers), or when the server refuses the run.
 ``CASTEX_TEST_FORK=0`` makes every run here a real exec (``python -m castex.cli``), e.g. to compare.
 """
 
