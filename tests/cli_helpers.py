@@ -24,7 +24,8 @@ kept where the process itself is the point (refusal before torch and within 2 s,
 process handles, Popen; test_flows' SIGKILL test forks: SIGKILL is not handled, the server kills the tree) and
 for an environment whose interpreter-start variables differ from the server's (forkserver.STARTUP_PREFIXES,
 HF_STARTUP_PREFIXES when it preloaded diffusers/transformers), or when the server refuses the run.
-``CASTEX_TEST_FORK=0`` makes every run here a real exec (``python -m castex.cli``), e.g. to compare.
+``CASTEX_TEST_FORK=0`` makes every run here a real exec (``python -m castex.cli``), e.g. to compare;
+``CASTEX_TEST_FORK_LOG=FILE`` writes which runs forked and why the others did not.
 """
 
 from __future__ import annotations
@@ -80,6 +81,16 @@ def fork_server():
         return _SERVER[0]
 
 
+def _log_fork_decision(server, env: dict[str, str]) -> None:
+    """One line per run into ``$CASTEX_TEST_FORK_LOG``: ``fork`` or ``exec``, the test, and for an exec the variables
+    that differ from the server's (a variable the tests' own process gained later made every run an exec, twice)."""
+    ours, theirs = (dict(forkserver.startup_signature(e, server.preload)) for e in (server.env, env))
+    differ = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
+    how = "fork" if server.can_run(env) else "exec"
+    with open(os.environ["CASTEX_TEST_FORK_LOG"], "a", encoding="utf-8") as fh:
+        fh.write(f"{how}\t{os.environ.get('PYTEST_CURRENT_TEST', '?')}\t{server.refusal or ''}\t{','.join(differ)}\n")
+
+
 def run_cli(args: list[str], *, env: dict[str, str] | None = None, cwd: str | os.PathLike | None = None,
             timeout: float | None = None, text: bool = True, input: str | bytes | None = None,
             module: str = "castex.cli", fork: bool = True) -> subprocess.CompletedProcess:
@@ -90,6 +101,8 @@ def run_cli(args: list[str], *, env: dict[str, str] | None = None, cwd: str | os
     cwd = None if cwd is None else os.fspath(cwd)
     if fork and os.environ.get("CASTEX_TEST_FORK", "1") != "0" and sys.platform.startswith("linux"):
         server = fork_server()
+        if os.environ.get("CASTEX_TEST_FORK_LOG"):
+            _log_fork_decision(server, env)
         if server.can_run(env):
             before = server.cpu_s
             try:
