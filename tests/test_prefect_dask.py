@@ -47,12 +47,20 @@ def test_four_fake_gpus_give_four_worker_processes_each_seeing_one():
 
     from castex_flows.library import local_cluster
 
-    with local_cluster(devices=["0", "1", "2", "3"]) as cluster, Client(cluster) as client:
-        client.wait_for_workers(4, timeout=180)
-        seen = client.run(lambda dask_worker: (os.environ.get("CUDA_VISIBLE_DEVICES"), os.getpid(),
-                                               os.environ.get("MALLOC_TRIM_THRESHOLD_"),
-                                               "profile" in dask_worker.periodic_callbacks))
-        info = client.scheduler_info()["workers"]
+    # each Nanny writes distributed's pre-spawn-environ (OMP/MKL/OPENBLAS_NUM_THREADS=1, PYTHONHASHSEED) into THIS
+    # process's os.environ before it spawns (distributed/nanny.py): restored after, else every later castex run of
+    # this pytest process differs from its fork server's startup variables and becomes a real exec (≈ 6.5 CPU-s)
+    saved = dict(os.environ)
+    try:
+        with local_cluster(devices=["0", "1", "2", "3"]) as cluster, Client(cluster) as client:
+            client.wait_for_workers(4, timeout=180)
+            seen = client.run(lambda dask_worker: (os.environ.get("CUDA_VISIBLE_DEVICES"), os.getpid(),
+                                                   os.environ.get("MALLOC_TRIM_THRESHOLD_"),
+                                                   "profile" in dask_worker.periodic_callbacks))
+            info = client.scheduler_info()["workers"]
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
     assert sorted(v[0] for v in seen.values()) == ["0", "1", "2", "3"]
     # spawned without distributed's MALLOC_TRIM_THRESHOLD_ (flows/library.py: it only serves a memory limit)
     assert [v[2] for v in seen.values()] == [os.environ.get("MALLOC_TRIM_THRESHOLD_")] * 4
