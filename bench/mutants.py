@@ -419,12 +419,7 @@ PLUGINS: list[Path] = []  # set by main: the folder holding castex_mutant_gc.py 
 # child imports them from its own copy. torch and fork: the server runs no torch op, so no OpenMP/intra-op thread
 # pool exists at the fork (it refuses to fork with a second thread), and its OMP_NUM_THREADS is the children's.
 PRELOAD = ("numpy", "scipy.linalg", "scipy.ndimage", "scipy.spatial", "torch", "PIL.Image", "trimesh", "embreex",
-           "pydantic", "yaml", "typer", "rich", "pytest",
-           # imported inside the tests of six mutants (the tiny IF UNet's diffusers, the paper KID's torchmetrics):
-           # ≈ 3-4 CPU-s each otherwise. The children's environment is the server's (child_env), so what these read
-           # at import is the same value
-           "torch._dynamo", "diffusers", "diffusers.models.unets.unet_2d_condition", "diffusers.schedulers",
-           "transformers", "transformers.models.t5.modeling_t5", "torchmetrics.image.fid", "torchmetrics.image.kid")
+           "pydantic", "yaml", "typer", "rich", "pytest")
 _FORKSERVER = importlib.util.spec_from_file_location("forkserver", Path(__file__).resolve().with_name("forkserver.py"))
 forkserver = sys.modules.setdefault("forkserver", importlib.util.module_from_spec(_FORKSERVER))
 if not hasattr(forkserver, "ForkServer"):
