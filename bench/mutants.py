@@ -27,7 +27,12 @@ each copy compiled the castex modules it imports and rewrote its test module (co
 0.55 CPU-s): with ``GC_PLUGIN`` (gc.freeze) and the bytecode
 written once (2026-12-24, ``/usr/bin/time python bench/mutants.py --no-write``, load 10-14 both times):
 199 → 112.5 CPU-s (user + sys), the 46 mutants' own runs 169.7 → 86.5 CPU-s (0.7-1.0 for most killers). What is
-left per run is castex's own import (castex.config's pydantic models ≈ 1 s) and collection, in every copy.
+left per run is castex's own import and collection, in every copy. Then (2026-12-24 16:10-16:22 UTC, the same
+command): 200 CPU-s (load 0.8), of which a run's closing collections (pytest's unraisable-exception cleanup and the
+interpreter's final collection after the fork server's atexit unfreeze) and the first `torch.testing.assert_close`
+(it imports torch.distributed.tensor and sympy, ≈ 1.6 CPU-s) were most; with the fast exit after the summary
+(GC_PLUGIN) 79 CPU-s (load 6-7), with those modules and diffusers/transformers/torchmetrics preloaded 60 CPU-s
+(load 8; the mutants' own runs 39 CPU-s, 0.3-2.4 each).
 
     python bench/mutants.py                  # all mutants, appends the table to bench/RESULTS.md
     python bench/mutants.py --no-write --only cfg_sign_flipped,uvs_flipped
@@ -387,12 +392,16 @@ def pytest_collection_modifyitems(session, config, items):
     items[:] = sorted(items, key=lambda item: rank.get(item.nodeid, len(rank)))
 '''
 
-# Loaded first (-p) by every run: what exists by then (torch, numpy, scipy, pytest … ≈ 240k objects, most of them
-# preloaded by the fork server) goes to the garbage collector's permanent generation, so the collections of a
-# run only walk what the run made. pytest ends each run with 5 full collections (unraisableexception's
-# gc_collect_harder) that cost ≈ 0.9 CPU-s over those objects (measured, load ~10; 0.00002 s frozen), and a
-# castex import triggers more. Frozen objects are never freed, which a process about to exit does not mind;
-# what a test makes is collected as before.
+# Loaded first (-p) by every run: what exists by then (torch, numpy, scipy, pytest … most of it preloaded by the
+# fork server) goes to the garbage collector's permanent generation, so the collections of a run only walk what the
+# run made; frozen objects are never freed, which a process about to exit does not mind; what a test makes is
+# collected as before.
+# A run's verdict is final once pytest has written its summary (the exit status and the FAILED lines are what
+# run_subset reads), so the run then ends at once: os._exit(exit status) after flushing stdout/stderr. What that
+# skips is pytest's unconfigure (its unraisable-exception cleanup runs 5 full collections, ≈ 1.2 CPU-s over the
+# castex and test modules a run imported, measured with cProfile; without -W error, which this repository does not
+# set, what it finds can only become a warning after the summary, never another exit status), the atexit handlers
+# (the fork server's gc.unfreeze among them) and the interpreter's final collection and module teardown.
 # It also lets the unmutated copy's first run write bytecode (the fork server's children inherit its
 # PYTHONDONTWRITEBYTECODE as sys.dont_write_bytecode): the compiled castex modules and pytest's rewritten test
 # modules then come with every mutant's linked copy instead of being compiled and rewritten in each run
@@ -402,9 +411,19 @@ import gc
 import os
 import sys
 
+import pytest
+
 gc.freeze()
 if os.environ.get("CASTEX_MUTANT_WRITE_BYTECODE") == "1":
     sys.dont_write_bytecode = False
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)  # the outermost wrapper: after the terminal summary
+def pytest_sessionfinish(session, exitstatus):
+    yield
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(int(session.exitstatus))
 '''
 PLUGINS: list[Path] = []  # set by main: the folder holding castex_mutant_gc.py and castex_mutant_order.py
 
@@ -414,12 +433,16 @@ PLUGINS: list[Path] = []  # set by main: the folder holding castex_mutant_gc.py 
 # torch, numpy, scipy, pytest (measured: `import torch` alone 2.3-2.8 CPU-s). The fork server (bench/forkserver.py,
 # the one the tests' CLI runs use) is one process that imports those third-party libraries once and then forks
 # one child per run; the child becomes `python -m pytest ARGS` in the copy (cwd, environment, sys.path with the
-# copy first from its PYTHONPATH, argv, stdout/stderr into the run's log) and exits like an interpreter does.
+# copy first from its PYTHONPATH, argv, stdout/stderr into the run's log) and ends after pytest's summary (GC_PLUGIN).
 # castex, castex_flows and the tests are never imported by the server (it refuses to fork once they are): every
 # child imports them from its own copy. torch and fork: the server runs no torch op, so no OpenMP/intra-op thread
 # pool exists at the fork (it refuses to fork with a second thread), and its OMP_NUM_THREADS is the children's.
+# torch.distributed.tensor: torch.testing.assert_close imports it (and sympy) on its first call. diffusers,
+# transformers, torchmetrics: the guidance and paper-metric tests'. A bigger preload costs a run nothing more now
+# that no run ends with a collection over it (GC_PLUGIN); it did before (219 vs 135 CPU-s, CLOSING34 3.g).
 PRELOAD = ("numpy", "scipy.linalg", "scipy.ndimage", "scipy.spatial", "torch", "PIL.Image", "trimesh", "embreex",
-           "pydantic", "yaml", "typer", "rich", "pytest")
+           "pydantic", "yaml", "typer", "rich", "pytest", "torch.distributed.tensor", "torch._dynamo", "diffusers",
+           "transformers", "torchmetrics")
 _FORKSERVER = importlib.util.spec_from_file_location("forkserver", Path(__file__).resolve().with_name("forkserver.py"))
 forkserver = sys.modules.setdefault("forkserver", importlib.util.module_from_spec(_FORKSERVER))
 if not hasattr(forkserver, "ForkServer"):
