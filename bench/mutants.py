@@ -320,13 +320,21 @@ KILLERS = {
     "normal_map_not_unpacked": "tests/test_import_known_answers.py::test_import_maps_are_the_right_images_times_their_factors",
 }
 
-IGNORE = shutil.ignore_patterns(".git", "node_modules", "__pycache__", ".pytest_cache", "*.pyc", "castex-eval",
-                                ".mypy_cache", ".ruff_cache")
+_IGNORE_NAMES = shutil.ignore_patterns(".git", "node_modules", "__pycache__", ".pytest_cache", "*.pyc", "castex-eval",
+                                      ".mypy_cache", ".ruff_cache", "*.egg-info", "runs", "build", "dist")
+
+
+def ignore(folder: str, names: list[str]) -> set[str]:
+    """What the unmutated copy leaves out: caches, outputs (.gitignore's runs/, build/, dist/) and any virtualenv
+    (a folder holding pyvenv.cfg: the README's `.venv` sits inside the checkout). Measured in a fresh user's clone
+    whose 2.4 GB .venv the copy used to take: the runner's own process then spent 80.6 CPU-s (the copy, 46 linked
+    copies of it and the closing Snapshot walk) of the test's 131 (process accounting, whole suite at load ~11)."""
+    return set(_IGNORE_NAMES(folder, names)) | {n for n in names if os.path.isfile(os.path.join(folder, n, "pyvenv.cfg"))}
 
 
 def copy_tree(dest: Path) -> Path:
     """The unmutated copy: a real copy of the working tree (every mutant's copy links to it, never to REPO)."""
-    shutil.copytree(REPO, dest, ignore=IGNORE, symlinks=True)
+    shutil.copytree(REPO, dest, ignore=ignore, symlinks=True)
     return dest
 
 
