@@ -334,8 +334,30 @@ def load_or_build(path: Path, compute: Callable[[], T], save: Callable[[T, Path]
 
     ``load`` must be a safe loader that raises on anything it did not write (the
     entry is then deleted and rebuilt). A read-only cache folder only means
-    nothing is kept.
+    nothing is kept. Threads of one process asking for the same entry at once
+    compute it once: the others wait and load what the first saved (a batch's
+    first two assets both missed the prefiltered light and built it twice).
     """
+    key = str(path)
+    with _ENTRY_LOCKS_GUARD:
+        entry = _ENTRY_LOCKS.setdefault(key, [threading.Lock(), 0])
+        entry[1] += 1
+    try:
+        with entry[0]:
+            return _load_or_build(path, compute, save, load)
+    finally:
+        with _ENTRY_LOCKS_GUARD:
+            entry[1] -= 1
+            if not entry[1]:  # nobody waits on it: a long-lived worker keeps no lock per prompt it ever saw
+                del _ENTRY_LOCKS[key]
+
+
+_ENTRY_LOCKS: dict[str, list] = {}  # cache entry path -> [its lock, threads holding or waiting for it]
+_ENTRY_LOCKS_GUARD = threading.Lock()
+
+
+def _load_or_build(path: Path, compute: Callable[[], T], save: Callable[[T, Path], Any],
+                   load: Callable[[Path], T]) -> tuple[T, bool]:
     if path.is_file():
         try:
             return load(path), True

@@ -59,7 +59,8 @@ def healthy(url: str, proc: subprocess.Popen, timeout: float, interval: float) -
 # A test server's home is new each session, but its empty database is the same file each time for one Prefect
 # version: the first server that migrates one leaves a copy here, later ones start from it (Prefect then finds the
 # schema at head and migrates nothing). Never used for homes whose database creation a test checks (the
-# session's PREFECT_HOME, castex's embedded homes in test_flows / test_prefect_dask).
+# session's PREFECT_HOME, castex's embedded homes in test_flows). test_prefect_dask's dask run seeds its embedded
+# home and checks that its flow runs are in that database.
 # The block types in it come from Prefect and its installed collections (prefect.collections entry points:
 # prefect-dask): their versions are in the name too, so an upgrade of either makes a new template.
 _COLLECTIONS = "-".join(sorted(f"{ep.dist.name}{ep.dist.version}" for ep in

@@ -344,6 +344,32 @@ def test_planted_machine_cache_entries_are_rebuilt_not_executed(tmp_path, monkey
     assert not marker.exists()
 
 
+def test_threads_asking_for_one_cache_entry_at_once_compute_it_once(tmp_path):
+    """A batch's first assets all miss the same prefiltered light at once: one thread builds it, the others
+    load what it saved (before, each built its own: two of them in test_prefect_dask's reference run)."""
+    import threading
+    import time as _time
+
+    from castex import cache
+
+    entry, built, got = tmp_path / "entry.txt", [], []
+
+    def compute():
+        built.append(threading.get_ident())
+        _time.sleep(0.3)  # long enough that the other threads ask while it builds
+        return "value"
+
+    threads = [threading.Thread(target=lambda: got.append(cache.load_or_build(
+        entry, compute, lambda v, p: p.write_text(v), lambda p: p.read_text()))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(built) == 1, built
+    assert sorted(got) == [("value", False)] + [("value", True)] * 3
+    assert cache._ENTRY_LOCKS == {}  # no lock kept once nobody waits
+
+
 def test_planted_tiny_model_file_triggers_a_rebuild(tmp_path):
     from castex.cache import tree_intact
     from castex.guidance.tiny import ensure_tiny_model

@@ -314,7 +314,10 @@ def library_manifest(spot_obj, tmp_path_factory):
 
 FAST = ["--preset", "smoke", "--set", "stage_1.steps=3", "--set", "stage_2.steps=2", "--set", "texture.size=64",
         "--set", "export.turntable=false", "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1",
-        "--set", "stage_2.resolution=64"]
+        "--set", "stage_2.resolution=64",
+        # no qa stage: the library tests check the rows, files and maps, not its flags (≈ 3 s of an asset's ≈ 12);
+        # the qa paths the docs show come from smoke_run (test_every_path_the_docs_show_is_made_by_a_smoke_run)
+        "--set", "qa.enabled=false"]
 
 
 def _check_library(out: Path, proc: subprocess.CompletedProcess) -> dict:

@@ -10,17 +10,19 @@ from __future__ import annotations
 
 import json
 import os
+import sqlite3
 import subprocess
 import sys
 import threading
 import time
+from contextlib import closing
 from pathlib import Path
 
 import pytest
 import torch
 
 from cli_helpers import cli_env, run_cli
-from prefect_helpers import MINI, free_port, start, stop
+from prefect_helpers import MINI, SERVICES_OFF, free_port, seed_home, seeded, start, stop
 
 
 def test_worker_envs_one_gpu_each_unless_asked():
@@ -107,9 +109,14 @@ def test_resident_models_load_once_and_evict_least_recently_used():
 
 
 def _library(out: Path, manifest: Path, *extra: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    args = [a for v in MINI for a in ("--set", v)]
+    # no qa stage: its flags are not what these runs compare (the maps, the workers, the load seconds), and it
+    # was ≈ 3 s of each asset's ≈ 12 (8 assets a test)
+    args = [a for v in [*MINI, "qa.enabled=false"] for a in ("--set", v)]
     return run_cli(["batch", str(manifest), "-o", str(out), "--preset", "smoke", *args, *extra], timeout=1500,
                    env=env or cli_env())
+
+
+PROMPTS = ["a cow", "a red cow", "a wooden cow", "a gold cow"]
 
 
 @pytest.mark.slow
@@ -118,16 +125,24 @@ def test_dask_address_with_a_real_scheduler_and_two_workers(spot_obj, tiny_cache
     and the second asset on a worker gets the guidance models resident (load ≤ 5 % of the first's)."""
     manifest = tmp_path / "four.csv"
     manifest.write_text("id,mesh,prompt,overrides\n" + "".join(
-        f"a{i},{spot_obj},{p},seed={i}\n" for i, p in enumerate(["a cow", "a red cow", "a wooden cow", "a gold cow"])))
-    env = {**cli_env(embedded=True), "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": os.environ.get("PYTHONPATH", "")}
+        f"a{i},{spot_obj},{p},seed={i}\n" for i, p in enumerate(PROMPTS)))
+    pythonpath = os.environ.get("PYTHONPATH", "")
     # the reference (threads) run first, before any Dask process exists: it fills the castex cache (the
     # prefiltered light, prompt embeddings) once in one process, where two workers starting together both
     # missed it and built it at once (the old order: the reference read what the dask run had written). It
     # reports to this process's CLI server (tests/cli_helpers.py): the embedded server is the dask run's
     # point, not the reference's, and a second one cost ≈ 8 CPU-s more
     reference = _library(tmp_path / "threads", manifest, "--concurrency", "2",
-                         env={**cli_env(), "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": env["PYTHONPATH"]})
+                         env={**cli_env(), "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": pythonpath})
     assert reference.returncode == 0, reference.stdout + reference.stderr
+    # the dask run: embedded mode, its one Prefect home a folder of its own that starts with the migrated empty
+    # database every test server starts from (prefect_helpers.seed_home; the CLI server above made it if no
+    # earlier server had): a fresh home's migrations and block registration were ≈ 9 of its embedded server's
+    # ≈ 26 CPU-s, and a new database is test_flows' smoke run's point, not this one's. Its loop services
+    # are off as on every test server (prefect_helpers.SERVICES_OFF): no check here reads what they do
+    home = seed_home(tmp_path / "prefect-home")
+    env = {**cli_env(embedded=True), "PREFECT_HOME": str(home), **seeded(home), **SERVICES_OFF,
+           "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": pythonpath}
     # the workers' Dask config as docs/prefect.md advises a cluster without Dask's memory limit: the nanny
     # spawns no worker with MALLOC_TRIM_THRESHOLD_ (it made every tensor above 128 KiB a fresh page-faulted
     # mmap: ~17 of each worker's ~53 CPU-s were kernel time), as castex's own local cluster does; and, as it
@@ -160,16 +175,22 @@ def test_dask_address_with_a_real_scheduler_and_two_workers(spot_obj, tiny_cache
             stop(p)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "INFO" not in proc.stderr, f"Dask/Prefect INFO lines on the terminal:\n{proc.stderr[-2000:]}"
-    # embedded mode (the dask run): the one Prefect home (here the session's PREFECT_HOME), no database per run folder
-    assert (Path(env["PREFECT_HOME"]) / "prefect.db").is_file()
+    # embedded mode (the dask run): the one Prefect home (PREFECT_HOME) holds its runs, the library's and each
+    # asset's (reported from the workers), and no run folder has a database of its own
+    with closing(sqlite3.connect(home / "prefect.db")) as db:
+        names = {name for (name,) in db.execute("SELECT name FROM flow_run")}
+    assert {f"a{i} · {p}" for i, p in enumerate(PROMPTS)} <= names and any(n.startswith("four · ") for n in names), names
     assert not list((tmp_path / "threads").rglob("prefect.db")) and not list((tmp_path / "dask").rglob("prefect.db"))
 
     by_worker: dict[str, list[tuple[float, float]]] = {}
     for i in range(4):
         a = torch.load(tmp_path / "threads" / f"a{i}" / "stage_2" / "maps.pt")
         b = torch.load(tmp_path / "dask" / f"a{i}" / "stage_2" / "maps.pt")
+        assert a.keys() == b.keys()
         for name in a:
-            torch.testing.assert_close(a[name], b[name], rtol=0, atol=0)
+            # bit-identical, as assert_close(rtol=0, atol=0) checks it, without its first call's import of
+            # torch.distributed.tensor and sympy (≈ 1.6 CPU-s in a pytest process that has not called it yet)
+            assert (a[name].dtype, a[name].shape) == (b[name].dtype, b[name].shape) and torch.equal(a[name], b[name]), name
         stages = json.loads((tmp_path / "dask" / f"a{i}" / "manifest.json").read_text())["stages"]
         workers = {s["worker"] for s in stages.values()}
         assert len(workers) == 1, workers
