@@ -315,9 +315,10 @@ def library_manifest(spot_obj, tmp_path_factory):
 FAST = ["--preset", "smoke", "--set", "stage_1.steps=3", "--set", "stage_2.steps=2", "--set", "texture.size=64",
         "--set", "export.turntable=false", "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1",
         "--set", "stage_2.resolution=64",
-        # no qa stage: the library tests check the rows, files and maps, not its flags (≈ 3 s of an asset's ≈ 12);
-        # the qa paths the docs show come from smoke_run (test_every_path_the_docs_show_is_made_by_a_smoke_run)
-        "--set", "qa.enabled=false"]
+        # no qa stage and no contact sheet: the library tests check the rows, files and maps, not the qa flags or
+        # the export's 20-view sheet (together 8-11 of an asset's ≈ 15 s, wall, loaded 2-core box); the paths of
+        # both that the docs show come from smoke_run (test_every_path_the_docs_show_is_made_by_a_smoke_run)
+        "--set", "qa.enabled=false", "--set", "export.contact_sheet=false"]
 
 
 def _check_library(out: Path, proc: subprocess.CompletedProcess) -> dict:

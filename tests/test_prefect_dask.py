@@ -109,8 +109,8 @@ def test_resident_models_load_once_and_evict_least_recently_used():
 
 
 def _library(out: Path, manifest: Path, *extra: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    # no qa stage: its flags are not what these runs compare (the maps, the workers, the load seconds), and it
-    # was ≈ 3 s of each asset's ≈ 12 (8 assets a test)
+    # no qa stage: its flags are not what these runs compare (the maps, the workers, the load seconds); it was
+    # 2-6 s (wall, loaded 2-core box) of each of the test's 8 asset runs
     args = [a for v in [*MINI, "qa.enabled=false"] for a in ("--set", v)]
     return run_cli(["batch", str(manifest), "-o", str(out), "--preset", "smoke", *args, *extra], timeout=1500,
                    env=env or cli_env())
