@@ -122,7 +122,8 @@ PROMPTS = ["a cow", "a red cow", "a wooden cow", "a gold cow"]
 @pytest.mark.slow
 def test_dask_address_with_a_real_scheduler_and_two_workers(spot_obj, tiny_cache, tmp_path):
     """4 assets over `dask scheduler` + 2 `dask worker` processes: same maps as threads, workers named,
-    and the second asset on a worker gets the guidance models resident (load ≤ 5 % of the first's)."""
+    the second asset on a worker gets the guidance models resident (load ≤ 5 % of the first's), and the dask
+    run's embedded server kept the library's and every asset's flow run in the one Prefect home's database."""
     manifest = tmp_path / "four.csv"
     manifest.write_text("id,mesh,prompt,overrides\n" + "".join(
         f"a{i},{spot_obj},{p},seed={i}\n" for i, p in enumerate(PROMPTS)))
@@ -137,9 +138,10 @@ def test_dask_address_with_a_real_scheduler_and_two_workers(spot_obj, tiny_cache
     assert reference.returncode == 0, reference.stdout + reference.stderr
     # the dask run: embedded mode, its one Prefect home a folder of its own that starts with the migrated empty
     # database every test server starts from (prefect_helpers.seed_home; the CLI server above made it if no
-    # earlier server had): a fresh home's migrations and block registration were ≈ 9 of its embedded server's
-    # ≈ 26 CPU-s, and a new database is test_flows' smoke run's point, not this one's. Its loop services
-    # are off as on every test server (prefect_helpers.SERVICES_OFF): no check here reads what they do
+    # earlier server had): a fresh home's migrations and block registration were ≈ 11 of its embedded server's
+    # ≈ 26 CPU-s (25.8 -> 14.7, measured on a loaded 2-core box), and a new database is test_flows' smoke run's
+    # point, not this one's. Its loop services are off as on every test server (prefect_helpers.SERVICES_OFF):
+    # no check here reads what they do
     home = seed_home(tmp_path / "prefect-home")
     env = {**cli_env(embedded=True), "PREFECT_HOME": str(home), **seeded(home), **SERVICES_OFF,
            "CASTEX_CACHE": str(tiny_cache), "PYTHONPATH": pythonpath}
