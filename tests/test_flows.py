@@ -316,7 +316,7 @@ FAST = ["--preset", "smoke", "--set", "stage_1.steps=3", "--set", "stage_2.steps
         "--set", "export.turntable=false", "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1",
         "--set", "stage_2.resolution=64",
         # no qa stage and no contact sheet: the library tests check the rows, files and maps, not the qa flags or
-        # the export's 20-view sheet (together 8-11 of an asset's ≈ 15 s, wall, loaded 2-core box); the paths of
+        # the export's 20-view sheet (together 6-10 s of a threads asset's ≈ 18, wall, loaded 2-core box); the paths of
         # both that the docs show come from smoke_run (test_every_path_the_docs_show_is_made_by_a_smoke_run)
         "--set", "qa.enabled=false", "--set", "export.contact_sheet=false"]
 
