@@ -639,11 +639,84 @@ def serve(path: str, parent: int, preload: list[str], refused: tuple[str, ...] =
     raise AssertionError("unreachable: _child ends the interpreter")
 
 
+# the signals a terminal or a caller sends to a process it stops: passed on to the run (SIGKILL cannot be: the
+# client's death closes its connection, and the server then kills the run's tree)
+FORWARDED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGUSR2)
+
+
+def client(path: str, module: str, args: list[str], cpu_log: str | None = None) -> int:
+    """``forkserver.py run [--cpu-log FILE] SOCKET MODULE ARGS...``: this process becomes ``python -m MODULE
+    ARGS`` as far as its caller can tell, the run itself being a child forked by the server at SOCKET with this
+    process's environment, cwd, umask and stdin/stdout/stderr. For a caller that starts a program by path (an
+    executable wrapper script ``exec``s this), where ``run_completed`` cannot stand in: the FORWARDED signals
+    this process gets go to the run, the run's exit status is this process's (a signal's death too: re-raised
+    here), and this process's SIGKILL kills the run's tree. The server refuses, or is not there: a real exec of
+    ``python -m MODULE ARGS`` instead (so nothing else differs). ``cpu_log``: a JSON line per run appended
+    (module, rc, forked, the forked run's CPU seconds: they are the server's children's, not the caller's)."""
+    pid: list[int] = []
+    pending: list[int] = []
+
+    def forward(signum, _frame) -> None:
+        if not pid:
+            pending.append(signum)
+            return
+        try:
+            os.kill(pid[0], signum)
+        except ProcessLookupError:  # it ended already: its status is on its way
+            pass
+
+    for s in FORWARDED:
+        signal.signal(s, forward)
+    stdin = 0 if _valid_fd(0) else os.open(os.devnull, os.O_RDONLY)
+    done, forked = None, False
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as sock:
+            sock.connect(path)
+            msg = json.dumps({"module": module, "args": list(args), "env": dict(os.environ), "cwd": os.getcwd(),
+                              "umask": _umask()}).encode()
+            socket.send_fds(sock, [msg], [stdin, 1, 2])
+            first = json.loads(sock.recv(1 << 16) or b"{}")
+            if "pid" in first:
+                forked = True
+                pid.append(first["pid"])
+                for signum in pending:
+                    forward(signum, None)
+                last = sock.recv(1 << 16)  # a signal here: forward() runs, the call resumes (PEP 475)
+                done = json.loads(last) if last else None
+    except OSError:  # no server at SOCKET (or it went away before forking): nothing ran
+        if forked:
+            raise
+    if cpu_log:
+        with open(cpu_log, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps({"module": module, "forked": forked, "rc": done and done["rc"],
+                                 "cpu": done["cpu"] if done else 0.0}) + "\n")
+    if not forked:  # refused or no server: the real thing (signals back to their defaults first, as exec does)
+        for s in FORWARDED:
+            signal.signal(s, signal.SIG_DFL)
+        if stdin != 0:
+            os.close(stdin)
+        os.execv(sys.executable, [sys.executable, "-m", module, *args])
+    if done is None:
+        raise RuntimeError(f"the fork server at {path} went away during a run")
+    rc = done["rc"]
+    if rc < 0:  # the run died of a signal: so do we
+        signal.signal(-rc, signal.SIG_DFL)
+        os.kill(os.getpid(), -rc)
+        return 128 - rc  # a signal whose default is not to end a process: the shell's code for it
+    return rc
+
+
 def main(argv: list[str]) -> int:
     if len(argv) in (4, 5) and argv[0] == "serve":
         refused = tuple(m for m in argv[4].split(",") if m) if len(argv) == 5 else REFUSED
         return serve(argv[1], int(argv[2]), [m for m in argv[3].split(",") if m], refused)
-    print("usage: forkserver.py serve SOCKET PARENT_PID PRELOAD,... [REFUSED,...]", file=sys.stderr)
+    if len(argv) >= 3 and argv[0] == "run":
+        cpu_log = None
+        if argv[1] == "--cpu-log" and len(argv) >= 5:
+            cpu_log, argv = argv[2], [argv[0], *argv[3:]]
+        return client(argv[1], argv[2], argv[3:], cpu_log)
+    print("usage: forkserver.py serve SOCKET PARENT_PID PRELOAD,... [REFUSED,...]\n"
+          "       forkserver.py run [--cpu-log FILE] SOCKET MODULE [ARGS...]", file=sys.stderr)
     return 2
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import pytest
 
+from cli_helpers import FORK_CPU, fork_server, run_cli
 from prefect_helpers import REPO
 
 pytestmark = pytest.mark.slow
@@ -59,14 +60,29 @@ def prefect_api():
 
 
 def castex_wrapper(root: Path, tiny_cache: Path, api_url: str) -> Path:
-    """A `castex` executable: this test environment's CLI with this checkout on its PYTHONPATH."""
+    """A `castex` executable: this test environment's CLI with this checkout on its PYTHONPATH.
+
+    It is `python -m castex.cli` forked from this pytest process's CLI fork server (cli_helpers, bench/forkserver.py
+    `run`: the wrapper's process stays the one the add-on started, waits for the run, passes SIGINT on and exits
+    with its status; a SIGKILL of it kills the run's tree), not a fresh interpreter that imports torch, Prefect,
+    diffusers, ... again (≈ 4 CPU-s a castex process; a refusal of the server makes it that real exec). The forked
+    runs' CPU seconds are counted as cli_helpers counts its own (:func:`count_forked_cpu`)."""
     path = root / "bin" / "castex"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(f"#!/bin/sh\nexport PYTHONPATH='{REPO}'\nexport CASTEX_CACHE='{tiny_cache}'\n"
                     f"export PREFECT_API_URL='{api_url}'\n"
-                    f"exec '{sys.executable}' -m castex.cli \"$@\"\n")
+                    f"exec '{sys.executable}' '{REPO / 'bench' / 'forkserver.py'}' run --cpu-log '{root / 'forked.jsonl'}' "
+                    f"'{fork_server().path}' castex.cli \"$@\"\n")
     path.chmod(0o755)
     return path
+
+
+def count_forked_cpu(root: Path) -> list[dict]:
+    """The castex runs of ``root``'s wrapper (forked or not); their forked CPU seconds go to cli_helpers.FORK_CPU."""
+    log = root / "forked.jsonl"
+    runs = [json.loads(line) for line in log.read_text().splitlines()] if log.is_file() else []
+    FORK_CPU[0] += sum(r["cpu"] for r in runs)
+    return runs
 
 
 def run_session(bpy_python: Path, addon_zip: Path, root: Path, actions: list[dict], timeout: float = 1500) -> dict:
@@ -101,6 +117,7 @@ def session(tmp_path_factory, bpy_python, addon_zip, tiny_cache, prefect_api) ->
     ]
     report = run_session(bpy_python, addon_zip, root, actions)
     report["root"] = root
+    report["castex_runs"] = count_forked_cpu(root)
     return report
 
 
@@ -238,7 +255,8 @@ def test_prefect_mode_runs_on_a_server_and_worker_and_applies(tmp_path, session,
                                 CASTEX_MANIFEST=str(tmp_path / "unused.csv"), CASTEX_LIBRARY_OUT=str(tmp_path / "lib"))
         prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
         for cmd in (["work-pool", "create", "castex-pool", "--type", "process"], ["deploy", "--name", "texture-asset"]):
-            proc = subprocess.run([*prefect, *cmd], env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+            # `python -m prefect ...` forked from the CLI fork server (cli_helpers.run_cli), not a fresh interpreter
+            proc = run_cli(["--no-prompt", *cmd], env=env, cwd=REPO, timeout=300, module="prefect")
             assert proc.returncode == 0, proc.stdout + proc.stderr
         worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
                        env, tmp_path / "worker.log")
@@ -247,6 +265,7 @@ def test_prefect_mode_runs_on_a_server_and_worker_and_applies(tmp_path, session,
                   "cache": str(session["root"] / "jobs"), "overrides": FAST, "run_via": "PREFECT",
                   "prefect_api_url": server.url}
         report = run_session(bpy_python, addon_zip, tmp_path, [action])
+        count_forked_cpu(tmp_path)
         a = report["actions"][0]
         worker_log = (tmp_path / "worker.log").read_text(errors="replace")[-3000:]
         assert a["result"] == ["FINISHED"], (a.get("report"), worker_log)
