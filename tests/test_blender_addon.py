@@ -31,9 +31,9 @@ from prefect_helpers import REPO
 pytestmark = pytest.mark.slow
 SESSION = Path(__file__).with_name("blender_addon_session.py")
 # the smoke preset, shortened where the add-on does not care (stage I keeps 8 steps and its checkpoint
-# every 4: the cancel test stops it after step 5); previews are not what is tested here
+# every 4: the cancel test stops it after step 5); previews and the qa stage are not what is tested here
 FAST = ["stage_1.steps=8", "stage_1.views_per_step=1", "stage_2.steps=2", "stage_2.views_per_step=1", "stage_2.resolution=64",
-        "texture.size=64", "export.turntable=false", "export.contact_sheet=false"]
+        "texture.size=64", "export.turntable=false", "export.contact_sheet=false", "qa.enabled=false"]
 MAPS = {"castex albedo": "sRGB", "castex roughness": "Non-Color", "castex metallic": "Non-Color",
         "castex normal": "Non-Color"}
 

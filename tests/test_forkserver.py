@@ -353,3 +353,57 @@ def test_a_forked_flow_run_lands_on_the_childs_api(prefect_server, tmp_path):
         assert run.status_code == 200 and run.json()["state_type"] == "COMPLETED"
         flow = httpx.get(f"{cli_server().url}/flows/{run.json()['flow_id']}", timeout=30)
         assert flow.json()["name"] == "fkprefect-flow"
+
+
+def test_the_run_client_stands_in_for_the_process_it_forks(bare_server, probe_dir, tmp_path):
+    """``forkserver.py run SOCKET MODULE ARGS`` (the Blender add-on test's `castex` wrapper): to its caller it is
+    ``python -m MODULE ARGS``: the same exit status and output; SIGINT sent to it reaches the run (which handles
+    it: exit 130); a SIGKILL of it kills the run; with an environment the server refuses, a real exec (its own
+    pid runs the module). Each run's CPU seconds go to --cpu-log, marked forked or not."""
+    import json
+    import signal
+
+    (probe_dir / "fksig.py").write_text(textwrap.dedent('''
+        import os, sys, time
+        try:
+            print(os.getpid(), flush=True)
+            time.sleep(60)
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+            sys.exit(130)
+    '''))
+    log = tmp_path / "cpu.jsonl"
+    client = [sys.executable, str(forkserver.__file__), "run", "--cpu-log", str(log), bare_server.path]
+    env = {k: v for k, v in bare_server.env.items() if k != "FK_GONE"}
+    for mode, rc in (("code", 3), ("signal", -15)):
+        got = subprocess.run([*client, "fkprobe", mode], env=env, cwd=probe_dir, capture_output=True, text=True,
+                             timeout=60)
+        want = subprocess.run([sys.executable, "-m", "fkprobe", mode], env=env, cwd=probe_dir, capture_output=True,
+                              text=True, timeout=60)
+        assert (got.returncode, got.stdout, got.stderr) == (want.returncode, want.stdout, want.stderr) == \
+            (rc, want.stdout, want.stderr), got.stderr
+
+    def start(extra=None):
+        proc = subprocess.Popen([*client, "fksig"], env={**env, **(extra or {})}, cwd=probe_dir,
+                                stdout=subprocess.PIPE, text=True, start_new_session=True)
+        return proc, int(proc.stdout.readline())
+
+    proc, pid = start()
+    assert pid != proc.pid  # forked by the server
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(30) == 130 and proc.stdout.read() == "interrupted\n"
+    proc, pid = start()
+    os.killpg(proc.pid, signal.SIGKILL)  # what the add-on does last (its LocalJob.kill)
+    assert proc.wait(30) == -9
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and _alive(pid):
+        time.sleep(0.1)
+    assert not _alive(pid)
+    proc, pid = start({"OMP_NUM_THREADS": "7"})  # a variable only a fresh interpreter reads: refused → exec
+    assert pid == proc.pid
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(30) == 130
+    runs = [json.loads(line) for line in log.read_text().splitlines()]
+    # (the SIGKILLed client wrote nothing)
+    assert [(r["forked"], r["rc"]) for r in runs] == [(True, 3), (True, -15), (True, 130), (False, None)]
+    assert all(r["cpu"] > 0 for r in runs[:3])
