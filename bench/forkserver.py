@@ -1,6 +1,8 @@
 """A fork server: one interpreter imports the heavy third-party libraries once, then forks a child per run,
 and the child becomes ``python -m MODULE ARGS`` (or ``python SCRIPT ARGS``) with the caller's environment, cwd,
-stdin/stdout/stderr. Used by the tests' CLI runs (tests/cli_helpers.py) and bench/mutants.py's pytest runs.
+stdin/stdout/stderr. Used by the tests' CLI runs (tests/cli_helpers.py), bench/mutants.py's pytest runs and, through
+its ``run`` client (a process that stands in for the run: signals passed on, its exit status), the `castex`
+executable that tests/test_blender_addon.py gives Blender.
 bench/gpu_check.sh's CPU dry run keeps its own (bench/gpucheck_forkserver.py): its sections run this checkout,
 so it preloads castex too, which this server refuses (measured: the dry run on this one 79.7 -> 88.2 CPU-s).
 

@@ -5,8 +5,8 @@ stripped) installs the extension from the zip `python -m castex.integrations.ble
 writes and runs the operator `castex.texture_selected` synchronously (its test hook) on a
 moved/rotated/scaled, bevelled cube and on a two-material cube, next to an unselected
 bystander. castex runs as a real subprocess: this environment's castex CLI behind a small
-`castex` wrapper script (the only place our PYTHONPATH goes), with the `smoke` preset and the
-tiny models. Known answers: Blender's own state read back after each press, castex's exit
+`castex` wrapper script (the only place our PYTHONPATH goes; the run itself is forked from the
+tests' CLI fork server, see castex_wrapper), with the `smoke` preset and the tiny models. Known answers: Blender's own state read back after each press, castex's exit
 status, its run folder's manifest and stage reports.
 
 To keep the suite fast the cube's run is the cancelled one resumed, and the cached press reuses
