@@ -1,9 +1,13 @@
 """The evaluate stage: Blender Cycles renders of spot's GLB with the paper's protocol.
 
 CI renders the 20 views at the protocol's 512² through the same code path as the
-paper's settings but with 2 samples and no denoiser (the full 32-sample denoised
+paper's settings but with 1 sample and no denoiser (the full 32-sample denoised
 protocol takes minutes on 2 cores: bench/blender_vs_ours.py runs it and records
-the time); a second test runs the denoiser at a tiny size.
+the time); a second test runs the denoiser at a tiny size. Path tracing is most of
+the render's CPU (Blender's, measured on the 2-core box at load 7-10: 24.1 CPU-s at
+2 samples, 13.1 at 1); at 1 sample every check below holds with more margin than at 2
+(measured: coverage 0.226-0.329, RGB std ≥ 49.4 (37.6 at 2), silhouette box within
+0.51 px of the projected one (1.23 at 2); atol 2.5).
 
 Known answers: every view is RGBA 512² with a transparent background that
 composites to pure white; the silhouette's bounding box equals the box of spot's
@@ -44,7 +48,7 @@ def spot_glb(tmp_path_factory, spot_obj) -> Path:
 
 @pytest.fixture(scope="session")
 def fast_cfg() -> EvalConfig:
-    return EvalConfig(samples=2, denoise=False)
+    return EvalConfig(samples=1, denoise=False)
 
 
 @pytest.fixture(scope="session")
