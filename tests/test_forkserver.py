@@ -377,9 +377,9 @@ def test_the_run_client_stands_in_for_the_process_it_forks(bare_server, probe_di
     env = {k: v for k, v in bare_server.env.items() if k != "FK_GONE"}
     for mode, rc in (("code", 3), ("signal", -15)):
         got = subprocess.run([*client, "fkprobe", mode], env=env, cwd=probe_dir, capture_output=True, text=True,
-                             timeout=60)
+                             timeout=60, check=False)
         want = subprocess.run([sys.executable, "-m", "fkprobe", mode], env=env, cwd=probe_dir, capture_output=True,
-                              text=True, timeout=60)
+                              text=True, timeout=60, check=False)
         assert (got.returncode, got.stdout, got.stderr) == (want.returncode, want.stdout, want.stderr) == \
             (rc, want.stdout, want.stderr), got.stderr
 
