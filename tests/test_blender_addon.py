@@ -69,10 +69,14 @@ def castex_wrapper(root: Path, tiny_cache: Path, api_url: str) -> Path:
     runs' CPU seconds are counted as cli_helpers counts its own (:func:`count_forked_cpu`)."""
     path = root / "bin" / "castex"
     path.parent.mkdir(parents=True, exist_ok=True)
+    if os.environ.get("CASTEX_TEST_FORK", "1") != "0" and sys.platform.startswith("linux"):  # as cli_helpers.run_cli
+        run = (f"'{REPO / 'bench' / 'forkserver.py'}' run --cpu-log '{root / 'forked.jsonl'}' '{fork_server().path}' "
+               "castex.cli")
+    else:
+        run = "-m castex.cli"
     path.write_text(f"#!/bin/sh\nexport PYTHONPATH='{REPO}'\nexport CASTEX_CACHE='{tiny_cache}'\n"
                     f"export PREFECT_API_URL='{api_url}'\n"
-                    f"exec '{sys.executable}' '{REPO / 'bench' / 'forkserver.py'}' run --cpu-log '{root / 'forked.jsonl'}' "
-                    f"'{fork_server().path}' castex.cli \"$@\"\n")
+                    f"exec '{sys.executable}' {run} \"$@\"\n")
     path.chmod(0o755)
     return path
 
