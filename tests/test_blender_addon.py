@@ -5,8 +5,8 @@ stripped) installs the extension from the zip `python -m castex.integrations.ble
 writes and runs the operator `castex.texture_selected` synchronously (its test hook) on a
 moved/rotated/scaled, bevelled cube and on a two-material cube, next to an unselected
 bystander. castex runs as a real subprocess: this environment's castex CLI behind a small
-`castex` wrapper script (the only place our PYTHONPATH goes), with the `smoke` preset and the
-tiny models. Known answers: Blender's own state read back after each press, castex's exit
+`castex` wrapper script (the only place our PYTHONPATH goes; the run itself is forked from the
+tests' CLI fork server, see castex_wrapper), with the `smoke` preset and the tiny models. Known answers: Blender's own state read back after each press, castex's exit
 status, its run folder's manifest and stage reports.
 
 To keep the suite fast the cube's run is the cancelled one resumed, and the cached press reuses
@@ -25,14 +25,15 @@ from pathlib import Path
 
 import pytest
 
+from cli_helpers import FORK_CPU, fork_server, run_cli
 from prefect_helpers import REPO
 
 pytestmark = pytest.mark.slow
 SESSION = Path(__file__).with_name("blender_addon_session.py")
 # the smoke preset, shortened where the add-on does not care (stage I keeps 8 steps and its checkpoint
-# every 4: the cancel test stops it after step 5); previews are not what is tested here
+# every 4: the cancel test stops it after step 5); previews and the qa stage are not what is tested here
 FAST = ["stage_1.steps=8", "stage_1.views_per_step=1", "stage_2.steps=2", "stage_2.views_per_step=1", "stage_2.resolution=64",
-        "texture.size=64", "export.turntable=false", "export.contact_sheet=false"]
+        "texture.size=64", "export.turntable=false", "export.contact_sheet=false", "qa.enabled=false"]
 MAPS = {"castex albedo": "sRGB", "castex roughness": "Non-Color", "castex metallic": "Non-Color",
         "castex normal": "Non-Color"}
 
@@ -59,14 +60,33 @@ def prefect_api():
 
 
 def castex_wrapper(root: Path, tiny_cache: Path, api_url: str) -> Path:
-    """A `castex` executable: this test environment's CLI with this checkout on its PYTHONPATH."""
+    """A `castex` executable: this test environment's CLI with this checkout on its PYTHONPATH.
+
+    It is `python -m castex.cli` forked from this pytest process's CLI fork server (cli_helpers, bench/forkserver.py
+    `run`: the wrapper's process stays the one the add-on started, waits for the run, passes SIGINT on and exits
+    with its status; a SIGKILL of it kills the run's tree), not a fresh interpreter that imports torch, Prefect,
+    diffusers, ... again (≈ 4 CPU-s a castex process; a refusal of the server makes it that real exec). The forked
+    runs' CPU seconds are counted as cli_helpers counts its own (:func:`count_forked_cpu`)."""
     path = root / "bin" / "castex"
     path.parent.mkdir(parents=True, exist_ok=True)
+    if os.environ.get("CASTEX_TEST_FORK", "1") != "0" and sys.platform.startswith("linux"):  # as cli_helpers.run_cli
+        run = (f"'{REPO / 'bench' / 'forkserver.py'}' run --cpu-log '{root / 'forked.jsonl'}' '{fork_server().path}' "
+               "castex.cli")
+    else:
+        run = "-m castex.cli"
     path.write_text(f"#!/bin/sh\nexport PYTHONPATH='{REPO}'\nexport CASTEX_CACHE='{tiny_cache}'\n"
                     f"export PREFECT_API_URL='{api_url}'\n"
-                    f"exec '{sys.executable}' -m castex.cli \"$@\"\n")
+                    f"exec '{sys.executable}' {run} \"$@\"\n")
     path.chmod(0o755)
     return path
+
+
+def count_forked_cpu(root: Path) -> list[dict]:
+    """The castex runs of ``root``'s wrapper (forked or not); their forked CPU seconds go to cli_helpers.FORK_CPU."""
+    log = root / "forked.jsonl"
+    runs = [json.loads(line) for line in log.read_text().splitlines()] if log.is_file() else []
+    FORK_CPU[0] += sum(r["cpu"] for r in runs)
+    return runs
 
 
 def run_session(bpy_python: Path, addon_zip: Path, root: Path, actions: list[dict], timeout: float = 1500) -> dict:
@@ -101,6 +121,7 @@ def session(tmp_path_factory, bpy_python, addon_zip, tiny_cache, prefect_api) ->
     ]
     report = run_session(bpy_python, addon_zip, root, actions)
     report["root"] = root
+    report["castex_runs"] = count_forked_cpu(root)
     return report
 
 
@@ -238,7 +259,8 @@ def test_prefect_mode_runs_on_a_server_and_worker_and_applies(tmp_path, session,
                                 CASTEX_MANIFEST=str(tmp_path / "unused.csv"), CASTEX_LIBRARY_OUT=str(tmp_path / "lib"))
         prefect = [sys.executable, "-m", "prefect", "--no-prompt"]
         for cmd in (["work-pool", "create", "castex-pool", "--type", "process"], ["deploy", "--name", "texture-asset"]):
-            proc = subprocess.run([*prefect, *cmd], env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+            # `python -m prefect ...` forked from the CLI fork server (cli_helpers.run_cli), not a fresh interpreter
+            proc = run_cli(["--no-prompt", *cmd], env=env, cwd=REPO, timeout=300, module="prefect")
             assert proc.returncode == 0, proc.stdout + proc.stderr
         worker = start([*prefect, "worker", "start", "--pool", "castex-pool", "--type", "process", "--limit", "1"],
                        env, tmp_path / "worker.log")
@@ -247,6 +269,7 @@ def test_prefect_mode_runs_on_a_server_and_worker_and_applies(tmp_path, session,
                   "cache": str(session["root"] / "jobs"), "overrides": FAST, "run_via": "PREFECT",
                   "prefect_api_url": server.url}
         report = run_session(bpy_python, addon_zip, tmp_path, [action])
+        count_forked_cpu(tmp_path)
         a = report["actions"][0]
         worker_log = (tmp_path / "worker.log").read_text(errors="replace")[-3000:]
         assert a["result"] == ["FINISHED"], (a.get("report"), worker_log)
