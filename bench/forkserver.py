@@ -159,8 +159,10 @@ PER_CHILD = ("PYTHONPATH",)  # rebuilt in each child (sys.path)
 # called, and importing torch._dynamo (preloaded) calls it, so a test process that imported diffusers has it and
 # its server's environment had not: every later run in that process was a real exec. The server instead refuses a
 # run whose value differs from the one its imports used (a child without it gets that value, as its import would
-# have set it: set_by_imports).
-READ_WHEN_USED = ("TORCHINDUCTOR_CACHE_DIR",)
+# have set it: set_by_imports). OpenImageIO_ROOT likewise: OpenImageIO's __init__ sets it (its own folder) where
+# unset, so a test process that imported OpenImageIO itself (test_flows' loss-curve check) had it and every later
+# run of that process was a real exec (measured: tests/test_flows.py's refine, editing, planted, third-party tests).
+READ_WHEN_USED = ("TORCHINDUCTOR_CACHE_DIR", "OpenImageIO_ROOT")
 PR_SET_PDEATHSIG, PR_SET_CHILD_SUBREAPER = 1, 36
 
 

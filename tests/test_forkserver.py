@@ -203,6 +203,32 @@ def test_the_inductor_cache_dir_an_import_set_is_the_childs_unless_it_has_anothe
         assert server.close() == 0
 
 
+def test_a_test_process_that_imported_openimageio_still_forks(probe_dir):
+    """OpenImageIO's __init__ sets OpenImageIO_ROOT (its own folder) where it is unset, so a test process that
+    imported it has it and the server (which preloads it) did not: that run still forks, and so does one
+    without it; the child has the value its own import would have set. Another value is refused."""
+    import json
+
+    import OpenImageIO  # noqa: F401 - in this process too, as test_flows' loss-curve check does
+
+    root = os.environ["OpenImageIO_ROOT"]
+    (probe_dir / "fkoiio.py").write_text("import json, os\nprint(json.dumps(os.environ.get('OpenImageIO_ROOT')))\n")
+    env = {k: v for k, v in os.environ.items() if k != "OpenImageIO_ROOT"}
+    env["PYTHONPATH"] = str(probe_dir)
+    server = forkserver.ForkServer(preload=("OpenImageIO",), env=env)
+    try:
+        for run_env in (env, dict(env, OpenImageIO_ROOT=root)):
+            assert server.can_run(run_env)
+            proc = forkserver.run_completed(server, "fkoiio", [], env=run_env, cwd=str(probe_dir), timeout=60)
+            assert proc.returncode == 0 and json.loads(proc.stdout) == root, proc.stderr
+        with pytest.raises(forkserver.ForkRefused, match="a variable its imports used"):
+            forkserver.run_completed(server, "fkoiio", [], env=dict(env, OpenImageIO_ROOT="/elsewhere"),
+                                     cwd=str(probe_dir), timeout=60)
+        assert server.runs == 2
+    finally:
+        assert server.close() == 0
+
+
 def test_a_server_that_preloaded_huggingface_counts_home_and_hf_variables(bare_server):
     """huggingface_hub, diffusers and transformers derive constants from HOME, HF_HOME, XDG_CACHE_HOME ... when
     they import (e.g. huggingface_hub.constants.HF_HUB_CACHE): a server that preloaded one must not fork a child
