@@ -89,7 +89,9 @@ def test_second_identical_run_is_all_cached_and_fast(smoke_run, spot_obj):
 
 def test_changing_a_stage_2_setting_reruns_only_stage_2_and_after(smoke_run, spot_obj):
     out, _ = smoke_run
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, "--set", "stage_2.lr=0.02")
+    # the stage-2 setting changed is its step count, halved (8 -> 4): like any stage-2 setting it changes stage 2's
+    # key and nothing upstream, and the rerun it causes is half the smoke preset's stage II (was stage_2.lr=0.02)
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(out), *SMOKE, "--set", "stage_2.steps=4")
     assert proc.returncode == 0, proc.stdout + proc.stderr
     statuses = stage_status(out)
     for name in ("load", "preprocess", "unwrap", "encode_prompt", "prepare_light", "stage_1"):
@@ -174,8 +176,9 @@ def test_a_run_whose_export_fails_still_has_a_manifest_and_a_report(smoke_run, s
     shutil.copytree(out, failed)
     (failed / "asset.glb").unlink()
     (failed / "asset.glb").mkdir()  # the export's last move (asset.glb into place) fails: IsADirectoryError
-    lr = json.loads((out / "manifest.json").read_text())["config"]["stage_2"]["lr"]  # same settings: cached
-    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(failed), *SMOKE, "--set", f"stage_2.lr={lr}")
+    stage_2 = json.loads((out / "manifest.json").read_text())["config"]["stage_2"]  # the same settings: cached
+    proc = castex_cli("texture", str(spot_obj), "a cow", "-o", str(failed), *SMOKE,
+                      "--set", f"stage_2.lr={stage_2['lr']}", "--set", f"stage_2.steps={stage_2['steps']}")
     assert proc.returncode != 0 and "Is a directory" in proc.stderr, proc.stdout + proc.stderr
     doc = json.loads((failed / "manifest.json").read_text())
     check_manifest_typed(doc)
@@ -312,9 +315,11 @@ def library_manifest(spot_obj, tmp_path_factory):
     return manifest
 
 
+# qa at 64 px and no contact sheet: the batch tests check the library's rows and files, not the qa numbers or
+# the sheet (the smoke run makes the documented contact sheet; qa.json is still written for every asset)
 FAST = ["--preset", "smoke", "--set", "stage_1.steps=3", "--set", "stage_2.steps=2", "--set", "texture.size=64",
         "--set", "export.turntable=false", "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1",
-        "--set", "stage_2.resolution=64"]
+        "--set", "stage_2.resolution=64", "--set", "qa.resolution=64", "--set", "export.contact_sheet=false"]
 
 
 def _check_library(out: Path, proc: subprocess.CompletedProcess) -> dict:
