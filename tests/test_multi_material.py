@@ -409,7 +409,6 @@ def test_cli_smoke_run_on_the_3_material_glb(spot3_glb, tmp_path, merge, capsys,
     args = ["--preset", "smoke", "--texture-size", "64", "--set", "stage_1.steps=3", "--set", "stage_2.steps=2",
             "--set", "export.turntable=false", "--set", "export.contact_sheet=false",
             "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1", "--set", "stage_2.resolution=64",
-            "--set", "qa.resolution=64",  # qa's coverage views at 64 px: the qa stage's status is what is checked
             ] + (["--merge-materials"] if merge else [])
     t0 = time.perf_counter()
     proc = castex_cli("texture", str(spot3_glb["path"]), "a cow", "-o", str(out), *args)
