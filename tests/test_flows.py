@@ -315,8 +315,6 @@ def library_manifest(spot_obj, tmp_path_factory):
     return manifest
 
 
-# qa at 64 px and no contact sheet: the batch tests check the library's rows and files, not the qa numbers or
-# the sheet (the smoke run makes the documented contact sheet; qa.json is still written for every asset)
 FAST = ["--preset", "smoke", "--set", "stage_1.steps=3", "--set", "stage_2.steps=2", "--set", "texture.size=64",
         "--set", "export.turntable=false", "--set", "stage_1.views_per_step=1", "--set", "stage_2.views_per_step=1",
         "--set", "stage_2.resolution=64",
