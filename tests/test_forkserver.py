@@ -14,6 +14,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -179,54 +180,43 @@ def test_an_interpreter_start_variable_makes_it_a_real_exec(bare_server):
     assert not bare_server.can_run(dict(bare_server.env, PYTHONHASHSEED="1"))
 
 
-def test_the_inductor_cache_dir_an_import_set_is_the_childs_unless_it_has_another(probe_dir):
-    """torch._dynamo's import writes TORCHINDUCTOR_CACHE_DIR into os.environ (READ_WHEN_USED; here a probe module
-    does the same): a run without it or with that value forks, and the child has it as its own import would have
-    set it; a run with another value is refused (its import would have used that one)."""
+def _forks_with_the_value_its_imports_set(probe_dir: Path, preload: str, variable: str, value: str) -> None:
+    """A server that preloaded ``preload`` (whose import sets ``variable`` to ``value`` where it is unset, as
+    READ_WHEN_USED says): a run without the variable or with that value forks and the child has it, as its own
+    import would have set it; a run with another value is refused (its import would have used that one)."""
     import json
 
-    (probe_dir / "fkcache.py").write_text("import os\nos.environ.setdefault('TORCHINDUCTOR_CACHE_DIR', '/tmp/fk-a')\n")
-    (probe_dir / "fkshow.py").write_text("import json, os\nprint(json.dumps(os.environ.get('TORCHINDUCTOR_CACHE_DIR')))\n")
-    env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_CACHE_DIR"}
+    (probe_dir / "fkshow.py").write_text(f"import json, os\nprint(json.dumps(os.environ.get({variable!r})))\n")
+    env = {k: v for k, v in os.environ.items() if k != variable}
     env["PYTHONPATH"] = str(probe_dir)
-    server = forkserver.ForkServer(preload=("fkcache",), env=env)
+    server = forkserver.ForkServer(preload=(preload,), env=env)
     try:
-        for value in (None, "/tmp/fk-a"):
-            run_env = env if value is None else dict(env, TORCHINDUCTOR_CACHE_DIR=value)
+        for run_env in (env, dict(env, **{variable: value})):
+            assert server.can_run(run_env)
             proc = forkserver.run_completed(server, "fkshow", [], env=run_env, cwd=str(probe_dir), timeout=60)
-            assert proc.returncode == 0 and json.loads(proc.stdout) == "/tmp/fk-a", proc.stderr
+            assert proc.returncode == 0 and json.loads(proc.stdout) == value, proc.stderr
         with pytest.raises(forkserver.ForkRefused, match="a variable its imports used"):
-            forkserver.run_completed(server, "fkshow", [], env=dict(env, TORCHINDUCTOR_CACHE_DIR="/tmp/fk-b"),
+            forkserver.run_completed(server, "fkshow", [], env=dict(env, **{variable: "/elsewhere"}),
                                      cwd=str(probe_dir), timeout=60)
         assert server.runs == 2
     finally:
         assert server.close() == 0
+
+
+def test_the_inductor_cache_dir_an_import_set_is_the_childs_unless_it_has_another(probe_dir):
+    """torch._dynamo's import writes TORCHINDUCTOR_CACHE_DIR into os.environ (READ_WHEN_USED; here a probe module
+    does the same)."""
+    (probe_dir / "fkcache.py").write_text("import os\nos.environ.setdefault('TORCHINDUCTOR_CACHE_DIR', '/tmp/fk-a')\n")
+    _forks_with_the_value_its_imports_set(probe_dir, "fkcache", "TORCHINDUCTOR_CACHE_DIR", "/tmp/fk-a")
 
 
 def test_a_test_process_that_imported_openimageio_still_forks(probe_dir):
     """OpenImageIO's __init__ sets OpenImageIO_ROOT (its own folder) where it is unset, so a test process that
-    imported it has it and the server (which preloads it) did not: that run still forks, and so does one
-    without it; the child has the value its own import would have set. Another value is refused."""
-    import json
+    imported it (as test_flows' loss-curve check does) has it and the server, which preloads it, did not: the real
+    library, the same rule."""
+    import OpenImageIO  # noqa: F401 - in this process too
 
-    import OpenImageIO  # noqa: F401 - in this process too, as test_flows' loss-curve check does
-
-    root = os.environ["OpenImageIO_ROOT"]
-    (probe_dir / "fkoiio.py").write_text("import json, os\nprint(json.dumps(os.environ.get('OpenImageIO_ROOT')))\n")
-    env = {k: v for k, v in os.environ.items() if k != "OpenImageIO_ROOT"}
-    env["PYTHONPATH"] = str(probe_dir)
-    server = forkserver.ForkServer(preload=("OpenImageIO",), env=env)
-    try:
-        for run_env in (env, dict(env, OpenImageIO_ROOT=root)):
-            assert server.can_run(run_env)
-            proc = forkserver.run_completed(server, "fkoiio", [], env=run_env, cwd=str(probe_dir), timeout=60)
-            assert proc.returncode == 0 and json.loads(proc.stdout) == root, proc.stderr
-        with pytest.raises(forkserver.ForkRefused, match="a variable its imports used"):
-            forkserver.run_completed(server, "fkoiio", [], env=dict(env, OpenImageIO_ROOT="/elsewhere"),
-                                     cwd=str(probe_dir), timeout=60)
-        assert server.runs == 2
-    finally:
-        assert server.close() == 0
+    _forks_with_the_value_its_imports_set(probe_dir, "OpenImageIO", "OpenImageIO_ROOT", os.environ["OpenImageIO_ROOT"])
 
 
 def test_a_server_that_preloaded_huggingface_counts_home_and_hf_variables(bare_server):
