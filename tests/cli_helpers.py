@@ -33,6 +33,7 @@ from __future__ import annotations
 import atexit
 import importlib.util
 import os
+import resource
 import subprocess
 import sys
 import threading
@@ -48,6 +49,13 @@ if not hasattr(forkserver, "ForkServer"):
 _SERVER: list = []  # this process's fork server, started on first use
 _LOCK = threading.Lock()
 FORK_CPU = [0.0]  # CPU seconds of the forked runs so far (the server's children: not in our RUSAGE_CHILDREN yet)
+
+
+def child_cpu() -> float:
+    """User + sys CPU seconds of this process's reaped children so far (a real exec's, once it has exited; not a
+    forked run's: that is the fork server's child)."""
+    use = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return use.ru_utime + use.ru_stime
 
 
 def cli_env(embedded: bool = False) -> dict[str, str]:

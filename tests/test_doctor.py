@@ -8,7 +8,6 @@ safetensors files; disk: a patched ``shutil.disk_usage``; CUDA: patched torch.cu
 from __future__ import annotations
 
 import json
-import resource
 import shutil
 from collections import namedtuple
 from pathlib import Path
@@ -19,7 +18,7 @@ from safetensors.torch import save_file
 
 from castex import doctor
 from castex.api import resolve_config
-from cli_helpers import castex_cli
+from cli_helpers import castex_cli, child_cpu
 
 XL = "DeepFloyd/IF-I-XL-v1.0"
 REV = "0" * 40
@@ -173,19 +172,27 @@ def test_a_crashing_check_is_a_failed_line(monkeypatch, tmp_path):
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the no-CUDA verdict")
 def test_cli_doctor_json(tmp_path):
     """The bar is on the child's CPU seconds, not wall: wall is the neighbours' load (it was a 20 s wall bar
-    that failed under load). Measured 2.08-2.28 s user + 0.29-0.31 s sys (7.4-10.6 s wall) on the 2-core
-    machine at load 4-7 (`/usr/bin/time python -m castex.cli doctor --json`); import torch is most of it."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    proc = castex_cli("doctor", "--json", "-o", str(tmp_path / "runs"), embedded=True)
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    that failed under load); and relative to ``python -c "import torch"`` run right before, as doctor's cost is
+    mostly that import and a process's CPU seconds differ about 2x between this project's 2-core boxes
+    (doctor 2.4-2.6 s on one; 5.5-6.0 s on another, where importing torch took 4.7-4.8 s: ratio 1.16-1.19).
+    A real exec (``fork=False``): a child forked from the tests' fork server has torch imported already, and its
+    CPU is not in this process's RUSAGE_CHILDREN (it is the fork server's child), so it would measure nothing."""
+    import subprocess
+    import sys
+
+    before = child_cpu()
+    subprocess.run([sys.executable, "-c", "import torch"], check=True)
+    torch_cpu, before = child_cpu() - before, child_cpu()
+    proc = castex_cli("doctor", "--json", "-o", str(tmp_path / "runs"), embedded=True, fork=False)
+    cpu = child_cpu() - before
     assert proc.returncode == 1, proc.stdout + proc.stderr
     doc = json.loads(proc.stdout)
     cuda = [c for c in doc["checks"] if c["check"] == "cuda"]
     assert cuda == [{"check": "cuda", "verdict": "fail", "detail": "no CUDA device", "hint": cuda[0]["hint"]}]
     assert cuda[0]["hint"] and doc["ok"] is False
     assert {"python", "torch", "cuda", "rasterizer", "disk"} <= {c["check"] for c in doc["checks"]}
-    assert cpu < 4.0, f"doctor used {cpu:.1f} s CPU (user+sys)"
+    print(f"doctor {cpu:.2f} CPU-s, import torch {torch_cpu:.2f}")
+    assert cpu < 1.5 * torch_cpu, f"doctor used {cpu:.1f} s CPU (user+sys), importing torch {torch_cpu:.1f}"
 
 
 def test_missing_eval_packages_fail_doctor_and_eval_before_any_render(monkeypatch, tmp_path):

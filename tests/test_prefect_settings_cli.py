@@ -10,7 +10,6 @@ Python's own import log (`-X importtime`: whether `prefect` was imported at all)
 from __future__ import annotations
 
 import json
-import resource
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from prefect_helpers import MINI, base_env
-from cli_helpers import run_cli
+from cli_helpers import child_cpu, run_cli
 
 SOURCES = {
     ".env": lambda url: f"PREFECT_API_URL={url}\n",
@@ -62,11 +61,6 @@ def test_settings_files_send_a_cli_run_to_their_server(prefect_server, spot_obj,
         assert "embedded" not in proc.stderr.lower(), (source, proc.stderr[-2000:])
 
 
-def child_cpu() -> float:
-    use = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return use.ru_utime + use.ru_stime
-
-
 def doctor(cwd: Path, env: dict[str, str]) -> tuple[dict, list[str], float]:
     """`castex doctor --json` in ``cwd`` → (its JSON, the top-level modules it imported, its CPU seconds)."""
     before = child_cpu()
@@ -86,11 +80,14 @@ def test_doctor_imports_prefect_only_when_a_settings_source_exists(prefect_serve
     line = next(c for c in doc["checks"] if c["check"] == "prefect")
     assert line["detail"].startswith("embedded server"), line
     assert "prefect" not in modules and "prefect.settings" not in modules
-    # measured on the 2-core box at load 13: 2.5-2.9 s user + 0.35 s sys, 4.4-4.8 s before (importing
-    # Prefect to ask its settings cost ~2.2 s CPU); CPU, not wall: wall is the neighbours' load
-    assert cpu < 4.2, f"doctor used {cpu:.1f} s CPU"
     project = project_with(tmp_path, ".env", prefect_server.url)
-    doc, modules, _ = doctor(project, env)
+    doc, modules, cpu_with_prefect = doctor(project, env)
     line = next(c for c in doc["checks"] if c["check"] == "prefect")
     assert line["detail"].startswith(f"server {prefect_server.url}"), line  # Prefect read the .env
     assert "prefect" in modules
+    print(f"doctor CPU: {cpu:.2f} s without a settings source, {cpu_with_prefect:.2f} s with one")
+    # CPU, not wall (wall is the neighbours' load), and relative to the same doctor that does import Prefect, run
+    # right after: the CPU a process costs differs by about 2x between this project's 2-core boxes (2.5-2.9 s at load
+    # 13 on one, 5.2-5.9 s on a quiet other), the ratio much less: 0.59 there, 0.67-0.69 here (5.18 / 7.47, 5.92 /
+    # 8.78 s). A doctor that imports Prefect without a settings source costs what the second run does (ratio ≈ 1)
+    assert cpu < 0.85 * cpu_with_prefect, f"doctor used {cpu:.1f} s CPU, {cpu_with_prefect:.1f} s importing Prefect"
