@@ -28,6 +28,13 @@ elif os.environ["PREFECT_HOME"] == os.environ.get("CASTEX_TEST_PREFECT_HOME") \
     os.environ["PREFECT_HOME"] = tempfile.mkdtemp(prefix=f"castex-test-prefect-{_XDIST_WORKER}-")
     os.environ["CASTEX_TEST_PREFECT_HOME"] = ""  # a pytest that this worker's tests start keeps this home
 
+# Every Prefect client (the API client, the events websocket, its server-version check) builds an SSL context that
+# loads a CA bundle, certifi's 118 certificates by default, also for an http:// API: 15 of them in a MINI `castex
+# texture`, 2.06 CPU-s of it on the slow 2-core box (0.087 s each). Every server the tests start is plain http on
+# 127.0.0.1, so no certificate is ever checked: a one-certificate bundle (tests/data/README.md) makes each context
+# 0.0017 s (0.18 s a run; measured with a counting wrapper). Set before anything imports Prefect, as PREFECT_HOME.
+os.environ.setdefault("PREFECT_API_SSL_CERT_FILE", str(Path(__file__).resolve().parent / "data" / "loopback-ca.pem"))
+
 # Under xdist the workers share the cores: each worker (and the castex, Blender and pytest processes its
 # tests start, which inherit this) gets its share of OpenMP threads, unless the user set it. Two workers of
 # two torch threads each on the 2-core box spun against each other: a torch-heavy sample of the suite

@@ -41,12 +41,19 @@ def base_env(**extra: str) -> dict[str, str]:
     return env
 
 
+# ONE HTTP client for this process's REST calls to the test servers: ``httpx.get``/``post`` build a Client per call,
+# and each Client an SSL context that loads certifi's CA bundle, http:// URL or not (≈ 0.2 CPU-s a call on the
+# slow 2-core box; a server's health poll every 0.2-0.5 s for its 10-40 s start-up then burned half a core).
+# httpx's Client is safe to share between threads; its keep-alive connections also spare the servers a handshake.
+HTTP = httpx.Client()
+
+
 def healthy(url: str, proc: subprocess.Popen, timeout: float, interval: float) -> bool:
     """Poll ``url``/health until it answers 200 (True), ``proc`` exits or ``timeout`` s pass (False)."""
     deadline = time.time() + timeout
     while time.time() < deadline and proc.poll() is None:
         try:
-            if httpx.get(f"{url}/health", timeout=2).status_code == 200:
+            if HTTP.get(f"{url}/health", timeout=2).status_code == 200:
                 return True
         except httpx.HTTPError:
             pass
@@ -173,7 +180,7 @@ class PrefectServer:
 
     def post(self, path: str, body: dict | None = None, tries: int = 6) -> Any:
         for attempt in range(tries):  # SQLite under a loaded CI machine answers 503 ("database is locked")
-            r = httpx.post(f"{self.url}{path}", json=body or {}, timeout=60)
+            r = HTTP.post(f"{self.url}{path}", json=body or {}, timeout=60)
             if r.status_code != 503 or attempt == tries - 1:
                 break
             time.sleep(2.0 * (attempt + 1))
@@ -181,7 +188,7 @@ class PrefectServer:
         return r.json()
 
     def get(self, path: str) -> Any:
-        r = httpx.get(f"{self.url}{path}", timeout=30)
+        r = HTTP.get(f"{self.url}{path}", timeout=30)
         r.raise_for_status()
         return r.json()
 

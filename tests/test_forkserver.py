@@ -16,11 +16,10 @@ import textwrap
 import time
 from pathlib import Path
 
-import httpx
 import pytest
 
 from cli_helpers import forkserver, run_cli
-from prefect_helpers import cli_server
+from prefect_helpers import HTTP, cli_server
 
 PROBE = textwrap.dedent('''
     import atexit, ctypes, json, os, sys
@@ -365,9 +364,9 @@ def test_a_forked_flow_run_lands_on_the_childs_api(prefect_server, tmp_path):
                        PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW="ignore")
     for proc, lines in _prefect_both(prefect_server, tmp_path, env, ["flow"]):
         assert lines[-1]["result"] == 42, proc.stderr
-        run = httpx.get(f"{cli_server().url}/flow_runs/{lines[-1]['flow_run']}", timeout=30)
+        run = HTTP.get(f"{cli_server().url}/flow_runs/{lines[-1]['flow_run']}", timeout=30)
         assert run.status_code == 200 and run.json()["state_type"] == "COMPLETED"
-        flow = httpx.get(f"{cli_server().url}/flows/{run.json()['flow_id']}", timeout=30)
+        flow = HTTP.get(f"{cli_server().url}/flows/{run.json()['flow_id']}", timeout=30)
         assert flow.json()["name"] == "fkprefect-flow"
 
 

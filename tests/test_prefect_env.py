@@ -99,3 +99,21 @@ def test_progress_lines_every_ten_percent_or_thirty_seconds(caplog):
     slow = ProgressLog(logger, "stage_2", 1000, clock=lambda: now[0])
     now[0] += 31.0  # one slow step: 30 s passed, log although only 0.1 % is done
     assert slow.update(1, 0.5) and not slow.update(2, 0.5)
+
+
+def test_the_tests_prefect_clients_load_the_one_certificate_bundle(monkeypatch):
+    """tests/conftest.py gives Prefect's clients a one-certificate CA bundle (PREFECT_API_SSL_CERT_FILE), as every
+    test server is plain http on 127.0.0.1: known answer, the SSL context a Prefect client builds trusts exactly 1
+    CA (certifi's bundle: > 100). Fails if Prefect stops reading the setting and the suite pays certifi's load again."""
+    import ssl
+
+    import certifi
+    from prefect.client.orchestration import SyncPrefectClient
+
+    made = []
+    real = ssl.create_default_context
+    monkeypatch.setattr(ssl, "create_default_context", lambda *a, **k: made.append(real(*a, **k)) or made[-1])
+    assert ssl.create_default_context(cafile=certifi.where()).cert_store_stats()["x509_ca"] > 100
+    made.clear()
+    SyncPrefectClient("http://127.0.0.1:9/api")  # builds its httpx client; connects to nothing
+    assert [ctx.cert_store_stats()["x509_ca"] for ctx in made] == [1]
