@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from .config import CPU_GUIDANCE, CastexConfig, check_device, heavy_guidance, load_config, _deep_update, _nest, parse_override
+from .config import CPU_GUIDANCE, CastexConfig, check_device, check_device_without_torch, heavy_guidance, load_config, _deep_update, _nest, parse_override
 from .errors import ConfigError, quiet_prefect_user_errors
 from .names import source_asset_id
 from .export.manifest import MANIFEST_NAME, mark_interrupted
@@ -165,6 +165,7 @@ def texture(mesh: str | Path, prompt: str, out: str | Path, preset: str | Path =
     :class:`~castex.errors.CastexError` for bad input or a failed stage.
     """
     cfg = resolve_config(preset, **overrides)
+    check_device_without_torch(cfg)  # a settings check: before the mesh is read, where it needs no torch
     prompt = validate_texture_job(mesh, prompt, out, cfg)  # before torch and Prefect load; writes nothing on failure
     check_device(cfg)  # last: asks torch where a GPU device node exists (castex.device)
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.texture_asset(
@@ -220,8 +221,9 @@ def refine(mesh: str | Path, prompt: str, diffuse: str | Path | None, out: str |
     elif freeze_diffuse or diffuse_only:
         fixed["stage_2.train_maps"] = ["roughness", "metallic", "normal"] if freeze_diffuse else ["kd"]
     cfg = resolve_config(preset, **{**overrides, **fixed})
+    check_device_without_torch(cfg)  # a settings check: before the mesh is read, where it needs no torch
     prompt = validate_refine_job(mesh, prompt, diffuse, out, cfg)  # before torch is imported
-    check_device(cfg)
+    check_device(cfg)  # last: asks torch where a GPU device node exists (castex.device)
     result = guarded_run(out, lambda: _flows(out, verbose).texture_asset.refine_texture(
         _abs(mesh), prompt, None if diffuse is None else _abs(diffuse), _abs(out), preset_parameter(preset),
         override_strings({**overrides, **fixed}), resume=resume, asset_id=asset_id or source_asset_id(mesh)), mark_interrupted)

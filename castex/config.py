@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from .errors import ConfigError
 from .data import BUILTIN_ENVMAPS, TINY_MODEL_IDS
-from .device import cuda_available
+from .device import cuda_available, no_gpu_device_node
 from .names import check_template
 from .io import _json_depth, check_regular, read_regular
 
@@ -571,6 +571,16 @@ def heavy_guidance(cfg: CastexConfig) -> list[str]:
         if stage.enabled and g.name not in CPU_GUIDANCE and g.model_id not in TINY_MODEL_IDS:
             heavy.append(g.model_id)
     return heavy
+
+
+def check_device_without_torch(cfg: CastexConfig) -> None:
+    """:func:`check_device` where it needs no torch (Linux, no GPU device node: certainly no CUDA), else nothing.
+
+    The jobs call it with their settings checks, before any input file is read: loading the mesh costs ≈ 1.6 CPU-s
+    of trimesh's import on the slow 2-core box, and a run the device refuses need not pay it. Where a device node
+    exists they call :func:`check_device` last instead, after every input check, since it then imports torch."""
+    if no_gpu_device_node():
+        check_device(cfg)
 
 
 def check_device(cfg: CastexConfig) -> None:

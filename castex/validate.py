@@ -18,7 +18,7 @@ from typing import Any, Iterable
 from .errors import ConfigError, InputError, CastexError
 from .io import check_regular
 from .manifest import read_manifest, validate_prompt
-from .mesh.load import check_mesh_file, load_mesh, referenced_files
+from .mesh.load import check_mesh_file, load_mesh, obj_without_uv_token, referenced_files
 from .images import check_image, read_image
 from .names import AssetNames
 from . import plugins
@@ -172,9 +172,12 @@ def check_mesh_settings(data, mesh: str | Path, cfg) -> None:
         else [None]
     AssetNames.build(Path(mesh).stem, slots or [None], cfg.export.names.model_dump())
     if cfg.unwrap.mode == "keep" and (data.uvs is None or not np.isfinite(data.uvs).all()):
-        raise InputError("--uv keep: the mesh has no usable UVs (" + ("none in the file" if data.uvs is None
-                         else "NaN/inf UV coordinates") + ")", path=mesh,
-                         hint="use --uv auto (unwrap with xatlas) or give the mesh UVs")
+        raise _no_usable_uvs(mesh, "none in the file" if data.uvs is None else "NaN/inf UV coordinates")
+
+
+def _no_usable_uvs(mesh: str | Path, why: str) -> InputError:
+    return InputError(f"--uv keep: the mesh has no usable UVs ({why})", path=mesh,
+                      hint="use --uv auto (unwrap with xatlas) or give the mesh UVs")
 
 
 def validate_config(cfg) -> None:
@@ -209,6 +212,10 @@ def validate_texture_job(mesh: str | Path, prompt: str, out: str | Path, cfg) ->
     prompt = validate_prompt(prompt)
     validate_config(cfg)
     validate_output_dir(out, [*_mesh_inputs(mesh), _envmap_file(cfg.render.envmap, "render.envmap")])
+    if cfg.unwrap.mode == "keep" and Path(mesh).suffix.lower() == ".obj":
+        check_mesh_file(mesh)  # what load_mesh checks first (a missing or broken file is named as it would be)
+        if obj_without_uv_token(mesh):  # known without loading the mesh (trimesh's import): within the 2 s
+            raise _no_usable_uvs(mesh, "none in the file")
     data = validate_mesh(mesh)
     check_mesh_settings(data, mesh, cfg)
     return prompt

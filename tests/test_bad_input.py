@@ -459,6 +459,9 @@ HOSTILE_CASES = {
         "lib.json"), 2, "stage_2.guidance.text_encoder_id"),
     # contract: late refusals now up front
     "--uv keep on a mesh without UVs": (lambda d: texture(quad(d, text=NO_UV_OBJ), d, "--uv", "keep"), 2, "--uv keep"),
+    # `vt` lines no face uses: not refused before the load (castex.mesh.load.obj_without_uv_token), by it
+    "--uv keep on an OBJ whose vt no face uses": (lambda d: texture(quad(d, text=NO_UV_OBJ + "vt 0 0\n"), d, "--uv", "keep"),
+                                                  2, "--uv keep"),
     "export.names template with a space": (lambda d: texture(quad(d), d, "--set", "export.names.texture=T {id} {map}"), 2,
                                            "characters other than"),
     "export.names template too long": (lambda d: texture(quad(d), d, "--set", "export.names.mesh=SM_{id}_" + "x" * 60),

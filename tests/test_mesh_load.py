@@ -13,7 +13,7 @@ from PIL import Image
 
 from castex.errors import InputError
 from castex.mesh.inspect import inspect_mesh
-from castex.mesh.load import load_mesh
+from castex.mesh.load import load_mesh, obj_without_uv_token
 
 
 def parse_obj_independently(path: Path):
@@ -372,3 +372,21 @@ def test_glb_round_trip_of_spot(spot, spot_obj, tmp_path):
     np.testing.assert_allclose(g.uvs, spot.uvs, atol=1e-6)  # float32 in the file
     np.testing.assert_allclose(g.positions, spot.positions, atol=1e-6)
     np.testing.assert_array_equal(g.textures["base_color"][..., :3], spot.textures["base_color"])
+
+
+def test_an_obj_without_the_bytes_vt_has_no_uvs_for_any_loader(tmp_path, spot_obj):
+    """obj_without_uv_token, which lets `--uv keep` be refused before trimesh loads: True exactly when the bytes
+    `vt` occur nowhere (also across its 1 MiB read chunks), and then trimesh finds no UVs; spot has them."""
+    chunk = 1 << 20
+    cases = {"no vt": (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", True),
+             "vt line": (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1 2 3\n", False),
+             "vt across two chunks": (b"#" * (chunk - 1) + b"vt\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", False),
+             "vt in the second chunk": (b"#" * chunk + b"\n# vt\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", False),
+             "v then x at the boundary": (b"#" * (chunk - 1) + b"vx\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", True)}
+    for name, (data, expected) in cases.items():
+        path = tmp_path / f"{name.replace(' ', '_')}.obj"
+        path.write_bytes(data)
+        assert obj_without_uv_token(path) is expected, name
+        if expected:
+            assert load_mesh(path).uvs is None, name
+    assert obj_without_uv_token(spot_obj) is False and load_mesh(spot_obj).uvs is not None

@@ -20,6 +20,7 @@ a hand-written file.
 from __future__ import annotations
 
 import logging
+import os
 import struct
 import warnings
 from pathlib import Path
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io import check_regular, check_regular_if_present, loads_json, resolve_inside
+from ..io import check_regular, check_regular_if_present, loads_json, open_regular, resolve_inside
 from ..io import gltf_json as _gltf_json
 from . import nodes as nodes_mod
 from .attributes import PrimitiveMatcher, train_uv_set
@@ -857,6 +858,20 @@ def check_mesh_file(path: str | Path) -> list[str]:
     for ref in referenced_files(path):  # trimesh opens these itself: a FIFO there would block it for ever
         check_regular_if_present(ref, what="referenced file", referrer=path)
     return warn_list
+
+
+def obj_without_uv_token(path: str | Path) -> bool:
+    """True when the OBJ file ``path`` holds the bytes ``vt`` nowhere, so no loader can find a UV in it; False
+    otherwise (a ``vt`` even in a comment or a name: only a load decides). Lets ``--uv keep`` be refused before
+    the mesh is loaded: trimesh's import alone is ≈ 1.6 CPU-s on the slow 2-core box, most of the 2 s a refusal
+    may take (castex.validate). Reads in 1 MiB chunks (only a regular file: :func:`~castex.io.open_regular`)."""
+    with os.fdopen(open_regular(path, what="mesh"), "rb") as fh:
+        last = b""
+        while chunk := fh.read(1 << 20):
+            if b"vt" in last + chunk[:1] or b"vt" in chunk:
+                return False
+            last = chunk[-1:]
+    return True
 
 
 def _check_obj(path: Path) -> list[str]:
