@@ -40,8 +40,33 @@ if ((${#need_apt[@]})); then
 fi
 
 # --- Everything below runs as the current user (no root). ------------------------------------------
-# Python package (pins torch==2.13.0; see README for CUDA installs).
-run "$PYTHON" -m pip install -q -e ".[test]"
+# Python package (pins torch==2.13.0; see README for CUDA installs). Skipped when nothing changed: pip's resolver
+# costs ≈ 28 CPU-s on every `make test` even when all is installed. "Nothing changed": a stamp beside the install
+# (in $PYTHON's prefix, one per checkout) holds the sha256 of the pyproject.toml last installed from here, and an
+# isolated $PYTHON (-I: no cwd, no PYTHONPATH) imports castex from this checkout and finds every distribution
+# its metadata requires, the [test] extra's included, at a version the requirement admits. Else pip runs.
+# (CASTEX_SETUP_STAMP names another stamp file: tests/test_make.py)
+pyproject_sha=$(sha256sum pyproject.toml | cut -d' ' -f1)
+pip_stamp="${CASTEX_SETUP_STAMP:-$("$PYTHON" -c 'import sys; print(sys.prefix)' 2>/dev/null)/.castex-setup-$(printf %s "$PWD" | sha256sum | cut -c1-16)}"
+installed_here() {
+  [ "$(cat "$pip_stamp" 2>/dev/null)" = "$pyproject_sha" ] || return 1
+  "$PYTHON" -I - "$PWD" <<'PY' 2>/dev/null
+import importlib.metadata as md, importlib.util, pathlib, sys
+from packaging.requirements import Requirement
+spec = importlib.util.find_spec("castex")
+if spec is None or pathlib.Path(spec.origin).resolve() != pathlib.Path(sys.argv[1], "castex", "__init__.py").resolve():
+    sys.exit(1)
+for line in md.requires("castex") or []:
+    req = Requirement(line)
+    if req.marker is None or req.marker.evaluate({"extra": "test"}):
+        if not req.specifier.contains(md.version(req.name), prereleases=True):  # md.version raises if absent
+            sys.exit(1)
+PY
+}
+if ! installed_here; then
+  run "$PYTHON" -m pip install -q -e ".[test]"
+  ((dry_run)) || { echo "$pyproject_sha" > "$pip_stamp"; } 2>/dev/null || true  # unwritable prefix: pip runs next time
+fi
 
 # Evaluation (castex/eval, docs/evaluation.md).
 # 1. torch-fidelity supplies InceptionV3 for FID/KID; --no-deps because its torchvision

@@ -112,3 +112,30 @@ def test_ci_runs_exactly_make_test():
     commands = [ln for ln in script.splitlines() if ln.strip() and not ln.startswith("#")]
     assert commands[-1] == "make test"
     assert "CI" not in " ".join(commands[:-1])
+
+
+def test_setup_skips_pip_only_when_this_checkout_is_installed_from_the_same_pyproject(tmp_path):
+    """pip's resolver cost ≈ 28 CPU-s on every `make test`: scripts/setup.sh skips it when the stamp holds this
+    pyproject.toml's sha256 and an isolated interpreter imports castex from this checkout with every requirement
+    met; any other stamp, or none, runs pip (dry run: the `+ ... pip install` line is printed or not)."""
+    import hashlib
+
+    stamp = tmp_path / "stamp"
+    env = {**os.environ, "PYTHON": sys.executable, "CASTEX_SETUP_STAMP": str(stamp)}
+
+    def pip_line() -> bool:
+        proc = subprocess.run(["bash", "scripts/setup.sh", "--dry-run"], cwd=REPO, env=env, capture_output=True,
+                              text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        return "-m pip install -q -e .[test]" in proc.stdout
+
+    assert pip_line()  # no stamp
+    stamp.write_text("0" * 64 + "\n")
+    assert pip_line()  # another pyproject.toml's
+    assert stamp.read_text() == "0" * 64 + "\n"  # a dry run writes no stamp
+    stamp.write_text(hashlib.sha256((REPO / "pyproject.toml").read_bytes()).hexdigest() + "\n")
+    # `make test` installed this checkout (editable) into this interpreter; a developer's may point elsewhere
+    probe = subprocess.run([sys.executable, "-I", "-c", "import importlib.util; print(importlib.util.find_spec('castex').origin)"],
+                           capture_output=True, text=True, cwd=tmp_path, check=True)
+    installed_here = Path(probe.stdout.strip()).resolve() == (REPO / "castex" / "__init__.py").resolve()
+    assert pip_line() is not installed_here
