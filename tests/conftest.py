@@ -183,11 +183,18 @@ CHEAP_SHARED_FIXTURES = {"data_dir", "spot_obj", "bob_obj", "blub_obj", "sky_hdr
                          "uv_sphere", "node_js_dir", "gltf_validate", "bpy_python", "tiny_cache"}
 XDIST_SPLIT_FILES = {"test_flows.py", "test_gpu_check.py", "test_prefect_dask.py", "test_recovery.py",
                      "test_api.py", "test_guidance_gmm.py", "test_memory.py"}
-# handed out first, in this order (the slowest of the last whole-suite --durations): the longest jobs
-# first keeps the two workers finishing together. Only an order: a file missing here just runs later.
-XDIST_SLOW_FIRST = ("test_mutants.py", "test_recovery.py", "test_gpu_check.py", "test_prefect_dask.py",
-                    "test_flows.py", "test_blender_addon.py", "test_prefect_server.py", "test_bad_input.py",
-                    "test_roundtrip_corpus.py", "test_prefect_package.py", "test_dag.py")
+# handed out first, in this order: longest group first (a whole file, or for XDIST_SPLIT_FILES its longest test),
+# by the wall seconds of the last whole-suite `--durations` (2026-12-24, 826 s in all: prefect_server 155, bad_input
+# 137, recovery's bake 127, gpu_check's dry run 118, ... timings 38). Longest first keeps the three workers finishing
+# together: the earlier order left test_review (98 s) for the end, one worker finishing 90 s after the other two
+# (that run's durations replayed through xdist's loadgroup hand-out: 812 s for the last worker with the old
+# order, 748 s with this one).
+# Only an order: a file missing here just runs later.
+XDIST_SLOW_FIRST = ("test_prefect_server.py", "test_bad_input.py", "test_recovery.py", "test_gpu_check.py",
+                    "test_prefect_dask.py", "test_blender_addon.py", "test_review.py", "test_mutants.py",
+                    "test_prefect_worker_sigterm.py", "test_prefect_settings_cli.py", "test_prefect_timeouts.py",
+                    "test_prefect_package.py", "test_flows.py", "test_roundtrip_corpus.py", "test_forkserver.py",
+                    "test_multi_material.py", "test_hard_edges.py", "test_timings.py")
 
 
 def _xdist_groups(items) -> list[str]:
