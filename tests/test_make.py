@@ -67,7 +67,9 @@ def _setup_dry_run(tmp_path, as_nobody: bool) -> subprocess.CompletedProcess:
     stub.chmod(0o755)
     (stub / "dpkg").write_text("#!/bin/sh\nexit 1\n")
     (stub / "dpkg").chmod(0o755)
-    env = {"PATH": f"{stub}:/usr/bin:/bin", "HOME": str(tmp_path / "home"), "PYTHON": sys.executable}
+    # no pip stamp (scripts/setup.sh skips pip where `make test` installed this checkout into PYTHON already)
+    env = {"PATH": f"{stub}:/usr/bin:/bin", "HOME": str(tmp_path / "home"), "PYTHON": sys.executable,
+           "CASTEX_SETUP_STAMP": str(tmp_path / "no-stamp")}
     prefix = ["setpriv", "--reuid", "65534", "--regid", "65534", "--clear-groups"] if as_nobody else []
     if as_nobody:
         env.update(HOME="/nonexistent", PYTHON="/usr/bin/python3")
