@@ -119,6 +119,24 @@ def test_manifest_records_hashes_versions_and_stages(preview_run):
     assert manifest_mod.verify_manifest(run) == []
 
 
+def test_manifest_names_the_torch_build_where_the_metadata_does_not(monkeypatch):
+    """PyPI's CUDA wheel of torch 2.13.0 has ``2.13.0`` in its metadata and ``2.13.0+cu130`` as torch.__version__
+    (seen in a newcomer's venv): the manifest records what torch says of itself once imported, the metadata's
+    version otherwise, and the other libraries' metadata versions either way."""
+    import importlib.metadata
+    import sys
+    import types
+
+    real = importlib.metadata.version
+    monkeypatch.setattr(manifest_mod.importlib_metadata, "version",
+                        lambda name: "2.13.0" if name == "torch" else real(name))
+    monkeypatch.setitem(sys.modules, "torch", types.SimpleNamespace(__version__="2.13.0+cu130"))
+    with_torch = manifest_mod.library_versions()
+    assert with_torch["torch"] == "2.13.0+cu130" and with_torch["numpy"] == real("numpy")
+    monkeypatch.delitem(sys.modules, "torch")
+    assert manifest_mod.library_versions()["torch"] == "2.13.0"
+
+
 def test_manifest_records_the_procedural_studio_and_failed_runs(tmp_path):
     stages = {"load": {"status": "cached", "seconds": 0.01}, "stage_1": {"status": "failed", "seconds": 0.5,
                                                                           "error": "boom"}}

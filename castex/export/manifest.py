@@ -64,13 +64,18 @@ LIBRARIES = ("castex", "torch", "numpy", "diffusers", "transformers", "accelerat
 
 
 def library_versions(names: tuple[str, ...] = LIBRARIES) -> dict[str, str | None]:
-    """``{distribution: version or None}`` from the installed package metadata."""
+    """``{distribution: version or None}`` from the installed package metadata; torch as it names itself where this
+    process imported it (``torch.__version__`` names the build: PyPI's CUDA wheel says ``2.13.0`` in its metadata and
+    ``2.13.0+cu130`` there, so the metadata alone could not tell a CUDA result from a CPU one)."""
     out: dict[str, str | None] = {}
     for name in names:
         try:
             out[name] = importlib_metadata.version(name)
         except importlib_metadata.PackageNotFoundError:
             out[name] = None
+    torch = sys.modules.get("torch")
+    if "torch" in out and out["torch"] is not None and isinstance(getattr(torch, "__version__", None), str):
+        out["torch"] = str(torch.__version__)
     return out
 
 
