@@ -124,3 +124,90 @@ def test_make_blender_addon_builds_the_zip():
     from test_make import _dry_run
 
     assert _dry_run("blender-addon") == ["python -m castex.integrations.blender build -o dist"]
+
+
+class _FlakyPrefectAPI:
+    """A local HTTP server standing in for a Prefect API: the deployment lookup answers 200; create_flow_run
+    answers ``busy`` 503s (the first with ``Retry-After``) and then 201 with a flow run."""
+
+    def __init__(self, busy: int, retry_after: str | None = None):
+        import http.server
+        import json
+        import threading
+
+        self.requests: list[str] = []
+        api = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def _answer(self, code: int, body: dict | None = None, headers: dict | None = None) -> None:
+                data = json.dumps(body or {}).encode()
+                self.send_response(code)
+                for key, value in (headers or {}).items():
+                    self.send_header(key, value)
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+            def do_GET(self):
+                api.requests.append(f"GET {self.path}")
+                self._answer(200, {"id": "dep-1"})
+
+            def do_POST(self):
+                self.rfile.read(int(self.headers["Content-Length"]))
+                api.requests.append(f"POST {self.path}")
+                n = sum(r.startswith("POST") for r in api.requests)
+                if n <= busy:
+                    extra = {"Retry-After": retry_after} if retry_after is not None and n == 1 else {}
+                    self._answer(503, {"detail": "database is locked"}, extra)
+                else:
+                    self._answer(201, {"id": "run-1", "name": "crimson-cow"})
+
+            def log_message(self, *args):
+                pass
+
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.server.server_address[1]}/api"
+        threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True).start()
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+
+@pytest.mark.parametrize("busy, retry_after, waits", [
+    (0, None, []),
+    (2, None, [0.5, 1.0]),
+    (3, "3", [3.0, 1.0, 2.0]),  # the server's Retry-After replaces the first wait
+    (1, "600", [10.0]),  # capped: the add-on waits on Blender's main thread
+])
+def test_prefect_job_retries_a_busy_servers_503_as_prefects_client_does(runner, monkeypatch, busy, retry_after, waits):
+    """A Prefect server on SQLite answers 503 while its database is locked (seen: the add-on's Prefect-mode test
+    failed on create_flow_run's 503 under a loaded suite): the add-on tries again after 0.5, 1, 2, 4 s, or the
+    Retry-After, and the run is created once the server answers."""
+    slept: list[float] = []
+    monkeypatch.setattr(runner.time, "sleep", slept.append)
+    api = _FlakyPrefectAPI(busy, retry_after)
+    try:
+        job = runner.PrefectJob(api.url, "texture_asset/texture-asset", {"prompt": "a cow"})
+    finally:
+        api.close()
+    assert (job.flow_run_id, job.flow_run_name) == ("run-1", "crimson-cow")
+    assert slept == waits
+    assert api.requests == ["GET /api/deployments/name/texture_asset/texture-asset"] + \
+        ["POST /api/deployments/dep-1/create_flow_run"] * (busy + 1)
+
+
+def test_prefect_job_names_the_answer_after_its_last_retry(runner, monkeypatch):
+    """Still 503 after the 4 retries (7.5 s of waits): one error line that names the call, the code and the retries."""
+    slept: list[float] = []
+    monkeypatch.setattr(runner.time, "sleep", slept.append)
+    api = _FlakyPrefectAPI(busy=99)
+    try:
+        with pytest.raises(runner.JobError) as err:
+            runner.PrefectJob(api.url, "texture_asset/texture-asset", {"prompt": "a cow"})
+    finally:
+        api.close()
+    assert slept == [0.5, 1.0, 2.0, 4.0]
+    assert str(err.value) == (f"error: Prefect server: {api.url}/deployments/dep-1/create_flow_run answered 503 "
+                              "(also after 4 retries); check the server")
+    assert sum(r.startswith("POST") for r in api.requests) == 5

@@ -222,6 +222,22 @@ class LocalJob:
         return error_line(self.log_path.read_text(encoding="utf-8", errors="replace")) or ""
 
 
+# Answers that mean "try again" (Prefect's client retries 408, 429, 502 and 503: prefect/client/base.py); the
+# waits between tries, 7.5 s in all unless the server's Retry-After asks for longer (honoured up to MAX_RETRY_AFTER_S
+# a try): the calls run on Blender's main thread, so the waits stay bounded and short.
+TRANSIENT_CODES = (408, 429, 502, 503)
+RETRY_DELAYS_S = (0.5, 1.0, 2.0, 4.0)
+MAX_RETRY_AFTER_S = 10.0
+
+
+def _retry_after_s(header: str | None, default: float) -> float:
+    """Seconds to wait: a Retry-After of whole seconds (capped at MAX_RETRY_AFTER_S), else ``default``."""
+    try:
+        return min(max(float(header), 0.0), MAX_RETRY_AFTER_S) if header is not None else default
+    except ValueError:  # an HTTP date: not worth parsing for a wait this short
+        return default
+
+
 class PrefectJob:
     """A flow run of a castex deployment on the user's Prefect server (REST API; the worker must see the
     job folder's paths: the same machine or a shared file system)."""
@@ -247,20 +263,31 @@ class PrefectJob:
         self.flow_run_name = run.get("name", "")
 
     def _call(self, method: str, path: str, body: dict | None = None, what: str = "") -> dict | list:
+        """One REST call; a transient answer (TRANSIENT_CODES: a busy SQLite server says 503, "database is locked")
+        is retried after RETRY_DELAYS_S (or the server's Retry-After, at most MAX_RETRY_AFTER_S), as Prefect's own
+        client retries them, before it becomes an error."""
         data = json.dumps(body).encode() if body is not None else None
-        req = urllib.request.Request(self.api + path, data=data, method=method,
-                                     headers={"Content-Type": "application/json"})
-        try:
-            with urllib.request.urlopen(req, timeout=self.timeout) as r:
-                return json.loads(r.read() or b"null")
-        except urllib.error.HTTPError as exc:
-            if exc.code == 404 and what:
-                raise JobError(f"error: Prefect deployment: {what} not found on {self.api}; deploy it "
-                               "(prefect deploy --all in the castex checkout) or fix the name in the preferences") from None
-            raise JobError(f"error: Prefect server: {self.api}{path} answered {exc.code}; check the server") from None
-        except (urllib.error.URLError, OSError) as exc:
-            raise JobError(f"error: Prefect server: {self.api} cannot be reached ({exc}); start it "
-                           "(prefect server start) or fix the API URL in the add-on preferences") from None
+        for delay in (*RETRY_DELAYS_S, None):
+            req = urllib.request.Request(self.api + path, data=data, method=method,
+                                         headers={"Content-Type": "application/json"})
+            try:
+                with urllib.request.urlopen(req, timeout=self.timeout) as r:
+                    return json.loads(r.read() or b"null")
+            except urllib.error.HTTPError as exc:
+                if exc.code not in TRANSIENT_CODES or delay is None:
+                    self._refuse(exc, path, what)
+                time.sleep(_retry_after_s(exc.headers.get("Retry-After"), delay))
+            except (urllib.error.URLError, OSError) as exc:
+                raise JobError(f"error: Prefect server: {self.api} cannot be reached ({exc}); start it "
+                               "(prefect server start) or fix the API URL in the add-on preferences") from None
+        raise AssertionError("unreachable: the last try returns or raises")
+
+    def _refuse(self, exc: urllib.error.HTTPError, path: str, what: str):
+        if exc.code == 404 and what:
+            raise JobError(f"error: Prefect deployment: {what} not found on {self.api}; deploy it "
+                           "(prefect deploy --all in the castex checkout) or fix the name in the preferences") from None
+        tried = f" (also after {len(RETRY_DELAYS_S)} retries)" if exc.code in TRANSIENT_CODES else ""
+        raise JobError(f"error: Prefect server: {self.api}{path} answered {exc.code}{tried}; check the server") from None
 
     def poll(self) -> int | None:
         """0 once the run completed, 1 failed/crashed, 130 cancelled, None while scheduled/running."""
