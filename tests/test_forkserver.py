@@ -151,6 +151,23 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _wait_or_say_why(proc: subprocess.Popen, run_pid: int, timeout: float) -> int:
+    """``proc.wait(timeout)``; past it, a failure that shows the run's signal state (it timed out once, in a whole
+    suite as a non-root user, after the SIGINT; not again in 11 runs of the test alone, 6 of them on a loaded box)."""
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        try:
+            status = Path(f"/proc/{run_pid}/status").read_text()
+            state = [ln for ln in status.splitlines() if ln.split(":")[0] in ("State", "SigQ", "SigPnd", "ShdPnd",
+                                                                               "SigBlk", "SigIgn", "SigCgt")]
+            wchan = Path(f"/proc/{run_pid}/wchan").read_text()
+        except OSError as exc:
+            state, wchan = [f"the run {run_pid} is gone ({exc})"], ""
+        proc.kill()
+        pytest.fail(f"the run client did not end in {timeout} s; the run {run_pid}: {state} wchan={wchan!r}")
+
+
 @pytest.mark.parametrize("preload,why", [("castex", "imported castex"), ("fkthread", "2 threads"),
                                          ("fkviaprefect", "imported prefect")])
 def test_the_server_refuses_to_fork_with_castex_imported_or_a_thread(probe_dir, preload, why):
@@ -406,7 +423,7 @@ def test_the_run_client_stands_in_for_the_process_it_forks(bare_server, probe_di
     proc, pid = start()
     assert pid != proc.pid  # forked by the server
     proc.send_signal(signal.SIGINT)
-    assert proc.wait(30) == 130 and proc.stdout.read() == "interrupted\n"
+    assert _wait_or_say_why(proc, pid, 30) == 130 and proc.stdout.read() == "interrupted\n"
     proc, pid = start()
     os.killpg(proc.pid, signal.SIGKILL)  # what the add-on does last (its LocalJob.kill)
     assert proc.wait(30) == -9
