@@ -25,6 +25,9 @@ test can tell apart):
 - a state that import-time code captured from the server's cwd or environment is reset where it exists
   (rich's ``_IMPORT_CWD``, multiprocessing's ``ORIGINAL_DIR``), numpy's legacy global RNG reseeded from the
   OS as a fresh import would; the server's SIGCHLD/SIGTERM handlers and wakeup fd are undone;
+- the caller's ignored signals (of FORWARDED; exec keeps a SIG_IGN, so a shell's background job or nohup hands
+  its ignored SIGINT/SIGQUIT/SIGHUP on), ignored; the others as a fresh interpreter sets them (SIGINT raises
+  KeyboardInterrupt, the rest their default), whatever the server itself inherited;
 - OpenBLAS's thread count as a fresh interpreter would start it (the server loads it with one thread: a pool
   of threads would forbid the fork), numpy's and scipy's both;
 - the preloaded objects frozen (``gc.freeze``): a child's collections skip them instead of touching (and so
@@ -577,6 +580,7 @@ def _child(req: dict, fds: list[int]) -> None:
             os.close(fd)
     os.chdir(req["cwd"])
     os.umask(req["umask"])
+    _set_signals_as_exec(req.get("ignored_signals", []))
     os.environ.clear()
     os.environ.update(req["env"])
     for name, value in req.get("set_by_imports", {}).items():  # as the import would have: only where unset
@@ -659,6 +663,7 @@ def client(path: str, module: str, args: list[str], cpu_log: str | None = None) 
     (module, rc, forked, the forked run's CPU seconds: they are the server's children's, not the caller's)."""
     pid: list[int] = []
     pending: list[int] = []
+    ignored = _ignored_signals()  # the caller's, before forward() takes them over
 
     def forward(signum, _frame) -> None:
         if not pid:
@@ -677,7 +682,7 @@ def client(path: str, module: str, args: list[str], cpu_log: str | None = None) 
         with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as sock:
             sock.connect(path)
             msg = json.dumps({"module": module, "args": list(args), "env": dict(os.environ), "cwd": os.getcwd(),
-                              "umask": _umask()}).encode()
+                              "umask": _umask(), "ignored_signals": ignored}).encode()
             socket.send_fds(sock, [msg], [stdin, 1, 2])
             first = json.loads(sock.recv(1 << 16) or b"{}")
             if "pid" in first:
@@ -694,9 +699,9 @@ def client(path: str, module: str, args: list[str], cpu_log: str | None = None) 
         with open(cpu_log, "a", encoding="utf-8") as fh:
             fh.write(json.dumps({"module": module, "forked": forked, "rc": done and done["rc"],
                                  "cpu": done["cpu"] if done else 0.0}) + "\n")
-    if not forked:  # refused or no server: the real thing (signals back to their defaults first, as exec does)
+    if not forked:  # refused or no server: the real thing (signals back to the caller's first, as exec keeps them)
         for s in FORWARDED:
-            signal.signal(s, signal.SIG_DFL)
+            signal.signal(s, signal.SIG_IGN if int(s) in ignored else signal.SIG_DFL)
         if stdin != 0:
             os.close(stdin)
         os.execv(sys.executable, [sys.executable, "-m", module, *args])
@@ -800,7 +805,7 @@ class ForkServer:
 def request(path: str, req: dict, fds, timeout: float | None = None, where: str = "") -> tuple[dict, bool]:
     """Send one run to the server at ``path`` and wait for it: ``({rc, cpu}, timed_out)``; past ``timeout``
     s the server kills the run and its descendants. Raises ForkRefused when the server will not fork."""
-    msg = json.dumps({**req, "umask": _umask()}).encode()
+    msg = json.dumps({**req, "umask": _umask(), "ignored_signals": _ignored_signals()}).encode()
     with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as sock:
         sock.connect(path)
         socket.send_fds(sock, [msg], list(fds))
@@ -828,6 +833,18 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def _ignored_signals() -> list[int]:
+    """The FORWARDED signals this process ignores (SIG_IGN): what an exec of it would hand on to its child."""
+    return [int(s) for s in FORWARDED if signal.getsignal(s) == signal.SIG_IGN]
+
+
+def _set_signals_as_exec(ignored: list[int]) -> None:
+    """In the child: FORWARDED as a fresh interpreter started by the caller has them (see the module docstring)."""
+    for s in FORWARDED:
+        signal.signal(s, signal.SIG_IGN if int(s) in ignored
+                      else signal.default_int_handler if s == signal.SIGINT else signal.SIG_DFL)
 
 
 def run_completed(server: ForkServer, module: str, args: list[str], *, env: dict[str, str],

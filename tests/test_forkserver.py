@@ -9,12 +9,15 @@ flow run's API), not the server's."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import subprocess
 import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 
@@ -387,6 +390,45 @@ def test_a_forked_flow_run_lands_on_the_childs_api(prefect_server, tmp_path):
         assert flow.json()["name"] == "fkprefect-flow"
 
 
+@contextlib.contextmanager
+def _caller_signals(sigint) -> Iterator[None]:
+    """This (main-thread) test process's SIGINT set to ``sigint`` while the block starts processes: an exec hands
+    SIG_IGN on and resets a handler to the default. The suite may run with SIGINT ignored (`nohup make test &` from
+    a shell without job control: POSIX ignores SIGINT and SIGQUIT in its background jobs)."""
+    old = signal.signal(signal.SIGINT, sigint)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+SIGNAL_STATE = textwrap.dedent('''
+    import signal
+    handlers = [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)]
+    print([getattr(h, "name", None) or h.__name__ for h in handlers])  # SIG_IGN / SIG_DFL / a function's name
+''')
+
+
+@pytest.mark.parametrize("caller", ["ignores SIGINT", "handles SIGINT"])
+def test_a_forked_run_has_the_signal_dispositions_an_exec_by_its_caller_gives(bare_server, probe_dir, caller):
+    """Known answer: ``python -m`` exec'd by the same caller. A caller that ignores SIGINT (a background job)
+    gives an interpreter that ignores it; one that handles it, Python's KeyboardInterrupt handler; SIGTERM, SIGHUP
+    and SIGQUIT as the caller has them, whatever the fork server inherited. The `run` client hands its caller's on.
+    (Seen: the suite started by `nohup ... &` gave the server SIGINT ignored, and its forked runs ignored Ctrl-C.)"""
+    (probe_dir / "fksigstate.py").write_text(SIGNAL_STATE)
+    env = {k: v for k, v in bare_server.env.items() if k != "FK_GONE"}
+    ignored = caller == "ignores SIGINT"
+    with _caller_signals(signal.SIG_IGN if ignored else signal.default_int_handler):
+        forked = forkserver.run_completed(bare_server, "fksigstate", [], env=env, cwd=str(probe_dir), timeout=60)
+        execd = subprocess.run([sys.executable, "-m", "fksigstate"], env=env, cwd=str(probe_dir), capture_output=True,
+                               text=True, timeout=60)
+        client = subprocess.run([sys.executable, str(forkserver.__file__), "run", bare_server.path, "fksigstate"],
+                                env=env, cwd=str(probe_dir), capture_output=True, text=True, timeout=60)
+    assert (forked.returncode, execd.returncode, client.returncode) == (0, 0, 0), forked.stderr + client.stderr
+    assert forked.stdout == execd.stdout == client.stdout  # the others: as the suite's own caller left them
+    assert forked.stdout.startswith(f"['{'SIG_IGN' if ignored else 'default_int_handler'}', "), forked.stdout
+
+
 def test_the_run_client_stands_in_for_the_process_it_forks(bare_server, probe_dir, tmp_path):
     """``forkserver.py run SOCKET MODULE ARGS`` (the Blender add-on test's `castex` wrapper): to its caller it is
     ``python -m MODULE ARGS``: the same exit status and output; SIGINT sent to it reaches the run (which handles
@@ -416,8 +458,9 @@ def test_the_run_client_stands_in_for_the_process_it_forks(bare_server, probe_di
             (rc, want.stdout, want.stderr), got.stderr
 
     def start(extra=None):
-        proc = subprocess.Popen([*client, "fksig"], env={**env, **(extra or {})}, cwd=probe_dir,
-                                stdout=subprocess.PIPE, text=True, start_new_session=True)
+        with _caller_signals(signal.default_int_handler):  # a terminal's foreground job: Ctrl-C is not ignored
+            proc = subprocess.Popen([*client, "fksig"], env={**env, **(extra or {})}, cwd=probe_dir,
+                                    stdout=subprocess.PIPE, text=True, start_new_session=True)
         return proc, int(proc.stdout.readline())
 
     proc, pid = start()
