@@ -16,8 +16,8 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 
@@ -155,8 +155,8 @@ def _alive(pid: int) -> bool:
 
 
 def _wait_or_say_why(proc: subprocess.Popen, run_pid: int, timeout: float) -> int:
-    """``proc.wait(timeout)``; past it, a failure that shows the run's signal state (it timed out once, in a whole
-    suite as a non-root user, after the SIGINT; not again in 11 runs of the test alone, 6 of them on a loaded box)."""
+    """``proc.wait(timeout)``; past it, a failure that shows the run's signal state. (How the cause below was found:
+    a suite started by `nohup ... &` ignored SIGINT, the fork server inherited that, and the run slept on.)"""
     try:
         return proc.wait(timeout)
     except subprocess.TimeoutExpired:
@@ -421,9 +421,9 @@ def test_a_forked_run_has_the_signal_dispositions_an_exec_by_its_caller_gives(ba
     with _caller_signals(signal.SIG_IGN if ignored else signal.default_int_handler):
         forked = forkserver.run_completed(bare_server, "fksigstate", [], env=env, cwd=str(probe_dir), timeout=60)
         execd = subprocess.run([sys.executable, "-m", "fksigstate"], env=env, cwd=str(probe_dir), capture_output=True,
-                               text=True, timeout=60)
+                               text=True, timeout=60, check=False)
         client = subprocess.run([sys.executable, str(forkserver.__file__), "run", bare_server.path, "fksigstate"],
-                                env=env, cwd=str(probe_dir), capture_output=True, text=True, timeout=60)
+                                env=env, cwd=str(probe_dir), capture_output=True, text=True, timeout=60, check=False)
     assert (forked.returncode, execd.returncode, client.returncode) == (0, 0, 0), forked.stderr + client.stderr
     assert forked.stdout == execd.stdout == client.stdout  # the others: as the suite's own caller left them
     assert forked.stdout.startswith(f"['{'SIG_IGN' if ignored else 'default_int_handler'}', "), forked.stdout

@@ -24,6 +24,7 @@ import urllib.parse
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NoReturn
 
 # what the maps to train are called in the panel → castex's names (`castex refine --train`, *.train_maps)
 TRAIN_NAMES = {"albedo": "kd", "roughness": "roughness", "metallic": "metallic", "normal": "normal"}
@@ -282,7 +283,7 @@ class PrefectJob:
                                "(prefect server start) or fix the API URL in the add-on preferences") from None
         raise AssertionError("unreachable: the last try returns or raises")
 
-    def _refuse(self, exc: urllib.error.HTTPError, path: str, what: str):
+    def _refuse(self, exc: urllib.error.HTTPError, path: str, what: str) -> NoReturn:
         if exc.code == 404 and what:
             raise JobError(f"error: Prefect deployment: {what} not found on {self.api}; deploy it "
                            "(prefect deploy --all in the castex checkout) or fix the name in the preferences") from None
