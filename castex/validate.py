@@ -212,10 +212,11 @@ def validate_texture_job(mesh: str | Path, prompt: str, out: str | Path, cfg) ->
     prompt = validate_prompt(prompt)
     validate_config(cfg)
     validate_output_dir(out, [*_mesh_inputs(mesh), _envmap_file(cfg.render.envmap, "render.envmap")])
-    if cfg.unwrap.mode == "keep" and Path(mesh).suffix.lower() == ".obj":
-        check_mesh_file(mesh)  # what load_mesh checks first (a missing or broken file is named as it would be)
-        if obj_without_uv_token(mesh):  # known without loading the mesh (trimesh's import): within the 2 s
-            raise _no_usable_uvs(mesh, "none in the file")
+    if cfg.unwrap.mode == "keep" and Path(mesh).suffix.lower() == ".obj" and obj_without_uv_token(mesh):
+        # known without loading the mesh (trimesh's import): within the 2 s. First what load_mesh checks first, so a
+        # broken file is named as it would be (only here: a mesh with UVs is checked once, by load_mesh)
+        check_mesh_file(mesh)
+        raise _no_usable_uvs(mesh, "none in the file")
     data = validate_mesh(mesh)
     check_mesh_settings(data, mesh, cfg)
     return prompt
